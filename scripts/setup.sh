@@ -1,0 +1,20 @@
+#!/usr/bin/env bash
+# Fresh-machine setup: a project-local Python venv with the pinned ONNX Runtime wheel, whose
+# libonnxruntime.so sensloc loads at run time (ort `load-dynamic`). Idempotent.
+#   bash scripts/setup.sh          # runtime only
+#   bash scripts/setup.sh --dev    # + tools for tests, model export and peer benchmarks
+set -euo pipefail
+cd "$(dirname "$0")/.."
+ORT_VERSION=1.31.1   # keep in sync with src/features/runtime.rs (ORT_VERSION) and ort's api-31 feature
+PY=${PYTHON:-python3}
+[ -x .venv/bin/python ] || "$PY" -m venv .venv
+.venv/bin/pip install -q --disable-pip-version-check "onnxruntime==${ORT_VERSION}" "numpy==2.4.6"
+if [ "${1:-}" = "--dev" ]; then
+  .venv/bin/pip install -q --disable-pip-version-check "onnx==1.20.1" \
+    -r ../shared/bench/pnp/requirements.txt 2>/dev/null \
+  || .venv/bin/pip install -q --disable-pip-version-check "onnx==1.20.1"
+fi
+lib=$(.venv/bin/python -c 'import onnxruntime, os, glob; d=os.path.join(os.path.dirname(onnxruntime.__file__), "capi"); print(sorted(glob.glob(os.path.join(d, "libonnxruntime.so*")))[0])')
+mkdir -p third_party/onnxruntime
+cp -f "$lib" third_party/onnxruntime/libonnxruntime.so
+echo "onnxruntime ${ORT_VERSION}: third_party/onnxruntime/libonnxruntime.so"

@@ -1,0 +1,6 @@
+//! sensloc: visual localization with mobile sensor priors (SensLoc, CVPR 2023).
+//!
+//! The modules follow the pipeline, one stage each:
+//! request → `sensor` prior → `retrieval` → `matching` → `pose` → response.
+
+pub mod pose;

@@ -1,0 +1,1 @@
+//! Camera models, minimal solvers, robust estimation and refinement.
