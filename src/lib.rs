@@ -3,4 +3,6 @@
 //! The modules follow the pipeline, one stage each:
 //! request → `sensor` prior → `retrieval` → `matching` → `pose` → response.
 
+pub mod cli;
+pub mod geodesy;
 pub mod pose;

@@ -1,16 +1,23 @@
+//! The `sensloc` command line. Each subcommand group lives in `sensloc::cli`.
 use clap::Parser;
 
 #[derive(Parser)]
-#[command(name = "sensloc", version, about = "Visual localization with mobile sensor priors")]
+#[command(name = "sensloc", version, about = "Visual localization with mobile sensor priors (SensLoc)")]
 struct Cli {
     #[command(subcommand)]
     command: Command,
 }
 
 #[derive(clap::Subcommand)]
-enum Command {}
+enum Command {
+    /// Benchmarks that print figures.
+    #[command(subcommand)]
+    Bench(sensloc::cli::bench::BenchCommand),
+}
 
 fn main() -> anyhow::Result<()> {
-    let cli = Cli::parse();
-    match cli.command {}
+    sensloc::cli::init_tracing();
+    match Cli::parse().command {
+        Command::Bench(c) => sensloc::cli::bench::run(c),
+    }
 }

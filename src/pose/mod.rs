@@ -1,1 +1,3 @@
 //! Camera models, minimal solvers, robust estimation and refinement.
+
+pub mod camera;
