@@ -1,0 +1,9 @@
+//! Sensor-guided retrieval (SensLoc §3.2): gate the reference images by the GPS position and
+//! the compass/gravity axis, rank the survivors by global-descriptor similarity, keep the top k,
+//! and gather the 3-D points they observe into the sub-map.
+
+pub mod gate;
+pub mod rank;
+
+pub use gate::{axis_angle_deg, sensor_gate, AxisKind, GateOutcome, GatePrior, GateView};
+pub use rank::{rank_top_k, sub_map};
