@@ -8,3 +8,4 @@ pub mod geodesy;
 pub mod localizer;
 pub mod pose;
 pub mod retrieval;
+pub mod server;

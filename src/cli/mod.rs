@@ -6,5 +6,11 @@ pub mod bench;
 pub fn init_tracing() {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
-    let _ = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).try_init();
+    let fmt = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
+    // SENSLOC_LOG_FORMAT=json: one JSON object per line (span fields such as request_id included).
+    let _ = if std::env::var("SENSLOC_LOG_FORMAT").is_ok_and(|v| v.eq_ignore_ascii_case("json")) {
+        fmt.json().try_init()
+    } else {
+        fmt.try_init()
+    };
 }

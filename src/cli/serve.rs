@@ -1,0 +1,97 @@
+//! `sensloc serve`: load every map bundle below `--maps`, warm up, serve HTTP and gRPC until
+//! SIGTERM/SIGINT, then drain in-flight requests (bounded by `--drain-timeout-s`) and exit 0.
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::Context as _;
+
+use crate::server::{self, Engine, Loader, ServeSettings, ServerConfig};
+
+#[derive(clap::Args, Debug)]
+pub struct ServeArgs {
+    #[command(flatten)]
+    pub settings: ServeSettings,
+}
+
+pub fn run(args: ServeArgs) -> anyhow::Result<()> {
+    let cfg = args.settings.resolve()?;
+    let drain = cfg.drain_timeout;
+    let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build().context("starting the tokio runtime")?;
+    let result = rt.block_on(serve(cfg));
+    // Localizations still running on the blocking pool after a forced drain are not waited for.
+    rt.shutdown_timeout(drain.min(Duration::from_secs(5)));
+    result
+}
+
+/// The production loader: every bundle below the maps directory.
+pub fn localizer_loader(cfg: &ServerConfig) -> Loader {
+    let dir = cfg.maps_dir.clone();
+    Box::new(move || {
+        let l = crate::localizer::Localizer::from_maps_dir(&dir, crate::localizer::LocalizerConfig::default())
+            .with_context(|| format!("loading the maps below {}", dir.display()))?;
+        Ok(Arc::new(l) as Arc<dyn Engine>)
+    })
+}
+
+async fn serve(cfg: ServerConfig) -> anyhow::Result<()> {
+    if cfg.api_keys.is_enabled() {
+        tracing::info!(keys = ?cfg.api_keys.names(), "API keys required on /v1");
+    } else {
+        tracing::warn!("no --api-keys-file: authentication is off");
+    }
+    let loader = localizer_loader(&cfg);
+    let srv = server::start(cfg, loader).await?;
+    // One machine-readable line per milestone on stdout, for scripts and tests.
+    println!("sensloc listening http={} grpc={}", srv.http_addr, srv.grpc_addr);
+    let signal = shutdown_signal();
+    tokio::pin!(signal);
+    tokio::select! {
+        r = srv.wait_ready(Duration::MAX) => {
+            if let Err(e) = r {
+                srv.shutdown().await;
+                return Err(e);
+            }
+            println!("sensloc ready");
+        }
+        s = &mut signal => {
+            tracing::info!(signal = s, "signal before ready; shutting down");
+            srv.shutdown().await;
+            return Ok(());
+        }
+    }
+    let s = signal.await;
+    tracing::info!(signal = s, "draining");
+    let report = srv.shutdown().await;
+    if report.drained {
+        tracing::info!(seconds = report.seconds, "drained; bye");
+        println!("sensloc stopped drained=true");
+        Ok(())
+    } else {
+        println!("sensloc stopped drained=false");
+        anyhow::bail!("drain timeout: some requests were cut off after {:.1} s", report.seconds)
+    }
+}
+
+/// SIGTERM (orchestrators) or SIGINT (Ctrl-C); its name.
+async fn shutdown_signal() -> &'static str {
+    #[cfg(unix)]
+    {
+        use tokio::signal::unix::{signal, SignalKind};
+        match signal(SignalKind::terminate()) {
+            Ok(mut term) => tokio::select! {
+                _ = term.recv() => "SIGTERM",
+                _ = tokio::signal::ctrl_c() => "SIGINT",
+            },
+            Err(_) => {
+                let _ = tokio::signal::ctrl_c().await;
+                "SIGINT"
+            }
+        }
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = tokio::signal::ctrl_c().await;
+        "SIGINT"
+    }
+}

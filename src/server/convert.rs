@@ -1,0 +1,379 @@
+//! Conversions between the wire forms and the library types, in one place:
+//! - the HTTP JSON body (`RequestMetadata` fields plus `image_base64`) → image + metadata;
+//! - proto `LocalizeRequest` → image + `RequestMetadata`;
+//! - `LocalizeResult` / `MapInfo` → proto;
+//! - the streaming prior (last localized pose → GPS prior for the next frame).
+//!
+//! Both transports end in the same `RequestMetadata`, so they share validation and semantics.
+
+use axum::body::Bytes;
+use base64::Engine as _;
+
+use super::engine::{GeoPoint, MapInfo};
+use super::error::ApiError;
+use super::proto::v1 as pb;
+use crate::localizer::{LocalizeResult, Reason, Rigid, Status};
+use crate::pose::camera::CameraModel;
+use crate::sensor::{RequestMetadata, ValidationError};
+use crate::sensor::request::{CameraMeta, GpsMeta, GravityMeta, HeadingMeta};
+
+/// The JSON body field that carries the image.
+pub const IMAGE_BASE64_FIELD: &str = "image_base64";
+
+/// Parses `application/json`: the metadata schema plus `image_base64`. The metadata part (the
+/// body without the image) is held to the metadata limit, like the multipart `metadata` part.
+pub fn json_body(body: &[u8], max_metadata_bytes: usize) -> Result<(Bytes, RequestMetadata), ApiError> {
+    let mut obj: serde_json::Map<String, serde_json::Value> = serde_json::from_slice(body).map_err(|e| {
+        if e.is_data() {
+            ApiError::malformed("body", "the body is not a JSON object", "a JSON object with `image_base64` and the metadata fields")
+        } else {
+            ApiError::malformed("body", format!("not valid JSON: {e}"), "a JSON object with `image_base64` and the metadata fields")
+        }
+    })?;
+    let image = match obj.remove(IMAGE_BASE64_FIELD) {
+        None => {
+            return Err(ApiError::malformed(IMAGE_BASE64_FIELD, "missing", "the JPEG or PNG file as a base64 string"))
+        }
+        Some(serde_json::Value::String(s)) => decode_base64(&s)?,
+        Some(_) => {
+            return Err(ApiError::malformed(IMAGE_BASE64_FIELD, "not a string", "the JPEG or PNG file as a base64 string"))
+        }
+    };
+    // Re-encoding the few remaining fields lets the one schema parser give the same messages
+    // (field paths, NaN hints, size limit) as for a multipart `metadata` part.
+    let rest = serde_json::to_vec(&serde_json::Value::Object(obj))
+        .map_err(|e| ApiError::internal(format!("re-encoding metadata: {e}")))?;
+    let meta = RequestMetadata::from_json_bytes(&rest, max_metadata_bytes)?;
+    Ok((image, meta))
+}
+
+/// Standard or URL-safe alphabet, padding optional: what proto3's JSON mapping accepts for bytes.
+fn decode_base64(s: &str) -> Result<Bytes, ApiError> {
+    use base64::engine::{DecodePaddingMode, GeneralPurpose, GeneralPurposeConfig};
+    let cfg = GeneralPurposeConfig::new().with_decode_padding_mode(DecodePaddingMode::Indifferent);
+    let standard = GeneralPurpose::new(&base64::alphabet::STANDARD, cfg);
+    let url_safe = GeneralPurpose::new(&base64::alphabet::URL_SAFE, cfg);
+    standard
+        .decode(s)
+        .or_else(|_| url_safe.decode(s))
+        .map(Bytes::from)
+        .map_err(|e| ApiError::malformed(IMAGE_BASE64_FIELD, format!("not base64: {e}"), "standard or URL-safe base64"))
+}
+
+fn camera_model_name(v: i32) -> Result<&'static str, ApiError> {
+    let allowed = || {
+        CameraModel::ALL
+            .iter()
+            .filter_map(|m| pb::CameraModel::from_str_name(m.name()).map(|p| format!("{} ({})", m.name(), p as i32)))
+            .collect::<Vec<_>>()
+            .join(", ")
+    };
+    match pb::CameraModel::try_from(v) {
+        Ok(pb::CameraModel::Unspecified) => {
+            Err(ApiError::invalid("camera.model", "CAMERA_MODEL_UNSPECIFIED: a camera needs a model", allowed()))
+        }
+        Ok(m) => {
+            let name = m.as_str_name();
+            CameraModel::from_name(name)
+                .map(|c| c.name())
+                .ok_or_else(|| ApiError::internal(format!("proto camera model {name} has no library model")))
+        }
+        Err(_) => Err(ApiError::invalid("camera.model", format!("unknown enum value {v}"), allowed())),
+    }
+}
+
+/// The proto request → image + the library's metadata (not yet validated).
+pub fn proto_request(req: pb::LocalizeRequest) -> Result<(Bytes, RequestMetadata), ApiError> {
+    let camera = match req.camera {
+        None => None,
+        Some(c) => Some(CameraMeta {
+            model: camera_model_name(c.model)?.to_string(),
+            width: c.width.into(),
+            height: c.height.into(),
+            params: c.params,
+        }),
+    };
+    let meta = RequestMetadata {
+        map: req.map,
+        camera,
+        gps: req.gps.map(|g| GpsMeta {
+            latitude: g.latitude,
+            longitude: g.longitude,
+            altitude: g.altitude,
+            horizontal_accuracy_m: g.horizontal_accuracy_m,
+            vertical_accuracy_m: g.vertical_accuracy_m,
+        }),
+        heading: req.heading.map(|h| HeadingMeta { degrees: h.degrees, accuracy_deg: h.accuracy_deg }),
+        gravity: req.gravity.map(|g| GravityMeta { x: g.x, y: g.y, z: g.z, accuracy_deg: g.accuracy_deg }),
+        capture_time: req.capture_time,
+        condition: req.condition,
+    };
+    Ok((req.image, meta))
+}
+
+/// Counts travel as uint32 on the wire (a JSON number, unlike uint64's string form).
+fn u32_sat(n: usize) -> u32 {
+    u32::try_from(n).unwrap_or(u32::MAX)
+}
+
+fn rigid(r: &Rigid) -> pb::Rigid {
+    pb::Rigid { rotation_wxyz: r.rotation_wxyz.to_vec(), translation: r.translation.to_vec() }
+}
+
+fn reason(r: Reason) -> pb::Reason {
+    match r {
+        Reason::NoMapCoverage => pb::Reason::NoMapCoverage,
+        Reason::NoCandidates => pb::Reason::NoCandidates,
+        Reason::TooFewMatches => pb::Reason::TooFewMatches,
+        Reason::PoseNotFound => pb::Reason::PoseNotFound,
+        Reason::LowConfidence => pb::Reason::LowConfidence,
+    }
+}
+
+pub fn proto_result(r: &LocalizeResult) -> pb::LocalizeResult {
+    pb::LocalizeResult {
+        status: match r.status {
+            Status::Localized => pb::Status::Localized,
+            Status::NotLocalized => pb::Status::NotLocalized,
+        } as i32,
+        reason: r.reason.map(|x| reason(x) as i32),
+        map: r.map.clone(),
+        map_version: r.map_version.clone(),
+        cam_from_world: r.cam_from_world.as_ref().map(rigid),
+        world_from_cam: r.world_from_cam.as_ref().map(rigid),
+        geo: r.geo.map(|g| pb::GeoPose {
+            latitude: g.latitude,
+            longitude: g.longitude,
+            altitude: g.altitude,
+            heading_deg: g.heading_deg,
+            pitch_deg: g.pitch_deg,
+            roll_deg: g.roll_deg,
+        }),
+        accuracy: r.accuracy.map(|a| pb::Accuracy {
+            horizontal_m: a.horizontal_m,
+            vertical_m: a.vertical_m,
+            heading_deg: a.heading_deg,
+        }),
+        inliers: Some(pb::InlierStats {
+            num_matches: u32_sat(r.inliers.num_matches),
+            num_inliers: u32_sat(r.inliers.num_inliers),
+            inlier_ratio: r.inliers.inlier_ratio,
+            median_reproj_error_px: r.inliers.median_reproj_error_px,
+            ransac_trials: u32_sat(r.inliers.ransac_trials),
+            gravity_rejected: u32_sat(r.inliers.gravity_rejected),
+        }),
+        retrieval: Some(pb::RetrievalInfo {
+            num_in_radius: u32_sat(r.retrieval.num_in_radius),
+            num_gated: u32_sat(r.retrieval.num_gated),
+            gate: r.retrieval.gate.clone(),
+            fell_back: r.retrieval.fell_back,
+            reference_ids: r.retrieval.reference_ids.clone(),
+            num_submap_points: u32_sat(r.retrieval.num_submap_points),
+        }),
+        timing_ms: r.timing_ms.iter().map(|(k, v)| (k.clone(), *v)).collect(),
+        capture_time: r.capture_time.clone(),
+    }
+}
+
+fn geo_point(p: &GeoPoint) -> pb::GeoPoint {
+    pb::GeoPoint { latitude: p.latitude, longitude: p.longitude, altitude: p.altitude }
+}
+
+pub fn proto_map(m: &MapInfo) -> pb::MapInfo {
+    pb::MapInfo {
+        id: m.id.clone(),
+        name: m.name.clone(),
+        version: m.version.clone(),
+        origin: Some(geo_point(&m.origin)),
+        num_images: m.num_images,
+        num_points: m.num_points,
+        coverage_center: Some(geo_point(&m.coverage_center)),
+        coverage_radius_m: m.coverage_radius_m,
+    }
+}
+
+/// Horizontal accuracy given to a GPS prior taken from the previous frame's pose: a walking
+/// user moves ~1.5 m between frames a second apart, well inside it, and the gate's floor
+/// (τ_t = 20 m) dominates anyway.
+pub const POSE_PRIOR_ACCURACY_M: f64 = 5.0;
+
+/// Per-stream state of `LocalizeStream`: the first frame's map/camera/condition are kept, and a
+/// frame without GPS gets the last localized position (else the last GPS seen) as its prior.
+#[derive(Debug, Default, Clone)]
+pub struct StreamContext {
+    frames: u32,
+    map: Option<String>,
+    camera: Option<CameraMeta>,
+    condition: Option<String>,
+    last_gps: Option<GpsMeta>,
+}
+
+impl StreamContext {
+    /// The metadata to localize this frame with. Metadata that only the first frame may carry
+    /// (map, camera, condition) is rejected on later frames, so a client cannot believe it
+    /// changed the camera mid-stream.
+    pub fn frame_metadata(&mut self, mut meta: RequestMetadata) -> Result<RequestMetadata, ApiError> {
+        let first = self.frames == 0;
+        self.frames += 1;
+        if first {
+            self.map = meta.map.clone();
+            self.camera = meta.camera.clone();
+            self.condition = meta.condition.clone();
+        } else {
+            for (field, present) in
+                [("map", meta.map.is_some()), ("camera", meta.camera.is_some()), ("condition", meta.condition.is_some())]
+            {
+                if present {
+                    return Err(ValidationError::new(
+                        field,
+                        format!("`{field}` sent on frame {} of a stream", self.frames - 1),
+                        "only on the first frame of a stream; it applies to every later frame",
+                    )
+                    .into());
+                }
+            }
+            meta.map = self.map.clone();
+            meta.camera = self.camera.clone();
+            meta.condition = self.condition.clone();
+        }
+        match &meta.gps {
+            Some(g) => self.last_gps = Some(g.clone()),
+            None => meta.gps = self.last_gps.clone(),
+        }
+        Ok(meta)
+    }
+
+    /// Feeds a frame's result back: a localized pose becomes the next frame's GPS prior, and
+    /// the map it was found in becomes the stream's map.
+    pub fn observe(&mut self, r: &LocalizeResult) {
+        if r.status != Status::Localized {
+            return;
+        }
+        if let Some(g) = r.geo.filter(|g| g.latitude.is_finite() && g.longitude.is_finite()) {
+            self.last_gps = Some(GpsMeta {
+                latitude: g.latitude,
+                longitude: g.longitude,
+                altitude: g.altitude.is_finite().then_some(g.altitude),
+                horizontal_accuracy_m: Some(POSE_PRIOR_ACCURACY_M),
+                vertical_accuracy_m: Some(POSE_PRIOR_ACCURACY_M),
+            });
+        }
+        if self.map.is_none() && !r.map.is_empty() {
+            self.map = Some(r.map.clone());
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::localizer::{GeoPose, InlierStats, RetrievalInfo};
+    use crate::server::error::ErrorKind;
+
+    #[test]
+    fn json_body_splits_image_and_metadata() {
+        let body = br#"{"image_base64": "aGVsbG8=", "map": "lund", "gps": {"latitude": 55.7, "longitude": 13.19}}"#;
+        let (img, meta) = json_body(body, 64 * 1024).unwrap();
+        assert_eq!(&img[..], b"hello");
+        assert_eq!(meta.map.as_deref(), Some("lund"));
+        assert_eq!(meta.gps.unwrap().latitude, 55.7);
+        // No padding, URL-safe alphabet.
+        let (img, _) = json_body(br#"{"image_base64": "_-8"}"#, 1024).unwrap();
+        assert_eq!(&img[..], &[0xff, 0xef]);
+    }
+
+    #[test]
+    fn json_body_errors_name_the_field() {
+        let e = json_body(b"{not json", 1024).unwrap_err();
+        assert_eq!(e.kind, ErrorKind::Malformed);
+        assert!(e.message.contains("not valid JSON"), "{}", e.message);
+        let e = json_body(b"[1,2]", 1024).unwrap_err();
+        assert!(e.message.contains("not a JSON object"), "{}", e.message);
+        let e = json_body(br#"{"map": "lund"}"#, 1024).unwrap_err();
+        assert_eq!(e.field.as_deref(), Some("image_base64"));
+        let e = json_body(br#"{"image_base64": "!!!"}"#, 1024).unwrap_err();
+        assert!(e.message.contains("not base64"), "{}", e.message);
+        let e = json_body(br#"{"image_base64": "aGVsbG8=", "gps": {"latitude": "abc", "longitude": 1}}"#, 1024).unwrap_err();
+        assert_eq!(e.kind, ErrorKind::Malformed);
+        assert_eq!(e.field.as_deref(), Some("gps.latitude"), "{}", e.message);
+        let e = json_body(br#"{"image_base64": "aGVsbG8=", "gps": {"latitude": "NaN", "longitude": 1}}"#, 1024).unwrap_err();
+        assert!(e.message.contains("NaN"), "{}", e.message);
+        let big = format!(r#"{{"image_base64": "aGVsbG8=", "condition": "{}"}}"#, "x".repeat(2000));
+        let e = json_body(big.as_bytes(), 1024).unwrap_err();
+        assert_eq!(e.kind, ErrorKind::PayloadTooLarge);
+    }
+
+    #[test]
+    fn proto_camera_enum() {
+        let mut req = pb::LocalizeRequest {
+            camera: Some(pb::Camera { model: pb::CameraModel::SimpleRadial as i32, width: 1024, height: 768, params: vec![1.0; 4] }),
+            ..Default::default()
+        };
+        let (_, meta) = proto_request(req.clone()).unwrap();
+        assert_eq!(meta.camera.unwrap().model, "SIMPLE_RADIAL");
+        req.camera.as_mut().unwrap().model = 42;
+        let e = proto_request(req.clone()).unwrap_err();
+        assert_eq!(e.kind, ErrorKind::Validation);
+        assert!(e.message.contains("unknown enum value 42") && e.message.contains("OPENCV (5)"), "{}", e.message);
+        req.camera.as_mut().unwrap().model = 0;
+        assert!(proto_request(req).unwrap_err().message.contains("UNSPECIFIED"));
+        // Every library model has a proto value of the same name.
+        for m in CameraModel::ALL {
+            assert!(pb::CameraModel::from_str_name(m.name()).is_some(), "{}", m.name());
+        }
+    }
+
+    fn localized_at(lat: f64, lon: f64) -> LocalizeResult {
+        LocalizeResult {
+            status: Status::Localized,
+            reason: None,
+            map: "lund".into(),
+            map_version: "v".into(),
+            cam_from_world: None,
+            world_from_cam: None,
+            geo: Some(GeoPose { latitude: lat, longitude: lon, altitude: 40.0, heading_deg: 0.0, pitch_deg: 0.0, roll_deg: 0.0 }),
+            accuracy: None,
+            inliers: InlierStats::default(),
+            retrieval: RetrievalInfo::default(),
+            timing_ms: Default::default(),
+            capture_time: None,
+        }
+    }
+
+    #[test]
+    fn stream_keeps_first_frame_metadata_and_reuses_the_pose() {
+        let mut ctx = StreamContext::default();
+        let first = RequestMetadata {
+            map: Some("lund".into()),
+            condition: Some("night".into()),
+            gps: Some(GpsMeta { latitude: 55.0, longitude: 13.0, altitude: None, horizontal_accuracy_m: Some(30.0), vertical_accuracy_m: None }),
+            ..Default::default()
+        };
+        let m0 = ctx.frame_metadata(first).unwrap();
+        assert_eq!(m0.gps.as_ref().unwrap().horizontal_accuracy_m, Some(30.0));
+        ctx.observe(&localized_at(55.1, 13.1));
+        let m1 = ctx.frame_metadata(RequestMetadata::default()).unwrap();
+        assert_eq!(m1.map.as_deref(), Some("lund"));
+        assert_eq!(m1.condition.as_deref(), Some("night"));
+        let g = m1.gps.unwrap();
+        assert_eq!((g.latitude, g.longitude, g.horizontal_accuracy_m), (55.1, 13.1, Some(POSE_PRIOR_ACCURACY_M)));
+        // A frame's own GPS wins over the pose prior.
+        let own = GpsMeta { latitude: 56.0, longitude: 14.0, altitude: None, horizontal_accuracy_m: None, vertical_accuracy_m: None };
+        let m2 = ctx.frame_metadata(RequestMetadata { gps: Some(own.clone()), ..Default::default() }).unwrap();
+        assert_eq!(m2.gps, Some(own));
+        // Camera on a later frame is refused.
+        let e = ctx.frame_metadata(RequestMetadata { map: Some("other".into()), ..Default::default() }).unwrap_err();
+        assert_eq!(e.kind, ErrorKind::Validation);
+        assert!(e.message.contains("only on the first frame"), "{}", e.message);
+    }
+
+    #[test]
+    fn not_localized_results_do_not_move_the_prior() {
+        let mut ctx = StreamContext::default();
+        ctx.frame_metadata(RequestMetadata::default()).unwrap();
+        let mut r = localized_at(1.0, 2.0);
+        r.status = Status::NotLocalized;
+        ctx.observe(&r);
+        assert!(ctx.frame_metadata(RequestMetadata::default()).unwrap().gps.is_none());
+    }
+}

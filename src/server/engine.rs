@@ -1,0 +1,47 @@
+//! The localization core as the transports see it. The server holds one `Arc<dyn Engine>`,
+//! shared by HTTP and gRPC, so that both protocols go through exactly the same pipeline
+//! (and so that issue 9's hot reload can swap the engine atomically).
+
+use serde::{Deserialize, Serialize};
+
+use crate::localizer::{LocalizeError, LocalizeResult};
+use crate::sensor::RequestMetadata;
+
+/// A WGS84 position.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct GeoPoint {
+    pub latitude: f64,
+    pub longitude: f64,
+    pub altitude: f64,
+}
+
+/// One loaded map, as `GET /v1/maps` and `ListMaps` report it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MapInfo {
+    pub id: String,
+    pub name: String,
+    /// The bundle's content version (checksum prefix).
+    pub version: String,
+    /// The map frame's East-North-Up origin.
+    pub origin: GeoPoint,
+    pub num_images: u32,
+    pub num_points: u32,
+    pub coverage_center: GeoPoint,
+    pub coverage_radius_m: f64,
+}
+
+/// What the server needs from the localizer. Implemented by `localizer::Localizer`.
+pub trait Engine: Send + Sync + 'static {
+    /// Blocking and CPU-bound: the server calls it on the blocking pool. Returns
+    /// `Overloaded` at once when the localizer's own queue is full.
+    fn localize(&self, image: &[u8], meta: &RequestMetadata) -> Result<LocalizeResult, LocalizeError>;
+    fn maps(&self) -> Vec<MapInfo>;
+    /// Ids of the maps whose coverage intersects the circle.
+    fn coverage(&self, latitude: f64, longitude: f64, radius_m: f64) -> Vec<String>;
+    /// One real inference, for start-up and deep health checks. Blocking.
+    fn warm_up(&self) -> Result<(), LocalizeError>;
+    /// Requests waiting in the localizer's feature queue, when it reports it.
+    fn queue_depth(&self) -> Option<usize> {
+        None
+    }
+}

@@ -1,0 +1,243 @@
+//! The HTTP API (axum). Routes:
+//! - `POST /v1/localize` and `POST /v1/maps/{id}/localize`: multipart (`image` + optional
+//!   `metadata` JSON) or JSON (the metadata schema + `image_base64`);
+//! - `GET /v1/maps`, `GET /v1/maps/{id}`, `GET /v1/coverage?lat=&lon=&radius_m=`;
+//! - open: `GET /healthz` (`?deep=1` runs one real inference), `GET /readyz`, `GET /metrics`,
+//!   `GET /openapi.json`, `GET /docs`.
+
+use std::collections::HashMap;
+use std::sync::Arc;
+
+use axum::body::Bytes;
+use axum::extract::{DefaultBodyLimit, FromRequest, Multipart, Path, Query, Request, State};
+use axum::http::{header, StatusCode};
+use axum::middleware::{self, Next};
+use axum::response::{Html, IntoResponse, Response};
+use axum::routing::{get, post};
+use axum::{Json, Router};
+use serde::Serialize;
+
+use super::convert;
+use super::deadline::Deadline;
+use super::error::{ApiError, ErrorKind};
+use super::{request_id, Core, MapInfo, Phase};
+use crate::localizer::LocalizeResult;
+use crate::sensor::RequestMetadata;
+
+pub fn router(core: Arc<Core>) -> Router {
+    // Multipart framing adds a few hundred bytes; the body limit is on the whole request.
+    let body_limit = core.limits.max_body_bytes;
+    let api = Router::new()
+        .route("/v1/localize", post(localize))
+        .route("/v1/maps/{id}/localize", post(localize_in_map))
+        .route("/v1/maps", get(list_maps))
+        .route("/v1/maps/{id}", get(get_map))
+        .route("/v1/coverage", get(coverage))
+        .route_layer(middleware::from_fn_with_state(core.clone(), require_key));
+    let open = Router::new()
+        .route("/healthz", get(healthz))
+        .route("/readyz", get(readyz))
+        .route("/metrics", get(metrics))
+        .route("/openapi.json", get(openapi_json))
+        .route("/docs", get(docs));
+    api.merge(open)
+        .fallback(not_found)
+        .layer(DefaultBodyLimit::max(body_limit))
+        .layer(middleware::from_fn_with_state(core.clone(), request_id::http_layer))
+        .with_state(core)
+}
+
+async fn require_key(State(core): State<Arc<Core>>, req: Request, next: Next) -> Response {
+    match core.keys.authenticate(req.headers()) {
+        Ok(caller) => {
+            let mut req = req;
+            req.extensions_mut().insert(caller);
+            next.run(req).await
+        }
+        Err(e) => e.into_response(),
+    }
+}
+
+async fn not_found(req: Request) -> ApiError {
+    ApiError::new(ErrorKind::NotFound, format!("no route {} {}", req.method(), req.uri().path()))
+        .with_field("path", "see /openapi.json")
+}
+
+/// The request body as image + metadata, by content type.
+async fn read_body(req: Request, max_body: usize, max_meta: usize) -> Result<(Bytes, RequestMetadata), ApiError> {
+    if let Some(len) = req.headers().get(header::CONTENT_LENGTH).and_then(|v| v.to_str().ok()?.parse::<usize>().ok()) {
+        if len > max_body {
+            return Err(ApiError::too_large("body", len, max_body));
+        }
+    }
+    let ctype = req.headers().get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("").to_ascii_lowercase();
+    if ctype.starts_with("multipart/form-data") {
+        multipart_body(req, max_body, max_meta).await
+    } else if ctype.starts_with("application/json") {
+        let bytes = axum::body::to_bytes(req.into_body(), max_body)
+            .await
+            .map_err(|_| ApiError::too_large("body", max_body + 1, max_body))?;
+        convert::json_body(&bytes, max_meta)
+    } else {
+        Err(ApiError::new(
+            ErrorKind::UnsupportedMediaType,
+            format!("unsupported Content-Type {ctype:?}"),
+        )
+        .with_field("content-type", "multipart/form-data (parts `image`, `metadata`) or application/json"))
+    }
+}
+
+fn multipart_error(e: axum::extract::multipart::MultipartError, max_body: usize) -> ApiError {
+    if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
+        ApiError::too_large("body", max_body + 1, max_body)
+    } else {
+        ApiError::malformed("body", format!("bad multipart body: {}", e.body_text()), "multipart/form-data with parts `image` and `metadata`")
+    }
+}
+
+/// The router's `DefaultBodyLimit` bounds the whole stream; `max_body` is for the message.
+async fn multipart_body(req: Request, max_body: usize, max_meta: usize) -> Result<(Bytes, RequestMetadata), ApiError> {
+    let mut mp = Multipart::from_request(req, &())
+        .await
+        .map_err(|e| ApiError::malformed("body", e.body_text(), "multipart/form-data with a boundary"))?;
+    let mut image: Option<Bytes> = None;
+    let mut meta: Option<RequestMetadata> = None;
+    while let Some(mut field) = mp.next_field().await.map_err(|e| multipart_error(e, max_body))? {
+        let name = field.name().unwrap_or("").to_string();
+        match name.as_str() {
+            "image" => {
+                if image.is_some() {
+                    return Err(ApiError::malformed("image", "sent twice", "one `image` part"));
+                }
+                image = Some(field.bytes().await.map_err(|e| multipart_error(e, max_body))?);
+            }
+            "metadata" => {
+                if meta.is_some() {
+                    return Err(ApiError::malformed("metadata", "sent twice", "one `metadata` part"));
+                }
+                // Read chunk by chunk so that an oversized part is refused without buffering it.
+                let mut buf = Vec::new();
+                while let Some(chunk) = field.chunk().await.map_err(|e| multipart_error(e, max_body))? {
+                    if buf.len() + chunk.len() > max_meta {
+                        return Err(ApiError::too_large("metadata", buf.len() + chunk.len(), max_meta));
+                    }
+                    buf.extend_from_slice(&chunk);
+                }
+                meta = Some(RequestMetadata::from_json_bytes(&buf, max_meta)?);
+            }
+            other => {
+                return Err(ApiError::malformed(
+                    "body",
+                    format!("unknown multipart part {other:?}"),
+                    "parts `image` (JPEG/PNG) and `metadata` (JSON)",
+                ))
+            }
+        }
+    }
+    let image = image.ok_or_else(|| ApiError::malformed("image", "no `image` part", "a multipart part named `image` with the JPEG or PNG bytes"))?;
+    Ok((image, meta.unwrap_or_default()))
+}
+
+async fn localize_impl(core: Arc<Core>, route_map: Option<String>, req: Request) -> Result<Json<LocalizeResult>, ApiError> {
+    let deadline = req
+        .extensions()
+        .get::<Deadline>()
+        .copied()
+        .unwrap_or_else(|| Deadline::after(core.limits.default_deadline));
+    let (image, meta) = read_body(req, core.limits.max_body_bytes, core.limits.max_metadata_bytes).await?;
+    let r = core.localize("http", image, meta, route_map.as_deref(), deadline).await?;
+    Ok(Json(r))
+}
+
+async fn localize(State(core): State<Arc<Core>>, req: Request) -> Result<Json<LocalizeResult>, ApiError> {
+    localize_impl(core, None, req).await
+}
+
+async fn localize_in_map(State(core): State<Arc<Core>>, Path(id): Path<String>, req: Request) -> Result<Json<LocalizeResult>, ApiError> {
+    localize_impl(core, Some(id), req).await
+}
+
+#[derive(Serialize)]
+pub struct MapsResponse {
+    pub maps: Vec<MapInfo>,
+}
+
+async fn list_maps(State(core): State<Arc<Core>>) -> Result<Json<MapsResponse>, ApiError> {
+    Ok(Json(MapsResponse { maps: core.maps()? }))
+}
+
+async fn get_map(State(core): State<Arc<Core>>, Path(id): Path<String>) -> Result<Json<MapInfo>, ApiError> {
+    let maps = core.maps()?;
+    let available = maps.iter().map(|m| m.id.as_str()).collect::<Vec<_>>().join(", ");
+    maps.iter().find(|m| m.id == id).cloned().map(Json).ok_or_else(|| {
+        ApiError::new(ErrorKind::UnknownMap, format!("unknown map '{id}' (loaded maps: {available})")).with_field("map", available)
+    })
+}
+
+#[derive(Serialize)]
+pub struct CoverageResponse {
+    pub covered: bool,
+    pub map_ids: Vec<String>,
+}
+
+fn query_f64(q: &HashMap<String, String>, name: &str, default: Option<f64>) -> Result<f64, ApiError> {
+    match q.get(name) {
+        None => default.ok_or_else(|| ApiError::malformed(name, "missing query parameter", "a decimal number")),
+        Some(s) => s
+            .trim()
+            .parse::<f64>()
+            .map_err(|_| ApiError::malformed(name, format!("{s:?} is not a number"), "a decimal number")),
+    }
+}
+
+async fn coverage(State(core): State<Arc<Core>>, Query(q): Query<HashMap<String, String>>) -> Result<Json<CoverageResponse>, ApiError> {
+    if let Some(k) = q.keys().find(|k| !matches!(k.as_str(), "lat" | "lon" | "radius_m")) {
+        return Err(ApiError::malformed(k, "unknown query parameter", "lat, lon, radius_m"));
+    }
+    let lat = query_f64(&q, "lat", None)?;
+    let lon = query_f64(&q, "lon", None)?;
+    let radius = query_f64(&q, "radius_m", Some(0.0))?;
+    let map_ids = core.coverage(lat, lon, radius)?;
+    Ok(Json(CoverageResponse { covered: !map_ids.is_empty(), map_ids }))
+}
+
+async fn healthz(State(core): State<Arc<Core>>, Query(q): Query<HashMap<String, String>>) -> Response {
+    if q.get("deep").is_some_and(|v| v == "1" || v == "true") {
+        return match core.deep_health().await {
+            Ok(()) => (StatusCode::OK, Json(serde_json::json!({"status": "ok", "inference": "ok"}))).into_response(),
+            Err(e) => e.into_response(),
+        };
+    }
+    (StatusCode::OK, Json(serde_json::json!({"status": "ok"}))).into_response()
+}
+
+async fn readyz(State(core): State<Arc<Core>>) -> Response {
+    let phase = core.phase();
+    let mut body = serde_json::json!({"ready": phase == Phase::Ready, "phase": phase.name()});
+    if let Phase::Failed(why) = &phase {
+        body["error"] = why.clone().into();
+    }
+    if phase == Phase::Ready {
+        if let Ok(maps) = core.maps() {
+            body["maps"] = maps.iter().map(|m| serde_json::json!({"id": m.id, "version": m.version})).collect();
+        }
+    }
+    let code = if phase == Phase::Ready { StatusCode::OK } else { StatusCode::SERVICE_UNAVAILABLE };
+    (code, Json(body)).into_response()
+}
+
+async fn metrics(State(core): State<Arc<Core>>) -> Response {
+    core.refresh_gauges();
+    ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], core.metrics.render()).into_response()
+}
+
+async fn openapi_json() -> Response {
+    match super::openapi::document() {
+        Ok(doc) => ([(header::CONTENT_TYPE, "application/json")], doc).into_response(),
+        Err(e) => ApiError::internal(format!("building the OpenAPI document: {e}")).into_response(),
+    }
+}
+
+async fn docs() -> Html<&'static str> {
+    Html(super::openapi::DOCS_HTML)
+}

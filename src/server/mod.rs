@@ -1,0 +1,356 @@
+//! `sensloc serve`: HTTP (axum) and gRPC (tonic) over one localizer.
+//!
+//! Both transports call the same `Core`, which owns the admission control, the limits, the
+//! deadline handling, the metrics and the readiness state; the transports only parse and
+//! serialise. Start-up: bind both listeners (so /healthz and /readyz answer at once), load the
+//! maps, run one real inference, then report ready. Shutdown: stop accepting, drain in-flight
+//! requests within a bound, exit.
+
+pub mod auth;
+pub mod config;
+pub mod convert;
+pub mod deadline;
+pub mod engine;
+pub mod error;
+pub mod grpc;
+pub mod http;
+pub mod image_check;
+pub mod metrics;
+pub mod openapi;
+pub mod proto;
+pub mod request_id;
+
+use std::net::SocketAddr;
+use std::sync::{Arc, RwLock};
+use std::time::{Duration, Instant};
+
+use anyhow::Context as _;
+use axum::body::Bytes;
+use tokio::net::TcpListener;
+use tokio::sync::{watch, Semaphore};
+use tonic_health::server::HealthReporter;
+use tonic_health::ServingStatus;
+
+pub use config::{Limits, ServeSettings, ServerConfig};
+pub use engine::{Engine, GeoPoint, MapInfo};
+pub use error::{ApiError, ErrorKind};
+
+use crate::localizer::LocalizeResult;
+use crate::sensor::RequestMetadata;
+use deadline::Deadline;
+
+/// Where the server is in its life; `/readyz` is 200 only in `Ready`.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Phase {
+    LoadingMaps,
+    WarmingUp,
+    Ready,
+    Draining,
+    Failed(String),
+}
+
+impl Phase {
+    pub fn name(&self) -> &'static str {
+        match self {
+            Phase::LoadingMaps => "loading_maps",
+            Phase::WarmingUp => "warming_up",
+            Phase::Ready => "ready",
+            Phase::Draining => "draining",
+            Phase::Failed(_) => "failed",
+        }
+    }
+}
+
+/// The shared state behind both transports.
+pub struct Core {
+    engine: RwLock<Option<Arc<dyn Engine>>>,
+    phase: RwLock<Phase>,
+    pub limits: Limits,
+    pub keys: auth::ApiKeys,
+    pub metrics: metrics::Metrics,
+    admission: Arc<Semaphore>,
+    health: HealthReporter,
+    shutdown: watch::Receiver<bool>,
+}
+
+/// Decrements the in-flight gauge however the job ends (including a panic).
+struct InFlight(prometheus::IntGauge);
+impl Drop for InFlight {
+    fn drop(&mut self) {
+        self.0.dec();
+    }
+}
+
+impl Core {
+    fn new(cfg: &ServerConfig, health: HealthReporter, shutdown: watch::Receiver<bool>) -> anyhow::Result<Self> {
+        Ok(Self {
+            engine: RwLock::new(None),
+            phase: RwLock::new(Phase::LoadingMaps),
+            limits: cfg.limits.clone(),
+            keys: cfg.api_keys.clone(),
+            metrics: metrics::Metrics::new().context("creating the metrics registry")?,
+            admission: Arc::new(Semaphore::new(cfg.limits.max_in_flight)),
+            health,
+            shutdown,
+        })
+    }
+
+    pub fn phase(&self) -> Phase {
+        self.phase.read().map(|p| p.clone()).unwrap_or_else(|p| p.into_inner().clone())
+    }
+
+    async fn set_phase(&self, phase: Phase) {
+        let ready = phase == Phase::Ready;
+        match self.phase.write() {
+            Ok(mut p) => *p = phase,
+            Err(p) => *p.into_inner() = phase,
+        }
+        self.metrics.ready.set(i64::from(ready));
+        let status = if ready { ServingStatus::Serving } else { ServingStatus::NotServing };
+        self.health.set_service_status("", status).await;
+        self.health.set_service_status(proto::SERVICE_NAME, status).await;
+    }
+
+    fn set_engine(&self, engine: Arc<dyn Engine>) {
+        self.metrics.maps_loaded.set(engine.maps().len() as i64);
+        match self.engine.write() {
+            Ok(mut e) => *e = Some(engine),
+            Err(e) => *e.into_inner() = Some(engine),
+        }
+    }
+
+    /// The engine, once maps are loaded and warm-up is done.
+    pub fn engine(&self) -> Result<Arc<dyn Engine>, ApiError> {
+        match self.phase() {
+            Phase::Ready | Phase::Draining => {}
+            p => return Err(ApiError::unavailable(format!("not ready ({}); retry when /readyz is 200", p.name()))),
+        }
+        let guard = self.engine.read().map_err(|_| ApiError::internal("engine lock poisoned"))?;
+        guard.clone().ok_or_else(|| ApiError::unavailable("not ready: no maps loaded"))
+    }
+
+    /// True once shutdown has begun; long-lived streams end after their current frame.
+    pub fn shutdown_signal(&self) -> watch::Receiver<bool> {
+        self.shutdown.clone()
+    }
+
+    /// One localization, the same for every transport: cheap checks first (image header,
+    /// metadata validation, deadline), then admission (429 at once when full), then the
+    /// blocking localizer on the blocking pool, bounded by the deadline.
+    pub async fn localize(
+        &self,
+        protocol: &'static str,
+        image: Bytes,
+        mut meta: RequestMetadata,
+        route_map: Option<&str>,
+        deadline: Deadline,
+    ) -> Result<LocalizeResult, ApiError> {
+        let engine = self.engine()?;
+        if let Some(id) = route_map {
+            match meta.map.as_deref() {
+                Some(m) if m != id => {
+                    return Err(ApiError::invalid(
+                        "map",
+                        format!("the metadata names map '{m}' but the route is /v1/maps/{id}/localize"),
+                        format!("omit `map` or set it to '{id}'"),
+                    ))
+                }
+                _ => meta.map = Some(id.to_string()),
+            }
+        }
+        image_check::check_image(&image, self.limits.max_pixels)?;
+        crate::sensor::validate(&meta)?;
+        deadline.check()?;
+        let permit = self.admission.clone().try_acquire_owned().map_err(|_| {
+            ApiError::overloaded(format!("{} localizations already in flight; retry later", self.limits.max_in_flight))
+        })?;
+        self.metrics.in_flight.inc();
+        let gauge = InFlight(self.metrics.in_flight.clone());
+        let job = tokio::task::spawn_blocking(move || {
+            // The permit and gauge live until the localizer returns, even if the client's
+            // deadline fired first: admission counts real CPU work, not waiting clients.
+            let _permit = permit;
+            let _gauge = gauge;
+            engine.localize(&image, &meta)
+        });
+        let result = match tokio::time::timeout_at(deadline.at, job).await {
+            Err(_) => return Err(ApiError::deadline(deadline.elapsed_ms())),
+            Ok(Err(join)) => {
+                let what = if join.is_panic() { "the localizer panicked" } else { "the localizer task was cancelled" };
+                return Err(ApiError::internal(format!("{what}: {join}")));
+            }
+            Ok(Ok(r)) => r.map_err(ApiError::from)?,
+        };
+        self.metrics.observe_result(protocol, &result, deadline.start.elapsed().as_secs_f64());
+        Ok(result)
+    }
+
+    pub fn maps(&self) -> Result<Vec<MapInfo>, ApiError> {
+        Ok(self.engine()?.maps())
+    }
+
+    pub fn coverage(&self, latitude: f64, longitude: f64, radius_m: f64) -> Result<Vec<String>, ApiError> {
+        let check = |field: &str, v: f64, lo: f64, hi: f64, unit: &str| {
+            if v.is_finite() && (lo..=hi).contains(&v) {
+                Ok(())
+            } else {
+                Err(ApiError::invalid(field, format!("{v} is out of range"), format!("[{lo}, {hi}] {unit}")))
+            }
+        };
+        check("latitude", latitude, -90.0, 90.0, "degrees")?;
+        check("longitude", longitude, -180.0, 180.0, "degrees")?;
+        check("radius_m", radius_m, 0.0, 1.0e6, "metres")?;
+        Ok(self.engine()?.coverage(latitude, longitude, radius_m))
+    }
+
+    /// Runs one real inference (deep health check), through admission like any request.
+    pub async fn deep_health(&self) -> Result<(), ApiError> {
+        let engine = self.engine()?;
+        let permit = self
+            .admission
+            .clone()
+            .try_acquire_owned()
+            .map_err(|_| ApiError::overloaded("the server is at capacity"))?;
+        tokio::task::spawn_blocking(move || {
+            let _permit = permit;
+            engine.warm_up()
+        })
+        .await
+        .map_err(|e| ApiError::internal(format!("warm-up task: {e}")))?
+        .map_err(ApiError::from)
+    }
+
+    fn refresh_gauges(&self) {
+        if let Ok(Some(e)) = self.engine.read().map(|g| g.clone()) {
+            if let Some(d) = e.queue_depth() {
+                self.metrics.queue_depth.set(d as i64);
+            }
+        }
+    }
+}
+
+/// What `RunningServer::join` reports.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DrainReport {
+    /// All connections closed within the drain timeout.
+    pub drained: bool,
+    pub seconds: f64,
+}
+
+/// A started server: both listeners bound, maps loading or loaded.
+pub struct RunningServer {
+    pub http_addr: SocketAddr,
+    pub grpc_addr: SocketAddr,
+    pub core: Arc<Core>,
+    shutdown_tx: watch::Sender<bool>,
+    servers: tokio::task::JoinSet<std::io::Result<()>>,
+    drain_timeout: Duration,
+}
+
+/// Loads the engine (blocking). `serve` passes `Localizer::from_maps_dir`; tests may delay it
+/// to observe the not-ready phase.
+pub type Loader = Box<dyn FnOnce() -> anyhow::Result<Arc<dyn Engine>> + Send>;
+
+async fn bind(addr: SocketAddr, what: &str) -> anyhow::Result<TcpListener> {
+    TcpListener::bind(addr).await.with_context(|| format!("binding the {what} listener on {addr}"))
+}
+
+/// Binds both listeners, starts serving health/readiness at once, and loads + warms up the
+/// engine in the background.
+pub async fn start(cfg: ServerConfig, loader: Loader) -> anyhow::Result<RunningServer> {
+    let http_listener = bind(cfg.http_addr, "HTTP").await?;
+    let grpc_listener = bind(cfg.grpc_addr, "gRPC").await?;
+    let http_addr = http_listener.local_addr()?;
+    let grpc_addr = grpc_listener.local_addr()?;
+    let (health, health_service) = tonic_health::server::health_reporter();
+    let (shutdown_tx, shutdown_rx) = watch::channel(false);
+    let core = Arc::new(Core::new(&cfg, health, shutdown_rx.clone())?);
+    core.set_phase(Phase::LoadingMaps).await;
+
+    let http_app = http::router(core.clone());
+    let grpc_app = grpc::router(core.clone(), health_service)?;
+    let mut servers = tokio::task::JoinSet::new();
+    for (listener, app) in [(http_listener, http_app), (grpc_listener, grpc_app)] {
+        let mut rx = shutdown_rx.clone();
+        // Nagle + delayed ACK would add up to 40 ms to small HTTP/2 frames.
+        let listener = axum::serve::ListenerExt::tap_io(listener, |tcp| {
+            let _ = tcp.set_nodelay(true);
+        });
+        servers.spawn(async move {
+            axum::serve(listener, app)
+                .with_graceful_shutdown(async move {
+                    let _ = rx.wait_for(|stop| *stop).await;
+                })
+                .await
+        });
+    }
+    tracing::info!(%http_addr, %grpc_addr, maps = %cfg.maps_dir.display(), "listening; loading maps");
+
+    let c = core.clone();
+    tokio::spawn(async move {
+        let t0 = Instant::now();
+        let loaded = tokio::task::spawn_blocking(loader).await;
+        let engine = match loaded {
+            Ok(Ok(e)) => e,
+            Ok(Err(e)) => return c.set_phase(Phase::Failed(format!("loading maps: {e:#}"))).await,
+            Err(e) => return c.set_phase(Phase::Failed(format!("loading maps panicked: {e}"))).await,
+        };
+        let maps: Vec<String> = engine.maps().into_iter().map(|m| format!("{}@{}", m.id, m.version)).collect();
+        tracing::info!(?maps, seconds = t0.elapsed().as_secs_f64(), "maps loaded; warming up");
+        c.set_engine(engine.clone());
+        c.set_phase(Phase::WarmingUp).await;
+        let t1 = Instant::now();
+        match tokio::task::spawn_blocking(move || engine.warm_up()).await {
+            Ok(Ok(())) => {
+                tracing::info!(warm_up_ms = t1.elapsed().as_secs_f64() * 1e3, "ready");
+                c.set_phase(Phase::Ready).await;
+            }
+            Ok(Err(e)) => c.set_phase(Phase::Failed(format!("warm-up: {e}"))).await,
+            Err(e) => c.set_phase(Phase::Failed(format!("warm-up panicked: {e}"))).await,
+        }
+    });
+
+    Ok(RunningServer { http_addr, grpc_addr, core, shutdown_tx, servers, drain_timeout: cfg.drain_timeout })
+}
+
+impl RunningServer {
+    /// Waits until ready; an error if start-up failed or `timeout` passed.
+    pub async fn wait_ready(&self, timeout: Duration) -> anyhow::Result<()> {
+        let t0 = Instant::now();
+        loop {
+            match self.core.phase() {
+                Phase::Ready => return Ok(()),
+                Phase::Failed(why) => anyhow::bail!("start-up failed: {why}"),
+                Phase::Draining => anyhow::bail!("the server is shutting down"),
+                _ if t0.elapsed() > timeout => anyhow::bail!("not ready after {timeout:?} ({})", self.core.phase().name()),
+                _ => tokio::time::sleep(Duration::from_millis(10)).await,
+            }
+        }
+    }
+
+    /// Stops accepting connections and tells open ones to finish (HTTP/2 GOAWAY).
+    pub async fn begin_shutdown(&self) {
+        self.core.set_phase(Phase::Draining).await;
+        let _ = self.shutdown_tx.send(true);
+    }
+
+    /// Begins the shutdown and waits for in-flight requests, at most the drain timeout.
+    pub async fn shutdown(mut self) -> DrainReport {
+        let t0 = Instant::now();
+        self.begin_shutdown().await;
+        let drained = tokio::time::timeout(self.drain_timeout, async {
+            while let Some(r) = self.servers.join_next().await {
+                if let Ok(Err(e)) = r {
+                    tracing::warn!(error = %e, "listener ended with an error");
+                }
+            }
+        })
+        .await
+        .is_ok();
+        if !drained {
+            tracing::warn!(timeout_s = self.drain_timeout.as_secs_f64(), "drain timeout: closing the remaining connections");
+            self.servers.abort_all();
+        }
+        DrainReport { drained, seconds: t0.elapsed().as_secs_f64() }
+    }
+}
