@@ -13,11 +13,14 @@ enum Command {
     /// Benchmarks that print figures.
     #[command(subcommand)]
     Bench(sensloc::cli::bench::BenchCommand),
+    /// Serve HTTP and gRPC over every map below --maps.
+    Serve(sensloc::cli::serve::ServeArgs),
 }
 
 fn main() -> anyhow::Result<()> {
     sensloc::cli::init_tracing();
     match Cli::parse().command {
         Command::Bench(c) => sensloc::cli::bench::run(c),
+        Command::Serve(a) => sensloc::cli::serve::run(a),
     }
 }

@@ -1,12 +1,11 @@
 //! `sensloc serve`: load every map bundle below `--maps`, warm up, serve HTTP and gRPC until
 //! SIGTERM/SIGINT, then drain in-flight requests (bounded by `--drain-timeout-s`) and exit 0.
 
-use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::Context as _;
 
-use crate::server::{self, Engine, Loader, ServeSettings, ServerConfig};
+use crate::server::{self, Loader, ServeSettings, ServerConfig};
 
 #[derive(clap::Args, Debug)]
 pub struct ServeArgs {
@@ -27,11 +26,7 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
 /// The production loader: every bundle below the maps directory.
 pub fn localizer_loader(cfg: &ServerConfig) -> Loader {
     let dir = cfg.maps_dir.clone();
-    Box::new(move || {
-        let l = crate::localizer::Localizer::from_maps_dir(&dir, crate::localizer::LocalizerConfig::default())
-            .with_context(|| format!("loading the maps below {}", dir.display()))?;
-        Ok(Arc::new(l) as Arc<dyn Engine>)
-    })
+    Box::new(move || server::engine::localizer_engine(&dir))
 }
 
 async fn serve(cfg: ServerConfig) -> anyhow::Result<()> {

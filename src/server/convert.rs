@@ -111,6 +111,43 @@ pub fn proto_request(req: pb::LocalizeRequest) -> Result<(Bytes, RequestMetadata
     Ok((req.image, meta))
 }
 
+/// The library's metadata → a proto request (for clients: the bench, tests, load generators).
+pub fn metadata_to_proto(image: Bytes, meta: &RequestMetadata) -> Result<pb::LocalizeRequest, ApiError> {
+    let camera = match &meta.camera {
+        None => None,
+        Some(c) => {
+            let model = pb::CameraModel::from_str_name(&c.model)
+                .filter(|m| *m != pb::CameraModel::Unspecified)
+                .ok_or_else(|| ApiError::invalid("camera.model", format!("unknown camera model {:?}", c.model), CameraModel::supported_names()))?;
+            let side = |field: &str, v: i64| {
+                i32::try_from(v).map_err(|_| ApiError::invalid(field, format!("{v} is out of range"), "a 32-bit pixel count"))
+            };
+            Some(pb::Camera {
+                model: model as i32,
+                width: side("camera.width", c.width)?,
+                height: side("camera.height", c.height)?,
+                params: c.params.clone(),
+            })
+        }
+    };
+    Ok(pb::LocalizeRequest {
+        image,
+        map: meta.map.clone(),
+        camera,
+        gps: meta.gps.as_ref().map(|g| pb::Gps {
+            latitude: g.latitude,
+            longitude: g.longitude,
+            altitude: g.altitude,
+            horizontal_accuracy_m: g.horizontal_accuracy_m,
+            vertical_accuracy_m: g.vertical_accuracy_m,
+        }),
+        heading: meta.heading.as_ref().map(|h| pb::Heading { degrees: h.degrees, accuracy_deg: h.accuracy_deg }),
+        gravity: meta.gravity.as_ref().map(|g| pb::Gravity { x: g.x, y: g.y, z: g.z, accuracy_deg: g.accuracy_deg }),
+        capture_time: meta.capture_time.clone(),
+        condition: meta.condition.clone(),
+    })
+}
+
 /// Counts travel as uint32 on the wire (a JSON number, unlike uint64's string form).
 fn u32_sat(n: usize) -> u32 {
     u32::try_from(n).unwrap_or(u32::MAX)
@@ -321,6 +358,23 @@ mod tests {
         for m in CameraModel::ALL {
             assert!(pb::CameraModel::from_str_name(m.name()).is_some(), "{}", m.name());
         }
+    }
+
+    #[test]
+    fn proto_round_trip_keeps_the_metadata() {
+        let meta = RequestMetadata {
+            map: Some("lund".into()),
+            camera: Some(CameraMeta { model: "OPENCV".into(), width: 1024, height: 768, params: vec![1.0; 8] }),
+            gps: Some(GpsMeta { latitude: 55.0, longitude: 13.0, altitude: Some(3.0), horizontal_accuracy_m: Some(4.0), vertical_accuracy_m: None }),
+            heading: Some(HeadingMeta { degrees: 12.0, accuracy_deg: None }),
+            gravity: Some(GravityMeta { x: 0.0, y: 1.0, z: 0.0, accuracy_deg: Some(0.5) }),
+            capture_time: Some("2026-12-13T10:00:00Z".into()),
+            condition: Some("night".into()),
+        };
+        let req = metadata_to_proto(Bytes::from_static(b"img"), &meta).unwrap();
+        let (img, back) = proto_request(req).unwrap();
+        assert_eq!(&img[..], b"img");
+        assert_eq!(back, meta);
     }
 
     fn localized_at(lat: f64, lon: f64) -> LocalizeResult {

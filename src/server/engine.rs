@@ -45,3 +45,4 @@ pub trait Engine: Send + Sync + 'static {
         None
     }
 }
+

@@ -7,6 +7,7 @@
 //! requests within a bound, exit.
 
 pub mod auth;
+pub mod bench;
 pub mod config;
 pub mod convert;
 pub mod deadline;

@@ -285,4 +285,79 @@ mod tests {
         let meta = &doc["components"]["schemas"]["RequestMetadata"]["properties"];
         assert!(meta.get("image_base64").is_none() && meta.get("gravity").is_some(), "{meta}");
     }
+
+    use crate::localizer::{Accuracy, GeoPose, InlierStats, LocalizeResult, Reason, RetrievalInfo, Rigid, Status};
+    use crate::sensor::request::{CameraMeta, GpsMeta, GravityMeta, HeadingMeta};
+    use crate::sensor::RequestMetadata;
+
+    /// Every key of `v` is a proto field's json_name and every proto field appears in `v`
+    /// (a fully populated value), recursively through message-typed fields.
+    fn same_names(v: &serde_json::Value, msg: &str, msgs: &BTreeMap<String, DescriptorProto>, skip: &[&str], path: &str) {
+        let m = &msgs[msg];
+        let obj = v.as_object().unwrap_or_else(|| panic!("{path}: not an object: {v}"));
+        let fields: Vec<&FieldDescriptorProto> = m.field.iter().filter(|f| !skip.contains(&f.name())).collect();
+        for k in obj.keys() {
+            assert!(fields.iter().any(|f| f.json_name() == k), "{path}.{k}: in the JSON but not in proto {msg}");
+        }
+        for f in fields {
+            let child = obj.get(f.json_name()).unwrap_or_else(|| panic!("{path}.{}: in proto {msg} but not in the JSON", f.json_name()));
+            let t = short_type(f.type_name());
+            let is_map = msgs.get(&t).is_some_and(|e| e.options.as_ref().is_some_and(|o| o.map_entry()));
+            if f.r#type() == PType::Message && !is_map {
+                let p = format!("{path}.{}", f.json_name());
+                match child {
+                    serde_json::Value::Array(items) => items.iter().for_each(|i| same_names(i, &t, msgs, &[], &p)),
+                    one => same_names(one, &t, msgs, &[], &p),
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn http_json_names_are_the_proto_json_names() {
+        let fds = descriptor_set().unwrap();
+        let msgs = messages(&fds);
+        let rigid = Rigid { rotation_wxyz: [1.0, 0.0, 0.0, 0.0], translation: [1.0, 2.0, 3.0] };
+        let result = LocalizeResult {
+            status: Status::NotLocalized,
+            reason: Some(Reason::LowConfidence),
+            map: "lund".into(),
+            map_version: "abc".into(),
+            cam_from_world: Some(rigid),
+            world_from_cam: Some(rigid),
+            geo: Some(GeoPose { latitude: 1.0, longitude: 2.0, altitude: 3.0, heading_deg: 4.0, pitch_deg: 5.0, roll_deg: 6.0 }),
+            accuracy: Some(Accuracy { horizontal_m: 1.0, vertical_m: 2.0, heading_deg: 3.0 }),
+            inliers: InlierStats::default(),
+            retrieval: RetrievalInfo::default(),
+            timing_ms: [("total".to_string(), 1.0)].into_iter().collect(),
+            capture_time: Some("2026-12-13T10:00:00Z".into()),
+        };
+        same_names(&serde_json::to_value(&result).unwrap(), "LocalizeResult", &msgs, &[], "result");
+        let meta = RequestMetadata {
+            map: Some("lund".into()),
+            camera: Some(CameraMeta { model: "PINHOLE".into(), width: 4, height: 3, params: vec![1.0, 1.0, 2.0, 1.5] }),
+            gps: Some(GpsMeta { latitude: 1.0, longitude: 2.0, altitude: Some(3.0), horizontal_accuracy_m: Some(4.0), vertical_accuracy_m: Some(5.0) }),
+            heading: Some(HeadingMeta { degrees: 1.0, accuracy_deg: Some(2.0) }),
+            gravity: Some(GravityMeta { x: 0.0, y: 1.0, z: 0.0, accuracy_deg: Some(1.0) }),
+            capture_time: Some("2026-12-13T10:00:00Z".into()),
+            condition: Some("night".into()),
+        };
+        same_names(&serde_json::to_value(&meta).unwrap(), "LocalizeRequest", &msgs, &["image"], "metadata");
+        let map = crate::server::MapInfo {
+            id: "lund".into(),
+            name: "Lund".into(),
+            version: "v".into(),
+            origin: crate::server::GeoPoint { latitude: 1.0, longitude: 2.0, altitude: 3.0 },
+            num_images: 1,
+            num_points: 2,
+            coverage_center: crate::server::GeoPoint { latitude: 1.0, longitude: 2.0, altitude: 3.0 },
+            coverage_radius_m: 9.0,
+        };
+        same_names(&serde_json::json!({"maps": [map]}), "ListMapsResponse", &msgs, &[], "maps");
+        let cov = crate::server::http::CoverageResponse { covered: true, map_ids: vec!["lund".into()] };
+        same_names(&serde_json::to_value(&cov).unwrap(), "CheckCoverageResponse", &msgs, &[], "coverage");
+        // The JSON body's image field is the proto's `image` under its json_name.
+        let img = msgs["LocalizeRequest"].field.iter().find(|f| f.name() == "image").unwrap();
+        assert_eq!(img.json_name(), crate::server::convert::IMAGE_BASE64_FIELD);
+    }
 }
