@@ -6,3 +6,4 @@
 pub mod cli;
 pub mod geodesy;
 pub mod pose;
+pub mod sensor;
