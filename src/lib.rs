@@ -5,5 +5,6 @@
 
 pub mod cli;
 pub mod geodesy;
+pub mod matching;
 pub mod pose;
 pub mod sensor;

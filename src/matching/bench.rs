@@ -1,0 +1,146 @@
+//! `sensloc bench matching`: timing and confidence statistics of the direct 2D-3D matcher.
+//!
+//! Random unit descriptors by default (with a fraction of the points planted as noisy copies of
+//! query cells, so recall can be checked); real descriptors via `--query-f32/--points-f32`
+//! (raw little-endian f32, rows of 64).
+
+use std::time::Instant;
+
+use anyhow::{bail, Context};
+use rand::{Rng, SeedableRng};
+
+use super::calibrate::{ConfidenceStats, THRESHOLD_GRID};
+use super::{match_descriptors, DualSoftmaxParams, PointDescriptors, DESCRIPTOR_DIM};
+
+#[derive(Debug, clap::Args)]
+pub struct MatchingBenchArgs {
+    /// Query coarse cells (random mode).
+    #[arg(long, default_value_t = 4800)]
+    pub cells: usize,
+    /// Sub-map points (random mode).
+    #[arg(long, default_value_t = 8000)]
+    pub points: usize,
+    /// Fraction of points planted as noisy copies of random query cells (random mode).
+    #[arg(long, default_value_t = 0.3)]
+    pub planted: f64,
+    /// Noise added to planted copies (per component, before re-normalising).
+    #[arg(long, default_value_t = 0.08)]
+    pub noise: f32,
+    #[arg(long, default_value_t = 30)]
+    pub repeats: usize,
+    #[arg(long, default_value_t = 3)]
+    pub warmup: usize,
+    /// Worker threads (0 = all cores).
+    #[arg(long, default_value_t = 0)]
+    pub threads: usize,
+    #[arg(long, default_value_t = 32)]
+    pub row_block: usize,
+    /// τ of the dual-softmax.
+    #[arg(long, default_value_t = 0.1)]
+    pub temperature: f32,
+    /// θ used for the reported match count.
+    #[arg(long, default_value_t = 0.05)]
+    pub threshold: f32,
+    /// Real query descriptors: raw little-endian f32 [M × 64].
+    #[arg(long, requires = "points_f32")]
+    pub query_f32: Option<std::path::PathBuf>,
+    /// Real point descriptors: raw little-endian f32 [P × 64].
+    #[arg(long, requires = "query_f32")]
+    pub points_f32: Option<std::path::PathBuf>,
+    #[arg(long, default_value_t = 7)]
+    pub seed: u64,
+}
+
+fn read_f32(path: &std::path::Path) -> anyhow::Result<Vec<f32>> {
+    let b = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    if b.len() % (4 * DESCRIPTOR_DIM) != 0 {
+        bail!("{}: {} bytes is not a whole number of 64-float rows", path.display(), b.len());
+    }
+    Ok(b.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())
+}
+
+fn gaussian(rng: &mut impl Rng) -> f32 {
+    // Box–Muller; 1 - u keeps the log argument in (0, 1].
+    let (u, v): (f64, f64) = (rng.random(), rng.random());
+    ((-2.0 * (1.0 - u).ln()).sqrt() * (std::f64::consts::TAU * v).cos()) as f32
+}
+
+fn unit_rows(rng: &mut impl Rng, n: usize) -> Vec<f32> {
+    let mut d: Vec<f32> = (0..n * DESCRIPTOR_DIM).map(|_| gaussian(rng)).collect();
+    for r in d.chunks_exact_mut(DESCRIPTOR_DIM) {
+        let s = r.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-12);
+        r.iter_mut().for_each(|v| *v /= s);
+    }
+    d
+}
+
+fn percentile(sorted: &[f64], p: f64) -> f64 {
+    sorted[((sorted.len() - 1) as f64 * p).round() as usize]
+}
+
+pub fn run(a: MatchingBenchArgs) -> anyhow::Result<()> {
+    let mut planted_truth: Vec<(u32, u32)> = Vec::new();
+    let (query, pts_raw, source) = match (&a.query_f32, &a.points_f32) {
+        (Some(q), Some(p)) => (read_f32(q)?, read_f32(p)?, "real descriptors from files"),
+        _ => {
+            let mut rng = rand_pcg::Pcg64::seed_from_u64(a.seed);
+            let q = unit_rows(&mut rng, a.cells);
+            let mut p = unit_rows(&mut rng, a.points);
+            if a.cells > 0 {
+                let n_plant = ((a.points as f64) * a.planted.clamp(0.0, 1.0)) as usize;
+                for j in 0..n_plant {
+                    let i = rng.random_range(0..a.cells);
+                    let row = &mut p[j * DESCRIPTOR_DIM..(j + 1) * DESCRIPTOR_DIM];
+                    for (k, v) in row.iter_mut().enumerate() {
+                        *v = q[i * DESCRIPTOR_DIM + k] + a.noise * gaussian(&mut rng);
+                    }
+                    planted_truth.push((i as u32, j as u32));
+                }
+            }
+            (q, p, "random unit descriptors (synthetic; NOT XFeat)")
+        }
+    };
+    let points = PointDescriptors::from_f32(&pts_raw)?;
+    let m = query.len() / DESCRIPTOR_DIM;
+    let params = DualSoftmaxParams { temperature: a.temperature, row_block: a.row_block, threads: a.threads };
+    let threads = if a.threads == 0 { std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1) } else { a.threads };
+    println!("matching bench: {source}");
+    println!("  {m} cells x {} points x {DESCRIPTOR_DIM}, tau={}, row_block={}, threads={threads}", points.len(), a.temperature, a.row_block);
+
+    for _ in 0..a.warmup {
+        match_descriptors(&query, &points, &params, a.threshold)?;
+    }
+    let bar = indicatif::ProgressBar::new(a.repeats as u64);
+    let mut times = Vec::with_capacity(a.repeats);
+    let mut last = None;
+    for _ in 0..a.repeats.max(1) {
+        let t = Instant::now();
+        let r = match_descriptors(&query, &points, &params, 0.0)?;
+        times.push(t.elapsed().as_secs_f64() * 1e3);
+        last = Some(r);
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    times.sort_by(f64::total_cmp);
+    println!(
+        "  time ms: min {:.2}  p50 {:.2}  p90 {:.2}  max {:.2}  (over {} runs; includes threshold 0 so all MNN are kept)",
+        times[0],
+        percentile(&times, 0.5),
+        percentile(&times, 0.9),
+        times[times.len() - 1],
+        times.len()
+    );
+    let flops = 2.0 * m as f64 * points.len() as f64 * DESCRIPTOR_DIM as f64;
+    println!("  product: {:.2} GFLOP per call, {:.1} GFLOP/s at p50 (both passes counted once)", flops / 1e9, flops / 1e6 / percentile(&times, 0.5));
+    let r = last.unwrap_or_default();
+    let conf: Vec<f32> = r.matches.iter().map(|m| m.confidence).collect();
+    let kept = conf.iter().filter(|&&c| c >= a.threshold).count();
+    println!("  mutual nearest neighbours: {}; with confidence >= {}: {kept}", r.num_mutual, a.threshold);
+    println!("  {}", ConfidenceStats::from_confidences(&conf, &THRESHOLD_GRID).to_string().replace('\n', "\n  "));
+    if !planted_truth.is_empty() {
+        let found: std::collections::HashSet<(u32, u32)> = r.matches.iter().map(|m| (m.cell, m.point)).collect();
+        let hit = planted_truth.iter().filter(|t| found.contains(t)).count();
+        println!("  planted pairs recovered as MNN: {hit}/{} (several points may share a cell, only one can be mutual)", planted_truth.len());
+    }
+    Ok(())
+}

@@ -1,0 +1,89 @@
+//! Fine refinement: the soft-argmax of the keypoint heatmap inside the matched 8×8 cell plus a
+//! 1-cell margin (a 24×24 window, clipped at the borders) gives the sub-pixel position.
+//!
+//! The soft-argmax runs on the log-heatmap (XFeat's heatmap is a softmax output, so ln h are its
+//! logits up to a per-cell constant) with temperature T: w = exp((ln h - ln h_max)/T) = (h/h_max)^(1/T).
+//! Default T = 0.25 (weights h⁴), chosen on synthetic peaks: a softmax on the probabilities
+//! themselves is dragged toward the window centre by the 24×24 background (576 pixels × e^(-Δ/T)),
+//! while on the logits T = 0.25 suppresses a 1 % background completely and still interpolates:
+//! max error 0.03 px for Gaussian peaks of σ = 1 px, < 0.001 px for σ ≥ 1.5 px (T = 0.1: 0.25 px;
+//! T = 0.5: 0.29 px). Peaks narrower than ~0.7 px cannot be interpolated by any centroid.
+//! A window without positive values falls back to the cell centre.
+
+use super::MatchError;
+
+/// The network-resolution keypoint heatmap, row-major [cells_h·8 × cells_w·8].
+#[derive(Debug, Clone, Copy)]
+pub struct KeypointHeatmap<'a> {
+    pub data: &'a [f32],
+    pub cells_w: usize,
+    pub cells_h: usize,
+}
+
+/// Side of a coarse cell in network pixels.
+pub const CELL: usize = 8;
+
+impl<'a> KeypointHeatmap<'a> {
+    pub fn new(data: &'a [f32], cells_w: usize, cells_h: usize) -> Result<Self, MatchError> {
+        let want = cells_w.checked_mul(cells_h).and_then(|n| n.checked_mul(CELL * CELL));
+        if want != Some(data.len()) {
+            return Err(MatchError::Shape(format!(
+                "heatmap has {} values; {}×{} cells need {}×{} = {:?}",
+                data.len(),
+                cells_w,
+                cells_h,
+                cells_w * CELL,
+                cells_h * CELL,
+                want
+            )));
+        }
+        Ok(Self { data, cells_w, cells_h })
+    }
+
+    /// Sub-pixel keypoint position in network pixels (COLMAP convention, pixel centres at +0.5)
+    /// for coarse cell `cell` (row-major index).
+    pub fn soft_argmax(&self, cell: usize, temperature: f32) -> Result<[f64; 2], MatchError> {
+        if cell >= self.cells_w * self.cells_h {
+            return Err(MatchError::Shape(format!("cell {cell} is outside {}×{} cells", self.cells_w, self.cells_h)));
+        }
+        if !(temperature.is_finite() && temperature > 0.0) {
+            return Err(MatchError::Config(format!("soft-argmax temperature {temperature} must be finite and > 0")));
+        }
+        let (row, col) = (cell / self.cells_w, cell % self.cells_w);
+        let w = self.cells_w * CELL;
+        let (x0, x1) = ((col * CELL).saturating_sub(CELL), ((col + 2) * CELL).min(w));
+        let (y0, y1) = ((row * CELL).saturating_sub(CELL), ((row + 2) * CELL).min(self.cells_h * CELL));
+        let window = |y: usize| &self.data[y * w + x0..y * w + x1];
+        let h_max = (y0..y1).flat_map(window).copied().filter(|v| v.is_finite() && *v > 0.0).fold(0.0f32, f32::max);
+        let centre = [(col * CELL) as f64 + 4.0, (row * CELL) as f64 + 4.0];
+        if h_max <= 0.0 {
+            return Ok(centre);
+        }
+        let (inv_t, ln_max) = (1.0 / temperature as f64, (h_max as f64).ln());
+        let (mut sw, mut sx, mut sy) = (0.0f64, 0.0f64, 0.0f64);
+        for y in y0..y1 {
+            for (dx, &h) in window(y).iter().enumerate() {
+                if !(h.is_finite() && h > 0.0) {
+                    continue;
+                }
+                let wgt = (((h as f64).ln() - ln_max) * inv_t).exp();
+                sw += wgt;
+                sx += wgt * ((x0 + dx) as f64 + 0.5);
+                sy += wgt * (y as f64 + 0.5);
+            }
+        }
+        Ok(if sw > 0.0 { [sx / sw, sy / sw] } else { centre })
+    }
+}
+
+/// Refined keypoints of `cells` in ORIGINAL-image pixels: x_orig = x_net · scale_x (pixel-centre
+/// convention preserved). Undistortion is left to `pose`.
+pub fn refine_cells(hm: &KeypointHeatmap, cells: impl IntoIterator<Item = usize>, temperature: f32, scale_x: f64, scale_y: f64) -> Result<Vec<[f64; 2]>, MatchError> {
+    if !(scale_x.is_finite() && scale_x > 0.0 && scale_y.is_finite() && scale_y > 0.0) {
+        return Err(MatchError::Config(format!("scale ({scale_x}, {scale_y}) must be finite and > 0")));
+    }
+    cells
+        .into_iter()
+        .map(|c| hm.soft_argmax(c, temperature).map(|[x, y]| [x * scale_x, y * scale_y]))
+        .collect()
+}

@@ -1,0 +1,260 @@
+use rand::{Rng, SeedableRng};
+
+use super::*;
+
+const D: usize = DESCRIPTOR_DIM;
+
+/// Rows of 64-D descriptors from their first few components.
+fn rows(v: &[&[f32]]) -> Vec<f32> {
+    let mut out = vec![0.0; v.len() * D];
+    for (i, r) in v.iter().enumerate() {
+        out[i * D..i * D + r.len()].copy_from_slice(r);
+    }
+    out
+}
+
+fn params(threads: usize, block: usize) -> DualSoftmaxParams {
+    DualSoftmaxParams { temperature: 0.1, row_block: block, threads }
+}
+
+fn pairs(r: &MatchResult) -> Vec<(u32, u32)> {
+    r.matches.iter().map(|m| (m.cell, m.point)).collect()
+}
+
+#[test]
+fn two_by_three_hand_computed() {
+    // q0 = e1, q1 = e2; p0 = e1, p1 = e2, p2 = (e1 + e2)/√2.  C = 10·[[1, 0, s], [0, 1, s]], s = 1/√2.
+    let s = std::f32::consts::FRAC_1_SQRT_2;
+    let q = rows(&[&[1.0], &[0.0, 1.0]]);
+    let pts = PointDescriptors::from_f32(&rows(&[&[1.0], &[0.0, 1.0], &[s, s]])).unwrap();
+    let r = match_descriptors(&q, &pts, &params(1, 32), 0.0).unwrap();
+    assert_eq!(pairs(&r), vec![(0, 0), (1, 1)]);
+    assert_eq!(r.num_mutual, 2);
+    // P_00 = softmax_row · softmax_col = e^10/(e^10 + 1 + e^{10 s}) · e^10/(e^10 + 1).
+    let (e10, es) = (10f64.exp(), (10.0 * s as f64).exp());
+    let want = e10 / (e10 + 1.0 + es) * e10 / (e10 + 1.0);
+    for m in &r.matches {
+        assert!((m.confidence as f64 - want).abs() < 1e-5, "{} vs {want}", m.confidence);
+    }
+    // Threshold just above / below the confidence.
+    assert_eq!(match_descriptors(&q, &pts, &params(1, 32), want as f32 + 1e-4).unwrap().matches.len(), 0);
+    let r = match_descriptors(&q, &pts, &params(1, 32), want as f32 - 1e-4).unwrap();
+    assert_eq!((r.matches.len(), r.num_mutual), (2, 2));
+}
+
+#[test]
+fn three_by_three_permutation() {
+    let q = rows(&[&[1.0], &[0.0, 1.0], &[0.0, 0.0, 1.0]]);
+    let pts = PointDescriptors::from_f32(&rows(&[&[0.0, 0.0, 1.0], &[1.0], &[0.0, 1.0]])).unwrap();
+    let r = match_descriptors(&q, &pts, &params(2, 1), 0.0).unwrap();
+    assert_eq!(pairs(&r), vec![(0, 1), (1, 2), (2, 0)]);
+}
+
+#[test]
+fn non_mutual_pairs_are_dropped() {
+    // q0 = e1 and q1 ≈ e1 both prefer p0 = e1; only q0 is mutual. p1 = e3 prefers q1 (its row sum
+    // is smaller) but q1 prefers p0, so p1 stays unmatched.
+    let n = (1.0f32 + 0.01).sqrt();
+    let q = rows(&[&[1.0], &[1.0 / n, 0.1 / n]]);
+    let pts = PointDescriptors::from_f32(&rows(&[&[1.0], &[0.0, 0.0, 1.0]])).unwrap();
+    let r = match_descriptors(&q, &pts, &params(1, 32), 0.0).unwrap();
+    assert_eq!(pairs(&r), vec![(0, 0)]);
+    assert_eq!(r.num_mutual, 1);
+}
+
+/// Dense f64 reference: full C, row and column softmax with max subtraction, MNN on P.
+fn reference(q: &[f32], p: &[f32], tau: f64) -> Vec<(u32, u32, f64)> {
+    let norm = |r: &[f32]| -> Vec<f64> {
+        let n = r.iter().map(|&v| (v as f64).powi(2)).sum::<f64>().sqrt();
+        r.iter().map(|&v| v as f64 / n).collect()
+    };
+    let qs: Vec<Vec<f64>> = q.chunks(D).map(norm).collect();
+    let ps: Vec<Vec<f64>> = p.chunks(D).map(norm).collect();
+    let (m, n) = (qs.len(), ps.len());
+    let c: Vec<Vec<f64>> = qs.iter().map(|a| ps.iter().map(|b| a.iter().zip(b).map(|(x, y)| x * y).sum::<f64>() / tau).collect()).collect();
+    let mut pr = vec![vec![0.0; n]; m];
+    for i in 0..m {
+        let mx = c[i].iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+        let s: f64 = c[i].iter().map(|v| (v - mx).exp()).sum();
+        for j in 0..n {
+            pr[i][j] = (c[i][j] - mx).exp() / s;
+        }
+    }
+    for j in 0..n {
+        let mx = (0..m).map(|i| c[i][j]).fold(f64::NEG_INFINITY, f64::max);
+        let s: f64 = (0..m).map(|i| (c[i][j] - mx).exp()).sum();
+        for i in 0..m {
+            pr[i][j] *= (c[i][j] - mx).exp() / s;
+        }
+    }
+    let mut out = Vec::new();
+    for i in 0..m {
+        let j = (0..n).fold(0, |b, j| if pr[i][j] > pr[i][b] { j } else { b });
+        let ib = (0..m).fold(0, |b, k| if pr[k][j] > pr[b][j] { k } else { b });
+        if ib == i {
+            out.push((i as u32, j as u32, pr[i][j]));
+        }
+    }
+    out
+}
+
+fn random_problem(seed: u64, m: usize, n: usize) -> (Vec<f32>, Vec<f32>) {
+    let mut rng = rand_pcg::Pcg64::seed_from_u64(seed);
+    let q: Vec<f32> = (0..m * D).map(|_| rng.random::<f32>() - 0.5).collect();
+    let mut p: Vec<f32> = (0..n * D).map(|_| rng.random::<f32>() - 0.5).collect();
+    // Plant noisy copies so that there are confident matches as well as ambiguous ones.
+    for j in 0..n / 2 {
+        let i = rng.random_range(0..m);
+        for k in 0..D {
+            p[j * D + k] = q[i * D + k] + 0.05 * (rng.random::<f32>() - 0.5);
+        }
+    }
+    (q, p)
+}
+
+#[test]
+fn tiled_threaded_matches_dense_reference() {
+    for &(seed, m, n, threads, block) in &[(1, 37, 53, 1, 8), (2, 37, 53, 2, 5), (3, 64, 17, 2, 32), (4, 1, 9, 2, 4), (5, 9, 1, 3, 2), (6, 100, 250, 2, 7)] {
+        let (q, p) = random_problem(seed, m, n);
+        let want = reference(&q, &p, 0.1);
+        let pts = PointDescriptors::from_f32(&p).unwrap();
+        let got = match_descriptors(&q, &pts, &params(threads, block), 0.0).unwrap();
+        assert_eq!(pairs(&got), want.iter().map(|w| (w.0, w.1)).collect::<Vec<_>>(), "seed {seed}");
+        for (g, w) in got.matches.iter().zip(&want) {
+            assert!((g.confidence as f64 - w.2).abs() <= 1e-4 * w.2.max(1e-3), "seed {seed}: {} vs {}", g.confidence, w.2);
+        }
+        // The threshold only removes pairs.
+        let th = match_descriptors(&q, &pts, &params(threads, block), 0.05).unwrap();
+        assert_eq!(th.num_mutual, got.num_mutual);
+        assert_eq!(th.matches.len(), want.iter().filter(|w| w.2 >= 0.05).count(), "seed {seed}");
+    }
+}
+
+#[test]
+fn f16_points_give_the_same_matches() {
+    let (q, p) = random_problem(9, 40, 60);
+    let p16: Vec<half::f16> = p.iter().map(|&v| half::f16::from_f32(v)).collect();
+    let a = match_descriptors(&q, &PointDescriptors::from_f32(&p).unwrap(), &params(1, 16), 0.0).unwrap();
+    let b = match_descriptors(&q, &PointDescriptors::from_f16(&p16).unwrap(), &params(1, 16), 0.0).unwrap();
+    let common = pairs(&a).iter().filter(|x| pairs(&b).contains(x)).count();
+    assert!(common as f64 >= 0.95 * a.matches.len() as f64, "{common} of {}", a.matches.len());
+}
+
+#[test]
+fn degenerate_and_bad_inputs() {
+    let pts = PointDescriptors::from_f32(&rows(&[&[1.0]])).unwrap();
+    let empty_pts = PointDescriptors::from_f32(&[]).unwrap();
+    let q = rows(&[&[1.0]]);
+    for r in [
+        match_descriptors(&[], &pts, &params(0, 32), 0.05).unwrap(),
+        match_descriptors(&q, &empty_pts, &params(0, 32), 0.05).unwrap(),
+        match_descriptors(&[], &empty_pts, &params(0, 32), 0.05).unwrap(),
+    ] {
+        assert!(r.matches.is_empty() && r.num_mutual == 0);
+    }
+    // A zero query row still yields a finite answer.
+    let r = match_descriptors(&vec![0.0; 2 * D], &pts, &params(0, 32), 0.0).unwrap();
+    assert!(r.matches.iter().all(|m| m.confidence.is_finite()));
+    assert!(matches!(match_descriptors(&q[..10], &pts, &params(0, 32), 0.05), Err(MatchError::Shape(_))));
+    assert!(matches!(PointDescriptors::from_f32(&[1.0; 65]), Err(MatchError::Shape(_))));
+    let mut nan = q.clone();
+    nan[3] = f32::NAN;
+    assert!(matches!(match_descriptors(&nan, &pts, &params(0, 32), 0.05), Err(MatchError::NonFinite(_))));
+    assert!(matches!(PointDescriptors::from_f32(&nan), Err(MatchError::NonFinite(_))));
+    for t in [0.0, -1.0, f32::NAN, 100.0] {
+        let p = DualSoftmaxParams { temperature: t, ..params(0, 32) };
+        assert!(matches!(match_descriptors(&q, &pts, &p, 0.05), Err(MatchError::Config(_))), "{t}");
+    }
+    for th in [f32::NAN, -0.1, 1.5] {
+        assert!(matches!(match_descriptors(&q, &pts, &params(0, 32), th), Err(MatchError::Config(_))));
+    }
+    // Block of 0 and absurd thread counts are clamped, not fatal.
+    let r = match_descriptors(&q, &pts, &DualSoftmaxParams { temperature: 0.1, row_block: 0, threads: 64 }, 0.0).unwrap();
+    assert_eq!(pairs(&r), vec![(0, 0)]);
+}
+
+#[test]
+fn threshold_selection() {
+    let cfg = MatcherConfig::default();
+    assert_eq!(cfg.threshold_for(false, None), 0.05);
+    assert_eq!(cfg.threshold_for(true, None), 0.005);
+    assert_eq!(cfg.threshold_for(false, Some(0.05)), 0.005);
+    assert_eq!(cfg.threshold_for(false, Some(0.5)), 0.05);
+    let dark = vec![0.05f32; 3 * 16];
+    assert!((mean_brightness_chw(&dark).unwrap() - 0.05).abs() < 1e-6);
+    assert_eq!(mean_brightness_chw(&[0.1; 4]), None);
+}
+
+/// Synthetic probability heatmap: a Gaussian peak of amplitude 0.8 on a 1 % background.
+fn gaussian_heatmap(cells_w: usize, cells_h: usize, x0: f64, y0: f64, sigma: f64) -> Vec<f32> {
+    let (w, h) = (cells_w * 8, cells_h * 8);
+    let mut v = vec![0.0f32; w * h];
+    for y in 0..h {
+        for x in 0..w {
+            let d2 = (x as f64 + 0.5 - x0).powi(2) + (y as f64 + 0.5 - y0).powi(2);
+            v[y * w + x] = (0.01 + 0.8 * (-d2 / (2.0 * sigma * sigma)).exp()) as f32;
+        }
+    }
+    v
+}
+
+#[test]
+fn soft_argmax_recovers_sub_pixel_peaks() {
+    let (cw, chh) = (6, 5);
+    let t = MatcherConfig::default().refine_temperature;
+    for &(x0, y0, sigma) in &[(20.3, 17.8, 1.0), (22.71, 12.05, 1.5), (3.4, 2.2, 1.0), (44.9, 36.6, 1.2), (16.05, 31.95, 2.0)] {
+        let data = gaussian_heatmap(cw, chh, x0, y0, sigma);
+        let hm = KeypointHeatmap::new(&data, cw, chh).unwrap();
+        let cell = ((y0 / 8.0) as usize) * cw + (x0 / 8.0) as usize;
+        let [x, y] = hm.soft_argmax(cell, t).unwrap();
+        assert!((x - x0).hypot(y - y0) < 0.1, "peak ({x0}, {y0}) σ={sigma}: got ({x:.3}, {y:.3})");
+        // Original pixels: scale applies exactly.
+        let o = refine_cells(&hm, [cell], t, 1.6, 1.5).unwrap();
+        assert!((o[0][0] - x * 1.6).abs() < 1e-12 && (o[0][1] - y * 1.5).abs() < 1e-12);
+    }
+}
+
+#[test]
+fn soft_argmax_degenerate_windows() {
+    let (cw, chh) = (3, 2);
+    let flat = vec![0.02f32; cw * chh * 64];
+    let hm = KeypointHeatmap::new(&flat, cw, chh).unwrap();
+    // Interior-in-x cell (row 0, col 1): flat → window centroid = cell centre in x; clipped in y.
+    let [x, y] = hm.soft_argmax(1, 0.25).unwrap();
+    assert!((x - 12.0).abs() < 1e-9 && (y - 8.0).abs() < 1e-9, "({x}, {y})");
+    let zeros = vec![0.0f32; cw * chh * 64];
+    let hz = KeypointHeatmap::new(&zeros, cw, chh).unwrap();
+    assert_eq!(hz.soft_argmax(4, 0.25).unwrap(), [12.0, 12.0]);
+    let mut nan = flat.clone();
+    nan.iter_mut().for_each(|v| *v = f32::NAN);
+    assert_eq!(KeypointHeatmap::new(&nan, cw, chh).unwrap().soft_argmax(0, 0.25).unwrap(), [4.0, 4.0]);
+    assert!(matches!(hm.soft_argmax(6, 0.25), Err(MatchError::Shape(_))));
+    assert!(matches!(hm.soft_argmax(0, 0.0), Err(MatchError::Config(_))));
+    assert!(matches!(KeypointHeatmap::new(&flat[1..], cw, chh), Err(MatchError::Shape(_))));
+    assert!(matches!(refine_cells(&hm, [0], 0.25, f64::NAN, 1.0), Err(MatchError::Config(_))));
+    assert!(refine_cells(&hm, std::iter::empty(), 0.25, 1.0, 1.0).unwrap().is_empty());
+}
+
+#[test]
+fn match_and_refine_end_to_end() {
+    // 2×2 cells; cell 3 matches point 0; its heatmap peak is at (12.4, 11.6) network px.
+    let data = gaussian_heatmap(2, 2, 12.4, 11.6, 1.5);
+    let hm = KeypointHeatmap::new(&data, 2, 2).unwrap();
+    let q = rows(&[&[0.0, 1.0], &[0.0, 0.0, 1.0], &[0.0, 0.0, 0.0, 1.0], &[1.0]]);
+    let pts = PointDescriptors::from_f32(&rows(&[&[1.0]])).unwrap();
+    let (corr, res) = match_and_refine(&q, &hm, [2.0, 2.0], &pts, &MatcherConfig::default(), 0.0).unwrap();
+    assert_eq!(res.num_mutual, 1);
+    assert_eq!((corr[0].cell, corr[0].point), (3, 0));
+    assert!((corr[0].xy[0] - 24.8).abs() < 0.2 && (corr[0].xy[1] - 23.2).abs() < 0.2, "{:?}", corr[0].xy);
+    assert!(matches!(match_and_refine(&q[..64], &hm, [1.0, 1.0], &pts, &MatcherConfig::default(), 0.0), Err(MatchError::Shape(_))));
+}
+
+#[test]
+fn calibration_stats() {
+    let s = ConfidenceStats::from_confidences(&[0.001, 0.002, 0.01, 0.1, f32::NAN], &[0.005, 0.05]);
+    assert_eq!(s.count, 4);
+    assert_eq!(s.kept_at, vec![(0.005, 2), (0.05, 1)]);
+    assert_eq!((s.min, s.max), (0.001, 0.1));
+    assert!(s.to_string().contains("n=4"));
+    assert_eq!(ConfidenceStats::from_confidences(&[], &[0.1]).to_string(), "no mutual nearest neighbours");
+}
