@@ -33,8 +33,14 @@ pub struct MatchingBenchArgs {
     /// Worker threads (0 = all cores).
     #[arg(long, default_value_t = 0)]
     pub threads: usize,
-    #[arg(long, default_value_t = 32)]
+    #[arg(long, default_value_t = 128)]
     pub row_block: usize,
+    /// Force faer's f32 product even where the AVX512_BF16 kernel is available.
+    #[arg(long)]
+    pub f32: bool,
+    /// Δ: columns kept per row in pass 1 (units of C).
+    #[arg(long, default_value_t = 1.5)]
+    pub margin: f32,
     /// τ of the dual-softmax.
     #[arg(long, default_value_t = 0.1)]
     pub temperature: f32,
@@ -102,10 +108,16 @@ pub fn run(a: MatchingBenchArgs) -> anyhow::Result<()> {
     };
     let points = PointDescriptors::from_f32(&pts_raw)?;
     let m = query.len() / DESCRIPTOR_DIM;
-    let params = DualSoftmaxParams { temperature: a.temperature, row_block: a.row_block, threads: a.threads };
+    let params = DualSoftmaxParams { temperature: a.temperature, row_block: a.row_block, threads: a.threads, candidate_margin: a.margin, allow_bf16: !a.f32 };
     let threads = if a.threads == 0 { std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1) } else { a.threads };
     println!("matching bench: {source}");
-    println!("  {m} cells x {} points x {DESCRIPTOR_DIM}, tau={}, row_block={}, threads={threads}", points.len(), a.temperature, a.row_block);
+    println!(
+        "  {m} cells x {} points x {DESCRIPTOR_DIM}, tau={}, row_block={}, threads={threads}, product={}",
+        points.len(),
+        a.temperature,
+        a.row_block,
+        if points.uses_bf16() && !a.f32 { "bf16 (AVX512_BF16)" } else { "f32 (faer)" }
+    );
 
     for _ in 0..a.warmup {
         match_descriptors(&query, &points, &params, a.threshold)?;
@@ -113,6 +125,7 @@ pub fn run(a: MatchingBenchArgs) -> anyhow::Result<()> {
     let bar = indicatif::ProgressBar::new(a.repeats as u64);
     let mut times = Vec::with_capacity(a.repeats);
     let mut last = None;
+    let cpu0 = process_cpu_seconds();
     for _ in 0..a.repeats.max(1) {
         let t = Instant::now();
         let r = match_descriptors(&query, &points, &params, 0.0)?;
@@ -121,6 +134,7 @@ pub fn run(a: MatchingBenchArgs) -> anyhow::Result<()> {
         bar.inc(1);
     }
     bar.finish_and_clear();
+    let cpu_ms = process_cpu_seconds().zip(cpu0).map(|(b, a0)| (b - a0) * 1e3 / times.len() as f64);
     times.sort_by(f64::total_cmp);
     println!(
         "  time ms: min {:.2}  p50 {:.2}  p90 {:.2}  max {:.2}  (over {} runs; includes threshold 0 so all MNN are kept)",
@@ -130,12 +144,16 @@ pub fn run(a: MatchingBenchArgs) -> anyhow::Result<()> {
         times[times.len() - 1],
         times.len()
     );
+    if let Some(c) = cpu_ms {
+        println!("  CPU time per call (all threads, /proc/self/stat): {c:.1} ms  (on a busy machine wall time overstates; CPU/threads is the quiet-machine estimate)");
+    }
+    println!("  load average at start: {}", std::fs::read_to_string("/proc/loadavg").unwrap_or_default().trim());
     let flops = 2.0 * m as f64 * points.len() as f64 * DESCRIPTOR_DIM as f64;
     println!("  product: {:.2} GFLOP per call, {:.1} GFLOP/s at p50 (both passes counted once)", flops / 1e9, flops / 1e6 / percentile(&times, 0.5));
     let r = last.unwrap_or_default();
     let conf: Vec<f32> = r.matches.iter().map(|m| m.confidence).collect();
     let kept = conf.iter().filter(|&&c| c >= a.threshold).count();
-    println!("  mutual nearest neighbours: {}; with confidence >= {}: {kept}", r.num_mutual, a.threshold);
+    println!("  mutual nearest neighbours: {}; with confidence >= {}: {kept}; rows recomputed in pass 2: {}", r.num_mutual, a.threshold, r.rows_recomputed);
     println!("  {}", ConfidenceStats::from_confidences(&conf, &THRESHOLD_GRID).to_string().replace('\n', "\n  "));
     if !planted_truth.is_empty() {
         let found: std::collections::HashSet<(u32, u32)> = r.matches.iter().map(|m| (m.cell, m.point)).collect();
@@ -143,4 +161,14 @@ pub fn run(a: MatchingBenchArgs) -> anyhow::Result<()> {
         println!("  planted pairs recovered as MNN: {hit}/{} (several points may share a cell, only one can be mutual)", planted_truth.len());
     }
     Ok(())
+}
+
+/// utime + stime of this process (all threads, including finished ones) in seconds.
+fn process_cpu_seconds() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    // Fields after the parenthesised command name; utime and stime are fields 14 and 15.
+    let rest = stat.rsplit_once(')')?.1;
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let (u, s): (f64, f64) = (f.get(11)?.parse().ok()?, f.get(12)?.parse().ok()?);
+    Some((u + s) / 100.0) // USER_HZ is 100 on Linux
 }

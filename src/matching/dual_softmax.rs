@@ -7,11 +7,15 @@
 //! log P_ij = 2(C_ij - 1/τ) - ln r_i - ln c_j, so
 //! - the column argmax over i of (2C_ij - ln r_i) is exact after each row tile (r_i is then
 //!   final) and is tracked during the same pass;
-//! - the row argmax over j of (2C_ij - ln c_j) needs the final c_j: a second pass recomputes
-//!   C only for the rows that are some column's best (the only ones that can be mutual).
+//! - the row argmax over j of (2C_ij - ln c_j) needs the final c_j. Only rows that are some
+//!   column's best can be mutual. Pass 1 keeps, per row, the columns with C_ij ≥ max_j C_ij - Δ;
+//!   any other column scores < 2(max_j C_ij - Δ) - min_j ln c_j, so when the best kept column
+//!   beats that bound the row argmax is certified exact. Uncertified rows (rare; counted in
+//!   `MatchResult::rows_recomputed`) get C recomputed by a second, small product.
 
 use faer::{Accum, MatMut, MatRef, Par};
 
+use super::bf16::{self, PackedPoints};
 use super::kernels;
 use super::MatchError;
 
@@ -22,12 +26,25 @@ pub const DESCRIPTOR_DIM: usize = 64;
 #[derive(Debug, Clone, Default)]
 pub struct PointDescriptors {
     data: Vec<f32>,
+    /// The same, column-major [P × 64] (64 runs of P): the layout the matrix kernel reads fastest.
+    data_t: Vec<f32>,
+    /// bf16 pairs for the AVX512_BF16 kernel, when the CPU has it.
+    bf16: Option<PackedPoints>,
 }
 
 impl PointDescriptors {
     /// From f32 rows; each row is re-normalised (zero rows stay zero and never match strongly).
     pub fn from_f32(desc: &[f32]) -> Result<Self, MatchError> {
-        Ok(Self { data: normalised_rows(desc, "point descriptors", 1.0)? })
+        let data = normalised_rows(desc, "point descriptors", 1.0)?;
+        let p = data.len() / DESCRIPTOR_DIM;
+        let mut data_t = vec![0.0f32; data.len()];
+        for (j, row) in data.chunks_exact(DESCRIPTOR_DIM).enumerate() {
+            for (k, &v) in row.iter().enumerate() {
+                data_t[k * p + j] = v;
+            }
+        }
+        let bf16 = bf16::available().then(|| bf16::pack_points(&data));
+        Ok(Self { data, data_t, bf16 })
     }
 
     /// From the map's f16 storage, converted once.
@@ -42,6 +59,11 @@ impl PointDescriptors {
 
     pub fn is_empty(&self) -> bool {
         self.data.is_empty()
+    }
+
+    /// Whether the AVX512_BF16 product is available for these points.
+    pub fn uses_bf16(&self) -> bool {
+        self.bf16.is_some()
     }
 
     pub fn as_slice(&self) -> &[f32] {
@@ -82,6 +104,8 @@ pub struct MatchResult {
     /// Number of mutual nearest neighbours before the threshold.
     pub num_mutual: usize,
     pub threshold: f32,
+    /// Candidate rows whose argmax could not be certified from pass 1 and were recomputed.
+    pub rows_recomputed: usize,
 }
 
 /// How the product is tiled and threaded.
@@ -89,23 +113,36 @@ pub struct MatchResult {
 pub struct DualSoftmaxParams {
     /// τ; C = <f2d, f3d>/τ. Allowed [0.025, 10] so that exp(C - 1/τ) stays a normal f32.
     pub temperature: f32,
-    /// Query rows per tile (tile = rows × P f32; 32 × 8000 = 1 MiB stays in L2).
+    /// Query rows per tile (tile = rows × P f32; 128 × 8000 = 4 MiB, L2-to-L3 sized).
     pub row_block: usize,
     /// Worker threads; 0 = all available cores.
     pub threads: usize,
+    /// Δ (in units of C): pass 1 keeps the columns within Δ of each row's maximum. Larger Δ keeps
+    /// more columns but certifies more rows; results are exact for any Δ ≥ 0.
+    pub candidate_margin: f32,
+    /// Use the AVX512_BF16 product when the CPU has it (else faer's f32 product).
+    pub allow_bf16: bool,
 }
 
 impl Default for DualSoftmaxParams {
     fn default() -> Self {
-        Self { temperature: 0.1, row_block: 32, threads: 0 }
+        Self { temperature: 0.1, row_block: 128, threads: 0, candidate_margin: 1.5, allow_bf16: true }
     }
 }
 
-/// Per-thread column accumulators of pass 1.
-struct ColumnState {
+/// Most kept columns per row; beyond that the row is left to the recompute pass.
+const MAX_KEPT_PER_ROW: usize = 256;
+
+/// Per-thread state of pass 1: column accumulators and the kept columns of its rows.
+struct Pass1 {
     sum: Vec<f32>,
     best: Vec<f32>,
     arg: Vec<u32>,
+    /// Kept (column, C) of row k are kept[offsets[k]..offsets[k+1]]; `complete[k]` false when capped.
+    kept: Vec<(u32, f32)>,
+    offsets: Vec<usize>,
+    complete: Vec<bool>,
+    row_max: Vec<f32>,
 }
 
 /// Dual-softmax + MNN + threshold. `query` is [M × 64] (re-normalised here).
@@ -122,7 +159,7 @@ pub fn match_descriptors(query: &[f32], points: &PointDescriptors, params: &Dual
     let m = q.len() / DESCRIPTOR_DIM;
     let p = points.len();
     if m == 0 || p == 0 {
-        return Ok(MatchResult { matches: Vec::new(), num_mutual: 0, threshold });
+        return Ok(MatchResult { matches: Vec::new(), num_mutual: 0, threshold, rows_recomputed: 0 });
     }
     if m > u32::MAX as usize || p > u32::MAX as usize {
         return Err(MatchError::Shape(format!("{m} cells × {p} points exceeds the u32 index range")));
@@ -130,56 +167,90 @@ pub fn match_descriptors(query: &[f32], points: &PointDescriptors, params: &Dual
     let shift = 1.0 / tau;
     let block = params.row_block.clamp(1, 4096);
     let threads = effective_threads(params.threads, m, block);
-    let pts = points.as_slice();
+    let corr = match (&points.bf16, params.allow_bf16) {
+        (Some(b), true) => Correlator::Bf16(b),
+        _ => Correlator::F32(points.data_t.as_slice()),
+    };
+    let corr = &corr;
 
-    // Pass 1: row sums, column sums, column argmax of 2C - ln r.
+    let margin = if params.candidate_margin.is_finite() { params.candidate_margin.max(0.0) } else { 0.0 };
+
+    // Pass 1: row sums, column sums, column argmax of 2C - ln r, kept columns per row.
     let mut log_row = vec![0.0f32; m];
     let rows_per_thread = m.div_ceil(threads).div_ceil(block) * block;
-    let states: Vec<ColumnState> = std::thread::scope(|s| {
+    let states: Vec<Pass1> = std::thread::scope(|s| {
         let handles: Vec<_> = log_row
             .chunks_mut(rows_per_thread)
             .enumerate()
             .map(|(t, lr)| {
                 let q = &q;
-                s.spawn(move || pass1(q, pts, p, t * rows_per_thread, lr, block, shift))
+                s.spawn(move || pass1(q, corr, p, t * rows_per_thread, lr, block, shift, margin))
             })
             .collect();
         handles.into_iter().map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e))).collect()
     });
-    let mut states = states.into_iter();
-    let mut acc = states.next().ok_or_else(|| MatchError::Shape("no rows".into()))?;
-    for st in states {
+    let (mut col_sum, mut col_best, mut col_arg) = (vec![0.0f32; p], vec![f32::NEG_INFINITY; p], vec![0u32; p]);
+    for st in &states {
         for j in 0..p {
-            acc.sum[j] += st.sum[j];
+            col_sum[j] += st.sum[j];
             // Later threads hold later rows: strictly greater keeps the earliest row on ties.
-            if st.best[j] > acc.best[j] {
-                acc.best[j] = st.best[j];
-                acc.arg[j] = st.arg[j];
+            if st.best[j] > col_best[j] {
+                col_best[j] = st.best[j];
+                col_arg[j] = st.arg[j];
             }
         }
     }
-    let log_col: Vec<f32> = acc.sum.iter().map(|&c| c.max(f32::MIN_POSITIVE).ln()).collect();
+    let log_col: Vec<f32> = col_sum.iter().map(|&c| c.max(f32::MIN_POSITIVE).ln()).collect();
+    let min_log_col = log_col.iter().copied().fold(f32::INFINITY, f32::min);
 
-    // Pass 2: the rows that are some column's best.
-    let mut cand: Vec<u32> = acc.arg.clone();
+    // Row argmax for the rows that are some column's best.
+    let mut cand: Vec<u32> = col_arg.clone();
     cand.sort_unstable();
     cand.dedup();
-    let per = cand.len().div_ceil(threads).max(1);
-    let row_best: Vec<(u32, u32, f32)> = std::thread::scope(|s| {
-        let handles: Vec<_> = cand
-            .chunks(per)
-            .map(|rows| {
-                let (q, log_col) = (&q, &log_col);
-                s.spawn(move || pass2(q, pts, p, rows, log_col, block))
-            })
-            .collect();
-        handles.into_iter().flat_map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e))).collect()
-    });
+    let mut row_best: Vec<(u32, u32, f32)> = Vec::with_capacity(cand.len());
+    let mut recompute: Vec<u32> = Vec::new();
+    for &i in &cand {
+        let (t, k) = ((i as usize) / rows_per_thread, (i as usize) % rows_per_thread);
+        let st = &states[t];
+        let certified = st.complete[k].then(|| {
+            let (mut bj, mut bv) = (0u32, f32::NEG_INFINITY);
+            for &(j, c) in &st.kept[st.offsets[k]..st.offsets[k + 1]] {
+                let v = 2.0 * c - log_col[j as usize];
+                if v > bv {
+                    bj = j;
+                    bv = v;
+                }
+            }
+            // Every column not kept has C < row_max - Δ, hence a score below this bound.
+            let bound = 2.0 * (st.row_max[k] - margin) - min_log_col;
+            (bv >= bound).then_some((bj, bv))
+        });
+        match certified.flatten() {
+            Some((j, v)) => row_best.push((i, j, v)),
+            None => recompute.push(i),
+        }
+    }
+    let rows_recomputed = recompute.len();
+    if !recompute.is_empty() {
+        let per = recompute.len().div_ceil(threads).max(1);
+        let extra: Vec<(u32, u32, f32)> = std::thread::scope(|s| {
+            let handles: Vec<_> = recompute
+                .chunks(per)
+                .map(|rows| {
+                    let (q, log_col) = (&q, &log_col);
+                    s.spawn(move || pass2(q, corr, p, rows, log_col, block))
+                })
+                .collect();
+            handles.into_iter().flat_map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e))).collect()
+        });
+        row_best.extend(extra);
+        row_best.sort_unstable_by_key(|r| r.0);
+    }
 
     let mut matches = Vec::new();
     let mut num_mutual = 0;
     for (i, j, score) in row_best {
-        if acc.arg[j as usize] != i {
+        if col_arg[j as usize] != i {
             continue;
         }
         num_mutual += 1;
@@ -189,7 +260,7 @@ pub fn match_descriptors(query: &[f32], points: &PointDescriptors, params: &Dual
             matches.push(Match { cell: i, point: j, confidence });
         }
     }
-    Ok(MatchResult { matches, num_mutual, threshold })
+    Ok(MatchResult { matches, num_mutual, threshold, rows_recomputed })
 }
 
 fn effective_threads(requested: usize, m: usize, block: usize) -> usize {
@@ -198,46 +269,92 @@ fn effective_threads(requested: usize, m: usize, block: usize) -> usize {
     t.clamp(1, m.div_ceil(block).max(1))
 }
 
-/// Tile C for `rows` query rows (contiguous in `q_rows`) against all points: the result is
-/// stored as `rows` contiguous runs of P values.
-fn correlate(q_rows: &[f32], pts: &[f32], p: usize, tile: &mut [f32]) {
-    let rows = q_rows.len() / DESCRIPTOR_DIM;
-    // C_blockᵀ (P × rows, column-major) = points (P × 64) · q_blockᵀ (64 × rows).
-    let dst = MatMut::from_column_major_slice_mut(&mut tile[..p * rows], p, rows);
-    let lhs = MatRef::from_row_major_slice(pts, p, DESCRIPTOR_DIM);
-    let rhs = MatRef::from_column_major_slice(q_rows, DESCRIPTOR_DIM, rows);
-    faer::linalg::matmul::matmul(dst, Accum::Replace, lhs, rhs, 1.0f32, Par::Seq);
+/// The matrix product behind the tiles.
+enum Correlator<'a> {
+    /// faer f32 product with the column-major points.
+    F32(&'a [f32]),
+    Bf16(&'a PackedPoints),
 }
 
-fn pass1(q: &[f32], pts: &[f32], p: usize, row0: usize, log_row: &mut [f32], block: usize, shift: f32) -> ColumnState {
-    let mut st = ColumnState { sum: vec![0.0; p], best: vec![f32::NEG_INFINITY; p], arg: vec![0; p] };
-    let mut tile = vec![0.0f32; block * p];
+impl Correlator<'_> {
+    /// Distance between consecutive rows in a tile.
+    fn stride(&self, p: usize) -> usize {
+        match self {
+            Correlator::F32(_) => p,
+            Correlator::Bf16(b) => b.p_pad,
+        }
+    }
+
+    fn tile(&self, block: usize, p: usize) -> Vec<f32> {
+        vec![0.0; block.div_ceil(bf16::QUAD) * bf16::QUAD * self.stride(p)]
+    }
+
+    /// Tile C for the query rows in `q_rows` against all points: row k at tile[k·stride..][..p].
+    fn run(&self, q_rows: &[f32], p: usize, tile: &mut [f32], scratch: &mut Vec<u32>) {
+        match self {
+            Correlator::F32(pts_t) => {
+                let rows = q_rows.len() / DESCRIPTOR_DIM;
+                // C_blockᵀ (P × rows, column-major) = points (P × 64, column-major) · q_blockᵀ (64 × rows).
+                let dst = MatMut::from_column_major_slice_mut(&mut tile[..p * rows], p, rows);
+                let lhs = MatRef::from_column_major_slice(pts_t, p, DESCRIPTOR_DIM);
+                let rhs = MatRef::from_column_major_slice(q_rows, DESCRIPTOR_DIM, rows);
+                faer::linalg::matmul::matmul(dst, Accum::Replace, lhs, rhs, 1.0f32, Par::Seq);
+            }
+            Correlator::Bf16(b) => {
+                let n_pad = bf16::pack_query(q_rows, scratch);
+                bf16::correlate(scratch, n_pad, b, tile);
+            }
+        }
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn pass1(q: &[f32], corr: &Correlator, p: usize, row0: usize, log_row: &mut [f32], block: usize, shift: f32, margin: f32) -> Pass1 {
+    let n = log_row.len();
+    let mut st = Pass1 {
+        sum: vec![0.0; p],
+        best: vec![f32::NEG_INFINITY; p],
+        arg: vec![0; p],
+        kept: Vec::with_capacity(n * 16),
+        offsets: Vec::with_capacity(n + 1),
+        complete: Vec::with_capacity(n),
+        row_max: Vec::with_capacity(n),
+    };
+    st.offsets.push(0);
+    let (mut tile, mut scratch, stride) = (corr.tile(block, p), Vec::new(), corr.stride(p));
     for (b, lr_block) in log_row.chunks_mut(block).enumerate() {
         let r0 = row0 + b * block;
         let rows = lr_block.len();
-        correlate(&q[r0 * DESCRIPTOR_DIM..(r0 + rows) * DESCRIPTOR_DIM], pts, p, &mut tile);
+        corr.run(&q[r0 * DESCRIPTOR_DIM..(r0 + rows) * DESCRIPTOR_DIM], p, &mut tile, &mut scratch);
         for (k, lr) in lr_block.iter_mut().enumerate() {
-            let c = &tile[k * p..(k + 1) * p];
-            let r = kernels::exp_row_col_sums(c, shift, &mut st.sum);
+            let c = &tile[k * stride..k * stride + p];
+            let (r, max) = kernels::exp_row_col_sums(c, shift, &mut st.sum);
             *lr = r.max(f32::MIN_POSITIVE).ln();
-            kernels::col_argmax_update(c, *lr, (r0 + k) as u32, &mut st.best, &mut st.arg);
+            let before = st.kept.len();
+            let complete = kernels::col_argmax_collect(c, *lr, (r0 + k) as u32, &mut st.best, &mut st.arg, max - margin, MAX_KEPT_PER_ROW, &mut st.kept);
+            if !complete {
+                st.kept.truncate(before);
+            }
+            st.complete.push(complete);
+            st.row_max.push(max);
+            st.offsets.push(st.kept.len());
         }
     }
     st
 }
 
-fn pass2(q: &[f32], pts: &[f32], p: usize, rows: &[u32], log_col: &[f32], block: usize) -> Vec<(u32, u32, f32)> {
+fn pass2(q: &[f32], corr: &Correlator, p: usize, rows: &[u32], log_col: &[f32], block: usize) -> Vec<(u32, u32, f32)> {
     let mut out = Vec::with_capacity(rows.len());
-    let mut tile = vec![0.0f32; block * p];
+    let (mut tile, mut scratch, stride) = (corr.tile(block, p), Vec::new(), corr.stride(p));
     let mut gathered = vec![0.0f32; block * DESCRIPTOR_DIM];
     for chunk in rows.chunks(block) {
         for (k, &i) in chunk.iter().enumerate() {
             let i = i as usize;
             gathered[k * DESCRIPTOR_DIM..(k + 1) * DESCRIPTOR_DIM].copy_from_slice(&q[i * DESCRIPTOR_DIM..(i + 1) * DESCRIPTOR_DIM]);
         }
-        correlate(&gathered[..chunk.len() * DESCRIPTOR_DIM], pts, p, &mut tile);
+        corr.run(&gathered[..chunk.len() * DESCRIPTOR_DIM], p, &mut tile, &mut scratch);
         for (k, &i) in chunk.iter().enumerate() {
-            let (j, v) = kernels::row_argmax(&tile[k * p..(k + 1) * p], log_col);
+            let (j, v) = kernels::row_argmax(&tile[k * stride..k * stride + p], log_col);
             out.push((i, j as u32, v));
         }
     }

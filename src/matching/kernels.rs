@@ -22,11 +22,12 @@ fn exp_nonpositive(x: f32) -> f32 {
 
 const LANES: usize = 16;
 
-/// Σ_j exp(c_j - shift), adding every term to `col_sum[j]` on the way.
+/// (Σ_j exp(c_j - shift), max_j c_j), adding every term to `col_sum[j]` on the way.
 #[inline(always)]
-fn exp_row_col_sums_body(c: &[f32], shift: f32, col_sum: &mut [f32]) -> f32 {
+fn exp_row_col_sums_body(c: &[f32], shift: f32, col_sum: &mut [f32]) -> (f32, f32) {
     let col_sum = &mut col_sum[..c.len()];
     let mut acc = [0.0f32; LANES];
+    let mut mx = [f32::NEG_INFINITY; LANES];
     let mut cc = c.chunks_exact(LANES);
     let mut cs = col_sum.chunks_exact_mut(LANES);
     for (a, s) in (&mut cc).zip(&mut cs) {
@@ -34,27 +35,64 @@ fn exp_row_col_sums_body(c: &[f32], shift: f32, col_sum: &mut [f32]) -> f32 {
             let e = exp_nonpositive(a[l] - shift);
             acc[l] += e;
             s[l] += e;
+            mx[l] = if a[l] > mx[l] { a[l] } else { mx[l] };
         }
     }
     let mut total: f32 = acc.iter().sum();
+    let mut max = mx.iter().copied().fold(f32::NEG_INFINITY, f32::max);
     for (a, s) in cc.remainder().iter().zip(cs.into_remainder()) {
         let e = exp_nonpositive(a - shift);
         total += e;
         *s += e;
+        max = max.max(*a);
     }
-    total
+    (total, max)
 }
 
-/// Column-wise running argmax of the log-domain score 2·c_j - lr (ties keep the earlier row).
+/// One sweep over the row: the column-wise running argmax of 2·c_j - lr (ties keep the earlier
+/// row), and the kept columns (j, c_j) with c_j ≥ thr; false (and stops keeping) beyond `cap`.
+/// Chunks are screened with a vectorised hit count so the scalar push runs only on hits.
 #[inline(always)]
-fn col_argmax_update_body(c: &[f32], lr: f32, row: u32, best: &mut [f32], arg: &mut [u32]) {
+#[allow(clippy::too_many_arguments)]
+fn col_argmax_collect_body(c: &[f32], lr: f32, row: u32, best: &mut [f32], arg: &mut [u32], thr: f32, cap: usize, out: &mut Vec<(u32, f32)>) -> bool {
     let n = c.len();
-    for ((&cv, b), a) in c.iter().zip(best[..n].iter_mut()).zip(arg[..n].iter_mut()) {
-        let v = 2.0 * cv - lr;
-        let better = v > *b;
-        *b = if better { v } else { *b };
-        *a = if better { row } else { *a };
+    let (best, arg) = (&mut best[..n], &mut arg[..n]);
+    let start = out.len();
+    let mut complete = true;
+    let mut cc = c.chunks_exact(LANES);
+    let mut bb = best.chunks_exact_mut(LANES);
+    let mut aa = arg.chunks_exact_mut(LANES);
+    for (k, ((cv, b), a)) in (&mut cc).zip(&mut bb).zip(&mut aa).enumerate() {
+        let mut hits = 0u32;
+        for l in 0..LANES {
+            let v = 2.0 * cv[l] - lr;
+            let better = v > b[l];
+            b[l] = if better { v } else { b[l] };
+            a[l] = if better { row } else { a[l] };
+            hits += (cv[l] >= thr) as u32;
+        }
+        if hits > 0 && complete {
+            for (l, &v) in cv.iter().enumerate() {
+                if v >= thr {
+                    out.push(((k * LANES + l) as u32, v));
+                }
+            }
+            complete = out.len() - start <= cap;
+        }
     }
+    let base = n - cc.remainder().len();
+    for (l, ((&cv, b), a)) in cc.remainder().iter().zip(bb.into_remainder()).zip(aa.into_remainder()).enumerate() {
+        let v = 2.0 * cv - lr;
+        if v > *b {
+            *b = v;
+            *a = row;
+        }
+        if complete && cv >= thr {
+            out.push(((base + l) as u32, cv));
+            complete = out.len() - start <= cap;
+        }
+    }
+    complete
 }
 
 /// argmax_j of 2·c_j - lc_j (first index on ties) and its value.
@@ -118,11 +156,13 @@ macro_rules! dispatch {
 
 dispatch!(
     /// Σ_j exp(c_j - shift) with col_sum[j] += exp(c_j - shift).
-    exp_row_col_sums => exp_row_col_sums_body(c: &[f32], shift: f32, col_sum: &mut [f32]) -> f32
+    exp_row_col_sums => exp_row_col_sums_body(c: &[f32], shift: f32, col_sum: &mut [f32]) -> (f32, f32)
 );
+
+
 dispatch!(
-    /// best[j], arg[j] ← max(best[j], 2·c_j - lr) and its row.
-    col_argmax_update => col_argmax_update_body(c: &[f32], lr: f32, row: u32, best: &mut [f32], arg: &mut [u32]) -> ()
+    /// Column argmax update plus the kept columns (c_j ≥ thr); false when more than `cap`.
+    col_argmax_collect => col_argmax_collect_body(c: &[f32], lr: f32, row: u32, best: &mut [f32], arg: &mut [u32], thr: f32, cap: usize, out: &mut Vec<(u32, f32)>) -> bool
 );
 dispatch!(
     /// argmax_j (2·c_j - lc_j).
@@ -151,10 +191,22 @@ mod tests {
     fn kernels_match_scalar() {
         let c: Vec<f32> = (0..37).map(|j| ((j * 7919) % 101) as f32 / 10.0 - 5.0).collect();
         let mut cs = vec![1.0f32; 37];
-        let s = exp_row_col_sums(&c, 10.0, &mut cs);
+        let (s, mx) = exp_row_col_sums(&c, 10.0, &mut cs);
+        assert_eq!(mx, c.iter().copied().fold(f32::NEG_INFINITY, f32::max));
         let want: f64 = c.iter().map(|&x| ((x - 10.0) as f64).exp()).sum();
         assert!(((s as f64) - want).abs() / want < 1e-5);
         assert!((cs[3] - 1.0 - ((c[3] - 10.0) as f64).exp() as f32).abs() < 1e-6);
+        // Fused sweep against a scalar reference.
+        let (mut b1, mut a1) = (vec![0.5f32; 37], vec![7u32; 37]);
+        let mut out = Vec::new();
+        assert!(col_argmax_collect(&c, 1.0, 3, &mut b1, &mut a1, 4.0, 100, &mut out));
+        for j in 0..37 {
+            let v = 2.0 * c[j] - 1.0;
+            assert_eq!((b1[j], a1[j]), if v > 0.5 { (v, 3) } else { (0.5, 7) });
+        }
+        assert_eq!(out, c.iter().enumerate().filter(|(_, &v)| v >= 4.0).map(|(j, &v)| (j as u32, v)).collect::<Vec<_>>());
+        assert!(!out.is_empty());
+        assert!(!col_argmax_collect(&c, 1.0, 3, &mut vec![0.0; 37], &mut vec![0; 37], -100.0, 5, &mut Vec::new()));
         let lc: Vec<f32> = (0..37).map(|j| (j % 5) as f32).collect();
         let (j, v) = row_argmax(&c, &lc);
         let (wj, wv) = c.iter().zip(&lc).map(|(a, b)| 2.0 * a - b).enumerate().fold((0, f32::NEG_INFINITY), |acc, (k, v)| if v > acc.1 { (k, v) } else { acc });

@@ -4,6 +4,7 @@
 //! refines each matched cell to a sub-pixel position.
 
 pub mod bench;
+mod bf16;
 pub mod calibrate;
 pub mod dual_softmax;
 mod kernels;

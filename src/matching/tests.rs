@@ -13,8 +13,9 @@ fn rows(v: &[&[f32]]) -> Vec<f32> {
     out
 }
 
+/// Exact f32 product (faer); the bf16 kernel is tested separately against it.
 fn params(threads: usize, block: usize) -> DualSoftmaxParams {
-    DualSoftmaxParams { temperature: 0.1, row_block: block, threads }
+    DualSoftmaxParams { temperature: 0.1, row_block: block, threads, allow_bf16: false, ..Default::default() }
 }
 
 fn pairs(r: &MatchResult) -> Vec<(u32, u32)> {
@@ -99,12 +100,20 @@ fn reference(q: &[f32], p: &[f32], tau: f64) -> Vec<(u32, u32, f64)> {
 }
 
 fn random_problem(seed: u64, m: usize, n: usize) -> (Vec<f32>, Vec<f32>) {
+    random_problem_planted(seed, m, n, false)
+}
+
+/// `distinct`: each query row is planted at most once (no near-duplicate points, hence no near-ties).
+fn random_problem_planted(seed: u64, m: usize, n: usize, distinct: bool) -> (Vec<f32>, Vec<f32>) {
     let mut rng = rand_pcg::Pcg64::seed_from_u64(seed);
     let q: Vec<f32> = (0..m * D).map(|_| rng.random::<f32>() - 0.5).collect();
     let mut p: Vec<f32> = (0..n * D).map(|_| rng.random::<f32>() - 0.5).collect();
     // Plant noisy copies so that there are confident matches as well as ambiguous ones.
     for j in 0..n / 2 {
-        let i = rng.random_range(0..m);
+        if distinct && j >= m {
+            break;
+        }
+        let i = if distinct { j } else { rng.random_range(0..m) };
         for k in 0..D {
             p[j * D + k] = q[i * D + k] + 0.05 * (rng.random::<f32>() - 0.5);
         }
@@ -123,10 +132,42 @@ fn tiled_threaded_matches_dense_reference() {
         for (g, w) in got.matches.iter().zip(&want) {
             assert!((g.confidence as f64 - w.2).abs() <= 1e-4 * w.2.max(1e-3), "seed {seed}: {} vs {}", g.confidence, w.2);
         }
+        // Exact for any margin: Δ = 0 forces the recompute pass for most rows, Δ = 20 keeps all.
+        for margin in [0.0, 20.0] {
+            let p2 = DualSoftmaxParams { candidate_margin: margin, ..params(threads, block) };
+            let alt = match_descriptors(&q, &pts, &p2, 0.0).unwrap();
+            assert_eq!(pairs(&alt), pairs(&got), "seed {seed} margin {margin}");
+            if margin == 0.0 && m > 8 && n > 8 {
+                assert!(alt.rows_recomputed > 0, "seed {seed}: {} recomputed of {} mutual", alt.rows_recomputed, alt.num_mutual);
+            }
+        }
         // The threshold only removes pairs.
         let th = match_descriptors(&q, &pts, &params(threads, block), 0.05).unwrap();
         assert_eq!(th.num_mutual, got.num_mutual);
         assert_eq!(th.matches.len(), want.iter().filter(|w| w.2 >= 0.05).count(), "seed {seed}");
+    }
+}
+
+#[test]
+fn bf16_product_agrees_with_f32() {
+    for &(seed, m, n, block) in &[(11, 37, 53, 8), (12, 100, 250, 7), (13, 300, 500, 128)] {
+        let (q, p) = random_problem_planted(seed, m, n, true);
+        let pts = PointDescriptors::from_f32(&p).unwrap();
+        let exact = match_descriptors(&q, &pts, &params(2, block), 0.0).unwrap();
+        let fast = match_descriptors(&q, &pts, &DualSoftmaxParams { allow_bf16: true, ..params(2, block) }, 0.0).unwrap();
+        if !pts.uses_bf16() {
+            assert_eq!(pairs(&fast), pairs(&exact));
+            continue;
+        }
+        // Weak, ambiguous pairs may flip on near-ties; every confident pair must survive.
+        let strong: Vec<_> = exact.matches.iter().filter(|e| e.confidence >= 0.05).collect();
+        assert!(!strong.is_empty());
+        for e in strong {
+            let f = fast.matches.iter().find(|f| (f.cell, f.point) == (e.cell, e.point));
+            let f = f.unwrap_or_else(|| panic!("seed {seed}: lost {e:?}"));
+            assert!((f.confidence - e.confidence).abs() <= 0.02 * e.confidence, "{} vs {}", f.confidence, e.confidence);
+        }
+        assert!(fast.num_mutual.abs_diff(exact.num_mutual) <= exact.num_mutual / 20 + 1);
     }
 }
 
@@ -169,7 +210,7 @@ fn degenerate_and_bad_inputs() {
         assert!(matches!(match_descriptors(&q, &pts, &params(0, 32), th), Err(MatchError::Config(_))));
     }
     // Block of 0 and absurd thread counts are clamped, not fatal.
-    let r = match_descriptors(&q, &pts, &DualSoftmaxParams { temperature: 0.1, row_block: 0, threads: 64 }, 0.0).unwrap();
+    let r = match_descriptors(&q, &pts, &DualSoftmaxParams { temperature: 0.1, row_block: 0, threads: 64, candidate_margin: f32::NAN, ..Default::default() }, 0.0).unwrap();
     assert_eq!(pairs(&r), vec![(0, 0)]);
 }
 
