@@ -10,7 +10,7 @@ use anyhow::{bail, Context};
 use rand::{Rng, SeedableRng};
 
 use super::calibrate::{ConfidenceStats, THRESHOLD_GRID};
-use super::{match_descriptors, DualSoftmaxParams, PointDescriptors, DESCRIPTOR_DIM};
+use super::{match_descriptors, DualSoftmaxParams, PointDescriptors, Product, DESCRIPTOR_DIM};
 
 #[derive(Debug, clap::Args)]
 pub struct MatchingBenchArgs {
@@ -35,9 +35,9 @@ pub struct MatchingBenchArgs {
     pub threads: usize,
     #[arg(long, default_value_t = 128)]
     pub row_block: usize,
-    /// Force faer's f32 product even where the AVX512_BF16 kernel is available.
-    #[arg(long)]
-    pub f32: bool,
+    /// Correlation product: f32 (faer), bf16 (AVX512_BF16) or int8 (AVX512_VNNI).
+    #[arg(long, default_value = "int8", value_parser = ["f32", "bf16", "int8"])]
+    pub product: String,
     /// Δ: columns kept per row in pass 1 (units of C).
     #[arg(long, default_value_t = 1.5)]
     pub margin: f32,
@@ -108,7 +108,12 @@ pub fn run(a: MatchingBenchArgs) -> anyhow::Result<()> {
     };
     let points = PointDescriptors::from_f32(&pts_raw)?;
     let m = query.len() / DESCRIPTOR_DIM;
-    let params = DualSoftmaxParams { temperature: a.temperature, row_block: a.row_block, threads: a.threads, candidate_margin: a.margin, allow_bf16: !a.f32 };
+    let product = match a.product.as_str() {
+        "f32" => Product::F32,
+        "bf16" => Product::Bf16,
+        _ => Product::Int8,
+    };
+    let params = DualSoftmaxParams { temperature: a.temperature, row_block: a.row_block, threads: a.threads, candidate_margin: a.margin, product };
     let threads = if a.threads == 0 { std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1) } else { a.threads };
     println!("matching bench: {source}");
     println!(
@@ -116,7 +121,11 @@ pub fn run(a: MatchingBenchArgs) -> anyhow::Result<()> {
         points.len(),
         a.temperature,
         a.row_block,
-        if points.uses_bf16() && !a.f32 { "bf16 (AVX512_BF16)" } else { "f32 (faer)" }
+        match points.effective_product(product) {
+            Product::F32 => "f32 (faer)",
+            Product::Bf16 => "bf16 (AVX512_BF16)",
+            Product::Int8 => "int8 (AVX512_VNNI)",
+        }
     );
 
     for _ in 0..a.warmup {

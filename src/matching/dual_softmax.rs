@@ -16,6 +16,7 @@
 use faer::{Accum, MatMut, MatRef, Par};
 
 use super::bf16::{self, PackedPoints};
+use super::int8;
 use super::kernels;
 use super::MatchError;
 
@@ -30,6 +31,8 @@ pub struct PointDescriptors {
     data_t: Vec<f32>,
     /// bf16 pairs for the AVX512_BF16 kernel, when the CPU has it.
     bf16: Option<PackedPoints>,
+    /// int8 quads for the AVX512_VNNI kernel, when the CPU has it.
+    int8: Option<int8::PackedPoints>,
 }
 
 impl PointDescriptors {
@@ -44,7 +47,8 @@ impl PointDescriptors {
             }
         }
         let bf16 = bf16::available().then(|| bf16::pack_points(&data));
-        Ok(Self { data, data_t, bf16 })
+        let int8 = int8::available().then(|| int8::pack_points(&data));
+        Ok(Self { data, data_t, bf16, int8 })
     }
 
     /// From the map's f16 storage, converted once.
@@ -61,9 +65,13 @@ impl PointDescriptors {
         self.data.is_empty()
     }
 
-    /// Whether the AVX512_BF16 product is available for these points.
-    pub fn uses_bf16(&self) -> bool {
-        self.bf16.is_some()
+    /// The product that `product` resolves to on this CPU (int8 → bf16 → f32 by availability).
+    pub fn effective_product(&self, product: Product) -> Product {
+        match product {
+            Product::Int8 if self.int8.is_some() => Product::Int8,
+            Product::Int8 | Product::Bf16 if self.bf16.is_some() => Product::Bf16,
+            _ => Product::F32,
+        }
     }
 
     pub fn as_slice(&self) -> &[f32] {
@@ -120,13 +128,26 @@ pub struct DualSoftmaxParams {
     /// Δ (in units of C): pass 1 keeps the columns within Δ of each row's maximum. Larger Δ keeps
     /// more columns but certifies more rows; results are exact for any Δ ≥ 0.
     pub candidate_margin: f32,
-    /// Use the AVX512_BF16 product when the CPU has it (else faer's f32 product).
-    pub allow_bf16: bool,
+    /// Which matrix product computes C. Default int8 (2× faster than f32 here, MNN and confident
+    /// matches unchanged on the tests); falls back to bf16, then f32, where the CPU lacks them.
+    pub product: Product,
+}
+
+/// The arithmetic of the correlation product.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Product {
+    /// faer's f32 product (exact to f32 rounding).
+    F32,
+    /// AVX512_BF16 `vdpbf16ps` (C within ~2e-3 at τ = 0.1).
+    Bf16,
+    /// AVX512_VNNI `vpdpbusd` on per-vector-scaled int8 (C within ~1e-2 at τ = 0.1).
+    Int8,
 }
 
 impl Default for DualSoftmaxParams {
     fn default() -> Self {
-        Self { temperature: 0.1, row_block: 128, threads: 0, candidate_margin: 1.5, allow_bf16: true }
+        Self { temperature: 0.1, row_block: 128, threads: 0, candidate_margin: 1.5, product: Product::Int8 }
     }
 }
 
@@ -167,8 +188,9 @@ pub fn match_descriptors(query: &[f32], points: &PointDescriptors, params: &Dual
     let shift = 1.0 / tau;
     let block = params.row_block.clamp(1, 4096);
     let threads = effective_threads(params.threads, m, block);
-    let corr = match (&points.bf16, params.allow_bf16) {
-        (Some(b), true) => Correlator::Bf16(b),
+    let corr = match (points.effective_product(params.product), &points.bf16, &points.int8) {
+        (Product::Bf16, Some(b), _) => Correlator::Bf16(b),
+        (Product::Int8, _, Some(b)) => Correlator::Int8(b),
         _ => Correlator::F32(points.data_t.as_slice()),
     };
     let corr = &corr;
@@ -269,11 +291,19 @@ fn effective_threads(requested: usize, m: usize, block: usize) -> usize {
     t.clamp(1, m.div_ceil(block).max(1))
 }
 
+/// Per-thread packing buffers of the SIMD products.
+#[derive(Default)]
+struct Scratch {
+    packed: Vec<u32>,
+    scales: Vec<f32>,
+}
+
 /// The matrix product behind the tiles.
 enum Correlator<'a> {
     /// faer f32 product with the column-major points.
     F32(&'a [f32]),
     Bf16(&'a PackedPoints),
+    Int8(&'a int8::PackedPoints),
 }
 
 impl Correlator<'_> {
@@ -282,6 +312,7 @@ impl Correlator<'_> {
         match self {
             Correlator::F32(_) => p,
             Correlator::Bf16(b) => b.p_pad,
+            Correlator::Int8(b) => b.p_pad,
         }
     }
 
@@ -290,7 +321,7 @@ impl Correlator<'_> {
     }
 
     /// Tile C for the query rows in `q_rows` against all points: row k at tile[k·stride..][..p].
-    fn run(&self, q_rows: &[f32], p: usize, tile: &mut [f32], scratch: &mut Vec<u32>) {
+    fn run(&self, q_rows: &[f32], p: usize, tile: &mut [f32], scratch: &mut Scratch) {
         match self {
             Correlator::F32(pts_t) => {
                 let rows = q_rows.len() / DESCRIPTOR_DIM;
@@ -301,8 +332,12 @@ impl Correlator<'_> {
                 faer::linalg::matmul::matmul(dst, Accum::Replace, lhs, rhs, 1.0f32, Par::Seq);
             }
             Correlator::Bf16(b) => {
-                let n_pad = bf16::pack_query(q_rows, scratch);
-                bf16::correlate(scratch, n_pad, b, tile);
+                let n_pad = bf16::pack_query(q_rows, &mut scratch.packed);
+                bf16::correlate(&scratch.packed, n_pad, b, tile);
+            }
+            Correlator::Int8(b) => {
+                let n_pad = int8::pack_query(q_rows, &mut scratch.packed, &mut scratch.scales);
+                int8::correlate(&scratch.packed, &scratch.scales, n_pad, b, tile);
             }
         }
     }
@@ -321,7 +356,7 @@ fn pass1(q: &[f32], corr: &Correlator, p: usize, row0: usize, log_row: &mut [f32
         row_max: Vec::with_capacity(n),
     };
     st.offsets.push(0);
-    let (mut tile, mut scratch, stride) = (corr.tile(block, p), Vec::new(), corr.stride(p));
+    let (mut tile, mut scratch, stride) = (corr.tile(block, p), Scratch::default(), corr.stride(p));
     for (b, lr_block) in log_row.chunks_mut(block).enumerate() {
         let r0 = row0 + b * block;
         let rows = lr_block.len();
@@ -345,7 +380,7 @@ fn pass1(q: &[f32], corr: &Correlator, p: usize, row0: usize, log_row: &mut [f32
 
 fn pass2(q: &[f32], corr: &Correlator, p: usize, rows: &[u32], log_col: &[f32], block: usize) -> Vec<(u32, u32, f32)> {
     let mut out = Vec::with_capacity(rows.len());
-    let (mut tile, mut scratch, stride) = (corr.tile(block, p), Vec::new(), corr.stride(p));
+    let (mut tile, mut scratch, stride) = (corr.tile(block, p), Scratch::default(), corr.stride(p));
     let mut gathered = vec![0.0f32; block * DESCRIPTOR_DIM];
     for chunk in rows.chunks(block) {
         for (k, &i) in chunk.iter().enumerate() {

@@ -2,8 +2,9 @@
 //! vectorises them (16 independent lanes, branch-free selects) and compiled three times:
 //! AVX-512, AVX2+FMA and the baseline, picked at run time.
 
-/// exp(x) for x ≤ 0 (clamped below at -87 so 2^n stays a normal float); relative error < 2e-7.
-/// Cody–Waite reduction x = n·ln2 + r, |r| ≤ ln2/2, then a degree-6 Taylor polynomial.
+/// exp(x) for x ≤ 0 (clamped below at -87 so 2^n stays a normal float); relative error < 5e-7.
+/// Cody–Waite reduction x = n·ln2 + r, |r| ≤ ln2/2, then a degree-6 Taylor polynomial (degree 5
+/// measured no faster).
 #[inline(always)]
 fn exp_nonpositive(x: f32) -> f32 {
     const LOG2E: f32 = std::f32::consts::LOG2_E;

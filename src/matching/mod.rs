@@ -5,13 +5,14 @@
 
 pub mod bench;
 mod bf16;
+mod int8;
 pub mod calibrate;
 pub mod dual_softmax;
 mod kernels;
 pub mod refine;
 
 pub use calibrate::ConfidenceStats;
-pub use dual_softmax::{match_descriptors, DualSoftmaxParams, Match, MatchResult, PointDescriptors, DESCRIPTOR_DIM};
+pub use dual_softmax::{match_descriptors, DualSoftmaxParams, Match, MatchResult, PointDescriptors, Product, DESCRIPTOR_DIM};
 pub use refine::{refine_cells, KeypointHeatmap};
 
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]

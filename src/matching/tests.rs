@@ -15,7 +15,7 @@ fn rows(v: &[&[f32]]) -> Vec<f32> {
 
 /// Exact f32 product (faer); the bf16 kernel is tested separately against it.
 fn params(threads: usize, block: usize) -> DualSoftmaxParams {
-    DualSoftmaxParams { temperature: 0.1, row_block: block, threads, allow_bf16: false, ..Default::default() }
+    DualSoftmaxParams { temperature: 0.1, row_block: block, threads, product: Product::F32, ..Default::default() }
 }
 
 fn pairs(r: &MatchResult) -> Vec<(u32, u32)> {
@@ -149,13 +149,14 @@ fn tiled_threaded_matches_dense_reference() {
 }
 
 #[test]
-fn bf16_product_agrees_with_f32() {
+fn simd_products_agree_with_f32() {
+    for (product, tol) in [(Product::Bf16, 0.02f32), (Product::Int8, 0.06)] {
     for &(seed, m, n, block) in &[(11, 37, 53, 8), (12, 100, 250, 7), (13, 300, 500, 128)] {
         let (q, p) = random_problem_planted(seed, m, n, true);
         let pts = PointDescriptors::from_f32(&p).unwrap();
         let exact = match_descriptors(&q, &pts, &params(2, block), 0.0).unwrap();
-        let fast = match_descriptors(&q, &pts, &DualSoftmaxParams { allow_bf16: true, ..params(2, block) }, 0.0).unwrap();
-        if !pts.uses_bf16() {
+        let fast = match_descriptors(&q, &pts, &DualSoftmaxParams { product, ..params(2, block) }, 0.0).unwrap();
+        if pts.effective_product(product) == Product::F32 {
             assert_eq!(pairs(&fast), pairs(&exact));
             continue;
         }
@@ -165,9 +166,10 @@ fn bf16_product_agrees_with_f32() {
         for e in strong {
             let f = fast.matches.iter().find(|f| (f.cell, f.point) == (e.cell, e.point));
             let f = f.unwrap_or_else(|| panic!("seed {seed}: lost {e:?}"));
-            assert!((f.confidence - e.confidence).abs() <= 0.02 * e.confidence, "{} vs {}", f.confidence, e.confidence);
+            assert!((f.confidence - e.confidence).abs() <= tol * e.confidence, "{product:?}: {} vs {}", f.confidence, e.confidence);
         }
-        assert!(fast.num_mutual.abs_diff(exact.num_mutual) <= exact.num_mutual / 20 + 1);
+        assert!(fast.num_mutual.abs_diff(exact.num_mutual) <= exact.num_mutual / 20 + 1, "{product:?}");
+    }
     }
 }
 
