@@ -71,8 +71,8 @@ pub(crate) fn pack_query(rows: &[f32], out: &mut Vec<u32>) -> usize {
 /// tile[r·p_pad + j] = <q_r, p_j> for the packed query rows (n_pad rows) and all packed points.
 pub(crate) fn correlate(q: &[u32], n_pad: usize, pts: &PackedPoints, tile: &mut [f32]) {
     // Internal invariants (not input-derived): shapes come from pack_query/pack_points.
-    assert!(n_pad % QUAD == 0 && q.len() >= n_pad * KPAIRS);
-    assert!(pts.p_pad % GROUP == 0 && pts.pairs.len() == KPAIRS * pts.p_pad && tile.len() >= n_pad * pts.p_pad);
+    assert!(n_pad.is_multiple_of(QUAD) && q.len() >= n_pad * KPAIRS);
+    assert!(pts.p_pad.is_multiple_of(GROUP) && pts.pairs.len() == KPAIRS * pts.p_pad && tile.len() >= n_pad * pts.p_pad);
     assert!(available());
     #[cfg(target_arch = "x86_64")]
     // SAFETY: AVX512F/BF16 present (asserted); every pointer offset stays inside the slices by the

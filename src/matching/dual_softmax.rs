@@ -81,7 +81,7 @@ impl PointDescriptors {
 
 /// Copies rows, L2-normalises them and multiplies by `scale`.
 fn normalised_rows(desc: &[f32], what: &str, scale: f32) -> Result<Vec<f32>, MatchError> {
-    if desc.len() % DESCRIPTOR_DIM != 0 {
+    if !desc.len().is_multiple_of(DESCRIPTOR_DIM) {
         return Err(MatchError::Shape(format!("{what}: {} values is not a multiple of {DESCRIPTOR_DIM}", desc.len())));
     }
     if let Some(k) = desc.iter().position(|v| !v.is_finite()) {
@@ -186,7 +186,8 @@ pub fn match_descriptors(query: &[f32], points: &PointDescriptors, params: &Dual
         return Err(MatchError::Shape(format!("{m} cells × {p} points exceeds the u32 index range")));
     }
     let shift = 1.0 / tau;
-    let block = params.row_block.clamp(1, 4096);
+    // Cap a tile at 2^22 floats (16 MiB) whatever the sub-map size.
+    let block = params.row_block.clamp(1, 4096).min((1usize << 22) / p.max(1)).max(bf16::QUAD);
     let threads = effective_threads(params.threads, m, block);
     let corr = match (points.effective_product(params.product), &points.bf16, &points.int8) {
         (Product::Bf16, Some(b), _) => Correlator::Bf16(b),

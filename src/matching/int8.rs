@@ -81,8 +81,8 @@ pub(crate) fn pack_query(rows: &[f32], quads: &mut Vec<u32>, scales: &mut Vec<f3
 /// tile[r·p_pad + j] ≈ <q_r, p_j> for the packed query rows (n_pad rows) and all packed points.
 pub(crate) fn correlate(q: &[u32], q_scale: &[f32], n_pad: usize, pts: &PackedPoints, tile: &mut [f32]) {
     // Internal invariants (not input-derived): shapes come from pack_query/pack_points.
-    assert!(n_pad % QUAD == 0 && q.len() >= n_pad * KQUADS && q_scale.len() >= n_pad);
-    assert!(pts.p_pad % GROUP == 0 && pts.quads.len() == KQUADS * pts.p_pad && pts.scale.len() == pts.p_pad && pts.correction.len() == pts.p_pad);
+    assert!(n_pad.is_multiple_of(QUAD) && q.len() >= n_pad * KQUADS && q_scale.len() >= n_pad);
+    assert!(pts.p_pad.is_multiple_of(GROUP) && pts.quads.len() == KQUADS * pts.p_pad && pts.scale.len() == pts.p_pad && pts.correction.len() == pts.p_pad);
     assert!(tile.len() >= n_pad * pts.p_pad && available());
     #[cfg(target_arch = "x86_64")]
     // SAFETY: AVX512F/VNNI present (asserted); every offset stays inside the slices by the

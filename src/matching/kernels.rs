@@ -134,12 +134,15 @@ fn row_argmax_body(c: &[f32], lc: &[f32]) -> (usize, f32) {
 macro_rules! dispatch {
     ($(#[$m:meta])* $name:ident => $body:ident ( $($arg:ident : $ty:ty),* ) -> $ret:ty) => {
         $(#[$m])*
+        #[allow(clippy::too_many_arguments)]
         pub(crate) fn $name($($arg: $ty),*) -> $ret {
             #[cfg(target_arch = "x86_64")]
             {
                 #[target_feature(enable = "avx512f")]
+                #[allow(clippy::too_many_arguments)]
                 fn v512($($arg: $ty),*) -> $ret { $body($($arg),*) }
                 #[target_feature(enable = "avx2,fma")]
+                #[allow(clippy::too_many_arguments)]
                 fn v256($($arg: $ty),*) -> $ret { $body($($arg),*) }
                 if std::arch::is_x86_feature_detected!("avx512f") {
                     // SAFETY: the CPU supports AVX-512F (checked above).
@@ -207,7 +210,7 @@ mod tests {
         }
         assert_eq!(out, c.iter().enumerate().filter(|(_, &v)| v >= 4.0).map(|(j, &v)| (j as u32, v)).collect::<Vec<_>>());
         assert!(!out.is_empty());
-        assert!(!col_argmax_collect(&c, 1.0, 3, &mut vec![0.0; 37], &mut vec![0; 37], -100.0, 5, &mut Vec::new()));
+        assert!(!col_argmax_collect(&c, 1.0, 3, &mut [0.0; 37], &mut [0; 37], -100.0, 5, &mut Vec::new()));
         let lc: Vec<f32> = (0..37).map(|j| (j % 5) as f32).collect();
         let (j, v) = row_argmax(&c, &lc);
         let (wj, wv) = c.iter().zip(&lc).map(|(a, b)| 2.0 * a - b).enumerate().fold((0, f32::NEG_INFINITY), |acc, (k, v)| if v > acc.1 { (k, v) } else { acc });

@@ -68,7 +68,7 @@ impl MatcherConfig {
 /// Mean Rec.601 luma of a planar RGB image in [0, 1] (the network input's CHW layout);
 /// None if the slice is not 3 equal non-empty planes.
 pub fn mean_brightness_chw(chw: &[f32]) -> Option<f32> {
-    if chw.is_empty() || chw.len() % 3 != 0 {
+    if chw.is_empty() || !chw.len().is_multiple_of(3) {
         return None;
     }
     let n = chw.len() / 3;
