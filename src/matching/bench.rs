@@ -38,8 +38,8 @@ pub struct MatchingBenchArgs {
     /// Correlation product: f32 (faer), bf16 (AVX512_BF16) or int8 (AVX512_VNNI).
     #[arg(long, default_value = "int8", value_parser = ["f32", "bf16", "int8"])]
     pub product: String,
-    /// Δ: columns kept per row in pass 1 (units of C).
-    #[arg(long, default_value_t = 1.5)]
+    /// Δ: columns kept per row in pass 1 (cosine units).
+    #[arg(long, default_value_t = 0.15)]
     pub margin: f32,
     /// τ of the dual-softmax.
     #[arg(long, default_value_t = 0.1)]

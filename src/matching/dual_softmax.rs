@@ -119,14 +119,15 @@ pub struct MatchResult {
 /// How the product is tiled and threaded.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct DualSoftmaxParams {
-    /// τ; C = <f2d, f3d>/τ. Allowed [0.025, 10] so that exp(C - 1/τ) stays a normal f32.
+    /// τ; C = <f2d, f3d>/τ. Allowed [0.01, 10]; exp(C - 1/τ) is clamped at e^-87 (the smallest
+    /// normal f32), which only matters for entries that are negligible anyway.
     pub temperature: f32,
     /// Query rows per tile (tile = rows × P f32; 128 × 8000 = 4 MiB, L2-to-L3 sized).
     pub row_block: usize,
     /// Worker threads; 0 = all available cores.
     pub threads: usize,
-    /// Δ (in units of C): pass 1 keeps the columns within Δ of each row's maximum. Larger Δ keeps
-    /// more columns but certifies more rows; results are exact for any Δ ≥ 0.
+    /// Δ in cosine units: pass 1 keeps the columns within Δ/τ (in C) of each row's maximum. Larger
+    /// Δ keeps more columns but certifies more rows; results are exact for any Δ ≥ 0.
     pub candidate_margin: f32,
     /// Which matrix product computes C. Default int8 (2× faster than f32 here, MNN and confident
     /// matches unchanged on the tests); falls back to bf16, then f32, where the CPU lacks them.
@@ -147,7 +148,7 @@ pub enum Product {
 
 impl Default for DualSoftmaxParams {
     fn default() -> Self {
-        Self { temperature: 0.1, row_block: 128, threads: 0, candidate_margin: 1.5, product: Product::Int8 }
+        Self { temperature: 0.1, row_block: 128, threads: 0, candidate_margin: 0.15, product: Product::Int8 }
     }
 }
 
@@ -169,8 +170,8 @@ struct Pass1 {
 /// Dual-softmax + MNN + threshold. `query` is [M × 64] (re-normalised here).
 pub fn match_descriptors(query: &[f32], points: &PointDescriptors, params: &DualSoftmaxParams, threshold: f32) -> Result<MatchResult, MatchError> {
     let tau = params.temperature;
-    if !(tau.is_finite() && (0.025..=10.0).contains(&tau)) {
-        return Err(MatchError::Config(format!("temperature {tau} is outside [0.025, 10]")));
+    if !(tau.is_finite() && (0.01..=10.0).contains(&tau)) {
+        return Err(MatchError::Config(format!("temperature {tau} is outside [0.01, 10]")));
     }
     if !(threshold.is_finite() && (0.0..=1.0).contains(&threshold)) {
         return Err(MatchError::Config(format!("threshold {threshold} is outside [0, 1]")));
@@ -196,7 +197,7 @@ pub fn match_descriptors(query: &[f32], points: &PointDescriptors, params: &Dual
     };
     let corr = &corr;
 
-    let margin = if params.candidate_margin.is_finite() { params.candidate_margin.max(0.0) } else { 0.0 };
+    let margin = if params.candidate_margin.is_finite() { params.candidate_margin.max(0.0) / tau } else { 0.0 };
 
     // Pass 1: row sums, column sums, column argmax of 2C - ln r, kept columns per row.
     let mut log_row = vec![0.0f32; m];

@@ -132,8 +132,8 @@ fn tiled_threaded_matches_dense_reference() {
         for (g, w) in got.matches.iter().zip(&want) {
             assert!((g.confidence as f64 - w.2).abs() <= 1e-4 * w.2.max(1e-3), "seed {seed}: {} vs {}", g.confidence, w.2);
         }
-        // Exact for any margin: Δ = 0 forces the recompute pass for most rows, Δ = 20 keeps all.
-        for margin in [0.0, 20.0] {
+        // Exact for any margin: Δ = 0 forces the recompute pass for most rows, Δ = 2 keeps all.
+        for margin in [0.0, 2.0] {
             let p2 = DualSoftmaxParams { candidate_margin: margin, ..params(threads, block) };
             let alt = match_descriptors(&q, &pts, &p2, 0.0).unwrap();
             assert_eq!(pairs(&alt), pairs(&got), "seed {seed} margin {margin}");
@@ -204,7 +204,7 @@ fn degenerate_and_bad_inputs() {
     nan[3] = f32::NAN;
     assert!(matches!(match_descriptors(&nan, &pts, &params(0, 32), 0.05), Err(MatchError::NonFinite(_))));
     assert!(matches!(PointDescriptors::from_f32(&nan), Err(MatchError::NonFinite(_))));
-    for t in [0.0, -1.0, f32::NAN, 100.0] {
+    for t in [0.0, 0.005, -1.0, f32::NAN, 100.0] {
         let p = DualSoftmaxParams { temperature: t, ..params(0, 32) };
         assert!(matches!(match_descriptors(&q, &pts, &p, 0.05), Err(MatchError::Config(_))), "{t}");
     }

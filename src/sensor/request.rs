@@ -8,8 +8,11 @@ use serde::{Deserialize, Serialize};
 pub const DEFAULT_MAX_METADATA_BYTES: usize = 64 * 1024;
 
 /// Request metadata as sent by the client, before validation.
+///
+/// Nested objects reject unknown fields (a typo such as `"lat"` must not silently drop the GPS).
+/// The top level does not, so wrappers (e.g. a `queries.jsonl` line with an `image` field) can
+/// `#[serde(flatten)]` it; `from_json_bytes` checks the top-level keys itself.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
 pub struct RequestMetadata {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub map: Option<String>,
@@ -73,6 +76,9 @@ pub struct GravityMeta {
     pub accuracy_deg: Option<f64>,
 }
 
+/// The top-level fields of the schema.
+pub const TOP_LEVEL_FIELDS: [&str; 7] = ["map", "camera", "gps", "heading", "gravity", "capture_time", "condition"];
+
 /// Why the metadata bytes could not be read as the schema.
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum MetadataParseError {
@@ -93,7 +99,18 @@ impl RequestMetadata {
         let de = &mut serde_json::Deserializer::from_slice(bytes);
         let parsed: Result<Self, _> = serde_path_to_error::deserialize(de);
         match parsed {
-            Ok(m) => Ok(m),
+            Ok(m) => {
+                // Top-level keys: the typed parse succeeded, so this is an object.
+                if let Ok(serde_json::Value::Object(obj)) = serde_json::from_slice::<serde_json::Value>(bytes) {
+                    if let Some(k) = obj.keys().find(|k| !TOP_LEVEL_FIELDS.contains(&k.as_str())) {
+                        return Err(MetadataParseError::Field {
+                            path: k.clone(),
+                            message: format!("unknown field; allowed: {}", TOP_LEVEL_FIELDS.join(", ")),
+                        });
+                    }
+                }
+                Ok(m)
+            }
             Err(e) => {
                 let path = e.path().to_string();
                 let inner = e.into_inner();

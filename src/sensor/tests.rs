@@ -99,6 +99,18 @@ fn nan_strings_and_wrong_types_name_the_path() {
     assert!(m.contains("invalid type"), "{m}");
     let (p, _) = invalid_field(r#"{"gps":{"latitude":1,"longitude":2,"speed":3}}"#);
     assert_eq!(p, "gps.speed");
+    let (p, m) = invalid_field(r#"{"map":"lund","gsp":{}}"#);
+    assert_eq!(p, "gsp");
+    assert!(m.contains("allowed: map, camera"), "{m}");
+    // Wrappers can flatten the schema (the top level itself accepts extra keys).
+    #[derive(serde::Deserialize)]
+    struct Line {
+        image: String,
+        #[serde(flatten)]
+        meta: RequestMetadata,
+    }
+    let l: Line = serde_json::from_str(r#"{"image":"q1.jpg","map":"lund","gps":{"latitude":1,"longitude":2}}"#).unwrap();
+    assert_eq!((l.image.as_str(), l.meta.map.as_deref()), ("q1.jpg", Some("lund")));
     // 1e400 overflows f64: serde_json refuses it rather than producing infinity.
     assert!(parse(r#"{"gps":{"latitude":1e400,"longitude":0}}"#).is_err());
 }
