@@ -157,6 +157,15 @@ pub fn run(a: MatchingBenchArgs) -> anyhow::Result<()> {
         println!("  CPU time per call (all threads, /proc/self/stat): {c:.1} ms  (on a busy machine wall time overstates; CPU/threads is the quiet-machine estimate)");
     }
     println!("  load average at start: {}", std::fs::read_to_string("/proc/loadavg").unwrap_or_default().trim());
+    // Split: the product alone, same tiles and threads.
+    let mut prod = Vec::with_capacity(times.len());
+    for _ in 0..times.len() {
+        let t = Instant::now();
+        std::hint::black_box(super::dual_softmax::correlation_only(&query, &points, &params)?);
+        prod.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    prod.sort_by(f64::total_cmp);
+    println!("  product alone ms: min {:.2}  p50 {:.2}  (the rest of the p50 is dual-softmax sweeps, MNN and threading)", prod[0], percentile(&prod, 0.5));
     let flops = 2.0 * m as f64 * points.len() as f64 * DESCRIPTOR_DIM as f64;
     println!("  product: {:.2} GFLOP per call, {:.1} GFLOP/s at p50 (both passes counted once)", flops / 1e9, flops / 1e6 / percentile(&times, 0.5));
     let r = last.unwrap_or_default();

@@ -397,3 +397,42 @@ fn pass2(q: &[f32], corr: &Correlator, p: usize, rows: &[u32], log_col: &[f32], 
     }
     out
 }
+
+/// Benchmark aid: runs only the tiled correlation product (same threads, tiles and product as
+/// `match_descriptors`, no softmax), so the bench can split the time. Returns a checksum.
+#[doc(hidden)]
+pub fn correlation_only(query: &[f32], points: &PointDescriptors, params: &DualSoftmaxParams) -> Result<f32, MatchError> {
+    let tau = params.temperature;
+    let q = normalised_rows(query, "query descriptors", 1.0 / tau)?;
+    let (m, p) = (q.len() / DESCRIPTOR_DIM, points.len());
+    if m == 0 || p == 0 {
+        return Ok(0.0);
+    }
+    let block = params.row_block.clamp(1, 4096).min((1usize << 22) / p.max(1)).max(bf16::QUAD);
+    let threads = effective_threads(params.threads, m, block);
+    let corr = match (points.effective_product(params.product), &points.bf16, &points.int8) {
+        (Product::Bf16, Some(b), _) => Correlator::Bf16(b),
+        (Product::Int8, _, Some(b)) => Correlator::Int8(b),
+        _ => Correlator::F32(points.data_t.as_slice()),
+    };
+    let corr = &corr;
+    let rows_per_thread = m.div_ceil(threads).div_ceil(block) * block;
+    let sums: Vec<f32> = std::thread::scope(|s| {
+        let handles: Vec<_> = q
+            .chunks(rows_per_thread * DESCRIPTOR_DIM)
+            .map(|qt| {
+                s.spawn(move || {
+                    let (mut tile, mut scratch) = (corr.tile(block, p), Scratch::default());
+                    let mut acc = 0.0f32;
+                    for qb in qt.chunks(block * DESCRIPTOR_DIM) {
+                        corr.run(qb, p, &mut tile, &mut scratch);
+                        acc += tile[0];
+                    }
+                    acc
+                })
+            })
+            .collect();
+        handles.into_iter().map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e))).collect()
+    });
+    Ok(sums.iter().sum())
+}

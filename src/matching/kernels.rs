@@ -164,10 +164,65 @@ dispatch!(
 );
 
 
-dispatch!(
-    /// Column argmax update plus the kept columns (c_j ≥ thr); false when more than `cap`.
-    col_argmax_collect => col_argmax_collect_body(c: &[f32], lr: f32, row: u32, best: &mut [f32], arg: &mut [u32], thr: f32, cap: usize, out: &mut Vec<(u32, f32)>) -> bool
-);
+/// Column argmax update plus the kept columns (c_j ≥ thr); false when more than `cap`.
+/// LLVM does not vectorise the portable body (mixed-type selects plus the rare push), so the
+/// AVX-512 path uses explicit mask compares and masked stores.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn col_argmax_collect(c: &[f32], lr: f32, row: u32, best: &mut [f32], arg: &mut [u32], thr: f32, cap: usize, out: &mut Vec<(u32, f32)>) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx512f") {
+        // SAFETY: AVX-512F is present (checked above).
+        return unsafe { col_argmax_collect_avx512(c, lr, row, best, arg, thr, cap, out) };
+    }
+    col_argmax_collect_body(c, lr, row, best, arg, thr, cap, out)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[allow(clippy::too_many_arguments)]
+fn col_argmax_collect_avx512(c: &[f32], lr: f32, row: u32, best: &mut [f32], arg: &mut [u32], thr: f32, cap: usize, out: &mut Vec<(u32, f32)>) -> bool {
+    use std::arch::x86_64::*;
+    let n = c.len();
+    assert!(best.len() >= n && arg.len() >= n);
+    let start = out.len();
+    let mut complete = true;
+    let (lrv, rowv, thrv) = (_mm512_set1_ps(lr), _mm512_set1_epi32(row as i32), _mm512_set1_ps(thr));
+    let (cp, bp, ap) = (c.as_ptr(), best.as_mut_ptr(), arg.as_mut_ptr() as *mut i32);
+    let mut j = 0;
+    while j + LANES <= n {
+        // SAFETY: j + 16 ≤ n ≤ len of c, best and arg (asserted above).
+        unsafe {
+            let cv = _mm512_loadu_ps(cp.add(j));
+            let v = _mm512_sub_ps(_mm512_add_ps(cv, cv), lrv);
+            let b = _mm512_loadu_ps(bp.add(j));
+            let better = _mm512_cmp_ps_mask::<_CMP_GT_OQ>(v, b);
+            _mm512_mask_storeu_ps(bp.add(j), better, v);
+            _mm512_mask_storeu_epi32(ap.add(j), better, rowv);
+            let mut hits = _mm512_cmp_ps_mask::<_CMP_GE_OQ>(cv, thrv);
+            if hits != 0 && complete {
+                while hits != 0 {
+                    let l = hits.trailing_zeros() as usize;
+                    out.push(((j + l) as u32, *cp.add(j + l)));
+                    hits &= hits - 1;
+                }
+                complete = out.len() - start <= cap;
+            }
+        }
+        j += LANES;
+    }
+    for jj in j..n {
+        let v = 2.0 * c[jj] - lr;
+        if v > best[jj] {
+            best[jj] = v;
+            arg[jj] = row;
+        }
+        if complete && c[jj] >= thr {
+            out.push((jj as u32, c[jj]));
+            complete = out.len() - start <= cap;
+        }
+    }
+    complete
+}
 dispatch!(
     /// argmax_j (2·c_j - lc_j).
     row_argmax => row_argmax_body(c: &[f32], lc: &[f32]) -> (usize, f32)
