@@ -6,6 +6,8 @@
 pub mod cli;
 pub mod geodesy;
 pub mod localizer;
+pub mod matching;
 pub mod pose;
 pub mod retrieval;
+pub mod sensor;
 pub mod server;
