@@ -1,0 +1,154 @@
+//! Upright 2-point absolute pose for a known vertical direction (Kukelova, Bujnak & Pajdla,
+//! "Closed-form solutions to minimal absolute pose problems with known vertical direction",
+//! ACCV 2010).
+//!
+//! Both frames are first rotated so that gravity is the +y axis (as PoseLib does); the remaining
+//! rotation is then about y: R = [[c, 0, s], [0, 1, 0], [−s, 0, c]]. Each correspondence gives two
+//! linear equations xᵢ × (R·Xᵢ + t) = 0 in (t, c, s); four equations leave a one-parameter
+//! family, and c² + s² = 1 selects up to two poses.
+
+use nalgebra::{Matrix3, Matrix4, Vector3, Vector4};
+
+use super::RtPose;
+
+/// Row of the linear system: coefficients of (t1, t2, t3, c, s) and the constant.
+type Row = [f64; 6];
+
+/// Coefficients of the camera-frame point P = R·X + t, one row per component.
+fn point_rows(xw: &Vector3<f64>) -> [Row; 3] {
+    [
+        [1.0, 0.0, 0.0, xw.x, xw.z, 0.0],
+        [0.0, 1.0, 0.0, 0.0, 0.0, xw.y],
+        [0.0, 0.0, 1.0, xw.z, -xw.x, 0.0],
+    ]
+}
+
+fn cross_row(xj: f64, pk: &Row, xk: f64, pj: &Row) -> Row {
+    let mut r = [0.0; 6];
+    for i in 0..6 {
+        r[i] = xj * pk[i] - xk * pj[i];
+    }
+    r
+}
+
+/// The two best-conditioned rows of x × P = 0 (those containing x's largest component).
+fn equations(x: &Vector3<f64>, xw: &Vector3<f64>) -> [Row; 2] {
+    let p = point_rows(xw);
+    let m = x.iamax();
+    let (o1, o2) = ((m + 1) % 3, (m + 2) % 3);
+    [cross_row(x[m], &p[o1], x[o1], &p[m]), cross_row(x[m], &p[o2], x[o2], &p[m])]
+}
+
+/// Solves the 4×4 block for the four unknowns other than `free` as affine functions of `free`.
+fn solve_affine(rows: &[Row; 4], free: usize) -> Option<(Vector4<f64>, Vector4<f64>, f64)> {
+    let cols: [usize; 4] = if free == 4 { [0, 1, 2, 3] } else { [0, 1, 2, 4] };
+    let a = Matrix4::from_fn(|i, j| rows[i][cols[j]]);
+    let det = a.determinant();
+    let inv = a.try_inverse()?;
+    let m0 = Vector4::from_fn(|i, _| rows[i][5]);
+    let mf = Vector4::from_fn(|i, _| rows[i][free]);
+    Some((-(inv * m0), -(inv * mf), det.abs()))
+}
+
+/// Upright poses (R about y, t) for bearings `x` and world points `xw`, both already expressed
+/// in gravity-aligned frames (gravity = +y). Appends to `out` (cleared first).
+pub fn up2p_upright(x: [&Vector3<f64>; 2], xw: [&Vector3<f64>; 2], out: &mut Vec<RtPose>) {
+    out.clear();
+    let e0 = equations(x[0], xw[0]);
+    let e1 = equations(x[1], xw[1]);
+    let rows = [e0[0], e0[1], e1[0], e1[1]];
+    // Pick the better conditioned of the two eliminations (free s, or free c).
+    let a = solve_affine(&rows, 4);
+    let b = solve_affine(&rows, 3);
+    let (sol, free_is_s) = match (a, b) {
+        (Some(a), Some(b)) => {
+            if a.2 >= b.2 {
+                (a, true)
+            } else {
+                (b, false)
+            }
+        }
+        (Some(a), None) => (a, true),
+        (None, Some(b)) => (b, false),
+        (None, None) => return,
+    };
+    let (u, v, det) = sol;
+    let scale: f64 = rows.iter().map(|r| r[..5].iter().map(|c| c * c).sum::<f64>().sqrt()).product();
+    if !(det > 1e-12 * scale) {
+        return;
+    }
+    // other = u[3] + v[3]·free,  other² + free² = 1
+    let qa = 1.0 + v[3] * v[3];
+    let qb = 2.0 * u[3] * v[3];
+    let qc = u[3] * u[3] - 1.0;
+    let disc = qb * qb - 4.0 * qa * qc;
+    if !(disc >= 0.0) {
+        return;
+    }
+    let sq = disc.sqrt();
+    let roots = [(-qb + sq) / (2.0 * qa), (-qb - sq) / (2.0 * qa)];
+    let n = if sq == 0.0 { 1 } else { 2 };
+    for &f in &roots[..n] {
+        let other = u[3] + v[3] * f;
+        let (c, s) = if free_is_s { (other, f) } else { (f, other) };
+        let t = Vector3::new(u[0] + v[0] * f, u[1] + v[1] * f, u[2] + v[2] * f);
+        // c² + s² = 1 holds up to rounding; renormalize to stay exactly on SO(2).
+        let norm = (c * c + s * s).sqrt();
+        let (c, s) = (c / norm, s / norm);
+        let r = Matrix3::new(c, 0.0, s, 0.0, 1.0, 0.0, -s, 0.0, c);
+        if t.iter().all(|v| v.is_finite()) && c.is_finite() && s.is_finite() {
+            out.push(RtPose { r, t });
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::pose::rotation::exp_so3;
+    use rand::{Rng, SeedableRng};
+
+    #[test]
+    fn true_pose_is_among_roots() {
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(11);
+        let mut out = Vec::new();
+        let trials = 2000;
+        let mut found = 0;
+        for _ in 0..trials {
+            let theta: f64 = rng.random_range(-3.1..3.1);
+            let r = exp_so3(&Vector3::new(0.0, theta, 0.0));
+            let t = Vector3::new(rng.random_range(-5.0..5.0), rng.random_range(-2.0..2.0), rng.random_range(-5.0..5.0));
+            let mut b = Vec::new();
+            let mut xw = Vec::new();
+            for _ in 0..2 {
+                let pc = Vector3::new(rng.random_range(-3.0..3.0), rng.random_range(-3.0..3.0), rng.random_range(2.0..20.0));
+                xw.push(r.transpose() * (pc - t));
+                b.push(pc.normalize());
+            }
+            up2p_upright([&b[0], &b[1]], [&xw[0], &xw[1]], &mut out);
+            assert!(out.len() <= 2);
+            for s in &out {
+                for i in 0..2 {
+                    let p = s.r * xw[i] + s.t;
+                    assert!(p.cross(&b[i]).norm() < 1e-6 * p.norm());
+                }
+            }
+            if out.iter().any(|s| (s.r - r).norm() < 1e-6 && (s.t - t).norm() < 1e-6) {
+                found += 1;
+            }
+        }
+        assert!(found as f64 >= 0.999 * trials as f64, "found {found}/{trials}");
+    }
+
+    #[test]
+    fn degenerate_samples_give_no_solution() {
+        let mut out = Vec::new();
+        let b = Vector3::new(0.1, 0.2, 1.0).normalize();
+        let xw = Vector3::new(1.0, 2.0, 3.0);
+        up2p_upright([&b, &b], [&xw, &xw], &mut out);
+        assert!(out.is_empty());
+        let nan = Vector3::new(f64::NAN, 0.0, 1.0);
+        up2p_upright([&nan, &b], [&xw, &(xw * 2.0)], &mut out);
+        assert!(out.is_empty());
+    }
+}
