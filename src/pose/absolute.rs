@@ -84,7 +84,7 @@ impl Default for AbsolutePoseOptions {
             max_reproj_error_px: 12.0,
             gravity_threshold_deg: 2.0,
             ransac: RansacOptions::default(),
-            lo_max_iterations: 10,
+            lo_max_iterations: 5,
             refine: RefineOptions { loss: RobustLoss::Cauchy(6.0), ..Default::default() },
         }
     }
@@ -336,19 +336,28 @@ impl RansacProblem for AbsolutePoseProblem<'_> {
     }
 
     fn local_optimize(&mut self, m: &RtPose) -> Option<RtPose> {
+        // Re-collect the inliers after each LM run so that the set can grow (a hypothesis from
+        // a noisy sample or a noisy gravity prior starts with only part of the inliers).
         let mut idx = std::mem::take(&mut self.scratch_idx);
-        self.inlier_indices(m, &mut idx);
-        let out = if idx.len() > self.mode.sample_size() {
-            let data = PoseData { xn: self.xn, xw: self.xw, fx: self.fx, fy: self.fy };
-            let g = if self.mode.uses_gravity() { self.gravity.as_ref() } else { None };
-            Some(refine_pose(&data, &idx, m, g, &self.lo_opts).pose)
-        } else {
-            None
-        };
+        let data = PoseData { xn: self.xn, xw: self.xw, fx: self.fx, fy: self.fy };
+        let g = if self.mode.uses_gravity() { self.gravity.as_ref() } else { None };
+        let mut cur = *m;
+        let mut prev = 0;
+        for _ in 0..LO_ROUNDS {
+            self.inlier_indices(&cur, &mut idx);
+            if idx.len() <= prev.max(self.mode.sample_size()) {
+                break;
+            }
+            prev = idx.len();
+            cur = refine_pose(&data, &idx, &cur, g, &self.lo_opts).pose;
+        }
         self.scratch_idx = idx;
-        out
+        (prev > 0).then_some(cur)
     }
 }
+
+/// Rounds of (collect inliers, LM) in one local optimisation.
+const LO_ROUNDS: usize = 4;
 
 fn validate(
     points2d: &[Vector2<f64>],

@@ -130,6 +130,8 @@ pub struct PnpRecord {
     pub inliers: usize,
     pub trials: usize,
     pub gravity_rejected: usize,
+    pub local_optimizations: usize,
+    pub refine_iterations: usize,
     pub success: bool,
     pub error: Option<String>,
 }
@@ -206,6 +208,8 @@ pub fn run_pnp_bench(cfg: &PnpBenchConfig) -> Result<Vec<PnpRecord>> {
                         inliers: r.stats.num_inliers,
                         trials: r.stats.trials,
                         gravity_rejected: r.stats.gravity_rejected,
+                        local_optimizations: r.stats.local_optimizations,
+                        refine_iterations: r.stats.refine_iterations,
                         success: rot < SUCCESS_ROT_DEG && pos < SUCCESS_POS_M,
                         error: None,
                     }
@@ -221,6 +225,8 @@ pub fn run_pnp_bench(cfg: &PnpBenchConfig) -> Result<Vec<PnpRecord>> {
                     inliers: 0,
                     trials: 0,
                     gravity_rejected: 0,
+                    local_optimizations: 0,
+                    refine_iterations: 0,
                     success: false,
                     error: Some(err.to_string()),
                 },

@@ -115,6 +115,9 @@ pub struct RefineResult {
 /// would push inliers behind the camera).
 const BEHIND_S: f64 = 1e6;
 
+/// Relative cost decrease below which LM stops.
+const REL_COST_TOL: f64 = 1e-9;
+
 /// Pixel residual and the rows a = ∂r/∂p · R of one correspondence, or `None` if behind.
 #[inline]
 fn residual(data: &PoseData, i: usize, r: &Matrix3<f64>, c: &Vector3<f64>) -> Option<(f64, f64, Vector3<f64>, Vector3<f64>, Vector3<f64>)> {
@@ -233,50 +236,52 @@ pub fn refine_pose(data: &PoseData, idx: &[usize], init: &RtPose, gravity: Optio
     if !cur.is_finite() {
         return RefineResult { pose: *init, iterations, initial_cost, final_cost: cur };
     }
+    let (mut h, mut g, _, _) = normal_equations(data, idx, &r, &c, gravity, Some(opts.loss));
     while iterations < opts.max_iterations {
         iterations += 1;
-        let (h, g, _, _) = normal_equations(data, idx, &r, &c, gravity, Some(opts.loss));
         if g.amax() < opts.gradient_tol {
             break;
         }
-        let mut accepted = false;
-        // Retry with larger damping until the cost drops (bounded so that it always ends).
-        for _ in 0..10 {
-            let mut hd = h;
-            for k in 0..6 {
-                hd[(k, k)] += lambda * h[(k, k)].max(1e-12);
-            }
-            let Some(ch) = hd.cholesky() else {
-                lambda *= 10.0;
-                continue;
-            };
-            let step = -ch.solve(&g);
-            if !step.iter().all(|v| v.is_finite()) {
-                lambda *= 10.0;
-                continue;
-            }
-            let (r2, c2) = apply_step(&r, &c, &step);
-            let new = cost(data, idx, &r2, &c2, gravity, opts.loss);
-            if new < cur {
-                let rel = (cur - new) / cur.max(1e-300);
-                r = r2;
-                c = c2;
-                cur = new;
-                lambda = (lambda * 0.1).max(1e-12);
-                accepted = true;
-                if step.norm() < opts.step_tol || rel < 1e-12 {
-                    iterations = opts.max_iterations; // converged
-                }
+        let mut hd = h;
+        for k in 0..6 {
+            hd[(k, k)] += lambda * h[(k, k)].max(1e-12);
+        }
+        let step = match hd.cholesky() {
+            Some(ch) => -ch.solve(&g),
+            None => Vector6::repeat(f64::NAN),
+        };
+        if !step.iter().all(|v| v.is_finite()) {
+            lambda *= 10.0;
+            if lambda > 1e12 {
                 break;
             }
-            lambda *= 10.0;
+            continue;
         }
-        if !accepted {
+        if step.norm() < opts.step_tol {
             break;
+        }
+        let (r2, c2) = apply_step(&r, &c, &step);
+        let new = cost(data, idx, &r2, &c2, gravity, opts.loss);
+        if new < cur {
+            let rel = (cur - new) / cur.max(1e-300);
+            r = r2;
+            c = c2;
+            cur = new;
+            lambda = (lambda * 0.1).max(1e-12);
+            // Converged: the remaining decrease is negligible (the cost falls quadratically).
+            if rel < REL_COST_TOL {
+                break;
+            }
+            (h, g, _, _) = normal_equations(data, idx, &r, &c, gravity, Some(opts.loss));
+        } else {
+            lambda *= 10.0;
+            if lambda > 1e12 {
+                break;
+            }
         }
     }
     let t = -(r * c);
-    RefineResult { pose: RtPose { r, t }, iterations: iterations.min(opts.max_iterations), initial_cost, final_cost: cur }
+    RefineResult { pose: RtPose { r, t }, iterations, initial_cost, final_cost: cur }
 }
 
 /// Covariance of (ω, C) (see the module docs) at `pose`: (JᵀJ/σ̂² + J_gᵀJ_g)⁻¹, with σ̂² the
