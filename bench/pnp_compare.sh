@@ -1,0 +1,31 @@
+#!/usr/bin/env bash
+# Generates the standard PnP problem set, runs the peers (bench_peers.py: PoseLib with
+# min_iterations=0 and with its defaults, pycolmap, OpenCV USAC) and `sensloc bench pnp` on it,
+# and writes the side-by-side table to bench/pnp_results.md.
+#
+# Environment: SHARED (folder with gen_pnp.py and bench_peers.py, default ../shared/bench/pnp),
+# PY (Python with poselib/pycolmap/opencv, default .venv/bin/python), REPEATS (default 3),
+# SKIP_PEERS=1 to reuse bench/out/peers/peers.csv from an earlier run.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+SHARED=${SHARED:-../shared/bench/pnp}
+PY=${PY:-.venv/bin/python}
+REPEATS=${REPEATS:-3}
+OUT=bench/out
+DATA=$OUT/pnp_std
+mkdir -p "$OUT/peers"
+
+if [ ! -f "$DATA/manifest.json" ]; then
+  python3 "$SHARED/gen_pnp.py" --out "$DATA"
+fi
+if [ "${SKIP_PEERS:-0}" != 1 ]; then
+  "$PY" "$SHARED/bench_peers.py" --data "$DATA" --repeats "$REPEATS" \
+    --methods poselib_min0,poselib,pycolmap,cv2_usac \
+    --out-csv "$OUT/peers/peers.csv" --out-md "$OUT/peers/peers.md" > "$OUT/peers/log.txt"
+fi
+cargo build --release --quiet
+./target/release/sensloc bench pnp --problems "$DATA" --mode all --repeats "$REPEATS" \
+  --json "$OUT/sensloc_pnp.json" > "$OUT/sensloc_pnp.md"
+NOTES="Machine: $(nproc) cores, $(uname -m), $(date -u +%Y-%m-%dT%H:%MZ); sensloc $(git rev-parse --short HEAD); peers from bench_peers.py (poselib $("$PY" -c 'import poselib; print(poselib.__version__)'), opencv $("$PY" -c 'import cv2; print(cv2.__version__)'))."
+"$PY" bench/pnp_compare.py --peers "$OUT/peers/peers.csv" --ours "$OUT/sensloc_pnp.json" --notes "$NOTES" \
+  | tee bench/pnp_results.md
