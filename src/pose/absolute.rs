@@ -73,6 +73,11 @@ pub struct AbsolutePoseOptions {
     pub ransac: RansacOptions,
     /// LM iterations of each local optimisation (truncated loss at the threshold).
     pub lo_max_iterations: usize,
+    /// up2p scores hypotheses with a threshold this many times τ: its hypotheses inherit the
+    /// gravity sensor's error (0.5° is ~5–13 px at f = 600–1500), so a correct sample can
+    /// explain few points at τ and would never reach local optimisation. Inliers, LO's last
+    /// rounds and the result use τ.
+    pub up2p_score_factor: f64,
     /// Final refinement on the inliers (the loss scale is in pixels).
     pub refine: RefineOptions,
 }
@@ -85,6 +90,7 @@ impl Default for AbsolutePoseOptions {
             gravity_threshold_deg: 2.0,
             ransac: RansacOptions::default(),
             lo_max_iterations: 5,
+            up2p_score_factor: 2.0,
             refine: RefineOptions { loss: RobustLoss::Cauchy(6.0), ..Default::default() },
         }
     }
@@ -200,6 +206,8 @@ struct AbsolutePoseProblem<'a> {
     fx: f64,
     fy: f64,
     thr2: f64,
+    /// Squared threshold of the MSAC score (τ, or wider for up2p; see the options).
+    score_thr2: f64,
     gravity: Option<GravityPrior>,
     cos_gravity_thr: f64,
     lo_opts: RefineOptions,
@@ -236,9 +244,14 @@ impl AbsolutePoseProblem<'_> {
     }
 
     fn inlier_indices(&self, m: &RtPose, out: &mut Vec<usize>) {
+        self.inlier_indices_at(m, self.thr2, out)
+    }
+
+    /// Indices with squared error below `thr2` (px²).
+    fn inlier_indices_at(&self, m: &RtPose, thr2: f64, out: &mut Vec<usize>) {
         out.clear();
         let (r, t) = self.model_f32(m);
-        let (fx2, fy2, thr2) = ((self.fx * self.fx) as f32, (self.fy * self.fy) as f32, self.thr2 as f32);
+        let (fx2, fy2, thr2) = ((self.fx * self.fx) as f32, (self.fy * self.fy) as f32, thr2 as f32);
         for i in 0..self.sx.len() {
             let (e2, ok) = Self::err2(&r, &t, fx2, fy2, self.sx[i], self.sy[i], self.sz[i], self.su[i], self.sv[i]);
             if ok && e2 < thr2 {
@@ -295,7 +308,7 @@ impl RansacProblem for AbsolutePoseProblem<'_> {
 
     fn score(&self, m: &RtPose, bound: f64) -> Option<f64> {
         let (r, t) = self.model_f32(m);
-        let (fx2, fy2, thr2) = ((self.fx * self.fx) as f32, (self.fy * self.fy) as f32, self.thr2 as f32);
+        let (fx2, fy2, thr2) = ((self.fx * self.fx) as f32, (self.fy * self.fy) as f32, self.score_thr2 as f32);
         const BLOCK: usize = 128;
         let n = self.sx.len();
         let mut total = 0.0f64;
@@ -336,28 +349,34 @@ impl RansacProblem for AbsolutePoseProblem<'_> {
     }
 
     fn local_optimize(&mut self, m: &RtPose) -> Option<RtPose> {
-        // Re-collect the inliers after each LM run so that the set can grow (a hypothesis from
-        // a noisy sample or a noisy gravity prior starts with only part of the inliers).
+        // LO+ (Lebeda et al., BMVC 2012): collect inliers at a threshold shrinking from 3τ to τ,
+        // refine on them, re-collect. A hypothesis from a noisy sample (or a noisy gravity
+        // prior for up2p) may explain only a few inliers at τ but most of them at 3τ. The
+        // result is kept by the loop only if its truncated score at τ is better.
         let mut idx = std::mem::take(&mut self.scratch_idx);
         let data = PoseData { xn: self.xn, xw: self.xw, fx: self.fx, fy: self.fy };
         let g = if self.mode.uses_gravity() { self.gravity.as_ref() } else { None };
+        let thr = self.thr2.sqrt();
         let mut cur = *m;
         let mut prev = 0;
-        for _ in 0..LO_ROUNDS {
-            self.inlier_indices(&cur, &mut idx);
-            if idx.len() <= prev.max(self.mode.sample_size()) {
+        let mut refined = false;
+        for &k in LO_THRESHOLD_FACTORS.iter() {
+            self.inlier_indices_at(&cur, k * k * self.thr2, &mut idx);
+            if idx.len() <= self.mode.sample_size() || (k == 1.0 && idx.len() <= prev && refined) {
                 break;
             }
             prev = idx.len();
-            cur = refine_pose(&data, &idx, &cur, g, &self.lo_opts).pose;
+            let opts = RefineOptions { loss: RobustLoss::Truncated(k * thr), ..self.lo_opts.clone() };
+            cur = refine_pose(&data, &idx, &cur, g, &opts).pose;
+            refined = true;
         }
         self.scratch_idx = idx;
-        (prev > 0).then_some(cur)
+        refined.then_some(cur)
     }
 }
 
-/// Rounds of (collect inliers, LM) in one local optimisation.
-const LO_ROUNDS: usize = 4;
+/// Inlier-threshold factors of the LO rounds (the final ones repeat while the set grows).
+const LO_THRESHOLD_FACTORS: [f64; 5] = [3.0, 2.0, 1.0, 1.0, 1.0];
 
 fn validate(
     points2d: &[Vector2<f64>],
@@ -385,6 +404,9 @@ fn validate(
             "trials must satisfy 0 ≤ min ({}) ≤ max ({}) and max > 0",
             ro.min_trials, ro.max_trials
         )));
+    }
+    if !(opts.up2p_score_factor.is_finite() && opts.up2p_score_factor >= 1.0) {
+        return Err(PoseError::InvalidOptions(format!("up2p_score_factor {} must be ≥ 1", opts.up2p_score_factor)));
     }
     if !(ro.dyn_trials_mult.is_finite() && ro.dyn_trials_mult > 0.0) {
         return Err(PoseError::InvalidOptions(format!("dyn_trials_mult {} must be positive", ro.dyn_trials_mult)));
@@ -484,6 +506,7 @@ pub fn estimate_absolute_pose(
         fx,
         fy,
         thr2: thr * thr,
+        score_thr2: if opts.mode == PoseMode::Up2p { (opts.up2p_score_factor * thr).powi(2) } else { thr * thr },
         gravity,
         cos_gravity_thr: opts.gravity_threshold_deg.to_radians().cos(),
         lo_opts: RefineOptions { loss: RobustLoss::Truncated(thr), max_iterations: opts.lo_max_iterations, ..opts.refine.clone() },
@@ -504,16 +527,18 @@ pub fn estimate_absolute_pose(
     let best_score = problem.score(&best, f64::INFINITY).unwrap_or(f64::INFINITY);
     let refined_score = problem.score(&refined.pose, f64::INFINITY).unwrap_or(f64::INFINITY);
     let pose = if refined_score <= best_score * 1.01 { refined.pose } else { best };
-    let score = refined_score.min(best_score);
 
     // Inliers, errors and covariance at the final pose (f64).
     let mut inliers = vec![false; n];
     let mut errs = Vec::with_capacity(n);
     idx.clear();
+    let mut score = 0.0;
     for i in 0..n {
         let p = pose.r * points3d[i] + pose.t;
+        score += thr * thr;
         if p.z > 1e-9 {
             let e = Vector2::new(fx * (p.x / p.z - xn[i].x), fy * (p.y / p.z - xn[i].y)).norm();
+            score += (e * e).min(thr * thr) - thr * thr;
             if e < thr {
                 inliers[i] = true;
                 errs.push(e);
