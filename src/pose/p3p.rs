@@ -268,6 +268,60 @@ mod tests {
         assert!(found as f64 >= 0.999 * trials as f64, "found {found}/{trials}");
     }
 
+    /// Independent root count: parametrise by λ1; constraints (A) and (B) give λ2 and λ3 on
+    /// two branches each, and the roots of (C) along each branch are the solutions.
+    fn brute_force_depths(b: &[Vector3<f64>], xw: &[Vector3<f64>]) -> Vec<[f64; 3]> {
+        let (a12, a13, a23) = ((xw[0] - xw[1]).norm_squared(), (xw[0] - xw[2]).norm_squared(), (xw[1] - xw[2]).norm_squared());
+        let (b12, b13, b23) = (b[0].dot(&b[1]), b[0].dot(&b[2]), b[1].dot(&b[2]));
+        let l1max = (a12 / (1.0 - b12 * b12)).sqrt().min((a13 / (1.0 - b13 * b13)).sqrt());
+        let branch = |l1: f64, bij: f64, aij: f64, sign: f64| l1 * bij + sign * (l1 * l1 * (bij * bij - 1.0) + aij).max(0.0).sqrt();
+        let mut roots = Vec::new();
+        for s2 in [-1.0, 1.0] {
+            for s3 in [-1.0, 1.0] {
+                let f = |l1: f64| {
+                    let (l2, l3) = (branch(l1, b12, a12, s2), branch(l1, b13, a13, s3));
+                    (l2 * l2 + l3 * l3 - 2.0 * b23 * l2 * l3 - a23, l2, l3)
+                };
+                let steps = 60_000;
+                let mut prev = f(1e-9 * l1max);
+                for k in 1..=steps {
+                    let l1 = l1max * k as f64 / steps as f64;
+                    let cur = f(l1);
+                    if prev.0.signum() != cur.0.signum() && cur.1 > 0.0 && cur.2 > 0.0 {
+                        roots.push([l1, cur.1, cur.2]);
+                    }
+                    prev = cur;
+                }
+            }
+        }
+        roots
+    }
+
+    #[test]
+    fn every_real_root_is_found() {
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(5);
+        let mut out = Vec::new();
+        let mut checked = 0;
+        for _ in 0..60 {
+            let pose = random_pose(&mut rng);
+            let (b, xw) = random_scene(&mut rng, &pose, 3);
+            let roots = brute_force_depths(&b, &xw);
+            // Skip draws with nearly coincident roots (a grid cannot separate them).
+            let min_gap = roots.iter().enumerate().flat_map(|(i, r)| roots[i + 1..].iter().map(move |q| (r[0] - q[0]).abs())).fold(f64::INFINITY, f64::min);
+            if min_gap < 1e-3 {
+                continue;
+            }
+            p3p_lambda_twist([&b[0], &b[1], &b[2]], [&xw[0], &xw[1], &xw[2]], &mut out);
+            assert_eq!(out.len(), roots.len(), "roots {roots:?}");
+            for r in &roots {
+                let hit = out.iter().any(|s| ((s.r * xw[0] + s.t).norm() - r[0]).abs() < 1e-3 * r[0].max(1.0));
+                assert!(hit, "root λ1 = {} not found", r[0]);
+            }
+            checked += 1;
+        }
+        assert!(checked >= 40, "only {checked} draws checked");
+    }
+
     #[test]
     fn degenerate_samples_give_no_solution() {
         let mut out = Vec::new();

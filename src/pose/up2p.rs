@@ -140,6 +140,48 @@ mod tests {
         assert!(found as f64 >= 0.999 * trials as f64, "found {found}/{trials}");
     }
 
+    /// Independent root count: for a fixed θ the four equations are linear in t, and they are
+    /// consistent exactly where det[A_t | A_c·c + A_s·s + b] = 0; scan θ for sign changes.
+    #[test]
+    fn every_real_root_is_found() {
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(13);
+        let mut out = Vec::new();
+        for _ in 0..200 {
+            let mut b = Vec::new();
+            let mut xw = Vec::new();
+            for _ in 0..2 {
+                b.push(Vector3::new(rng.random_range(-0.5..0.5), rng.random_range(-0.5..0.5), 1.0).normalize());
+                xw.push(Vector3::new(rng.random_range(-9.0..9.0), rng.random_range(-3.0..3.0), rng.random_range(-9.0..9.0)));
+            }
+            let e0 = equations(&b[0], &xw[0]);
+            let e1 = equations(&b[1], &xw[1]);
+            let rows = [e0[0], e0[1], e1[0], e1[1]];
+            let det = |th: f64| {
+                let (s, c) = th.sin_cos();
+                Matrix4::from_fn(|i, j| if j < 3 { rows[i][j] } else { rows[i][3] * c + rows[i][4] * s + rows[i][5] }).determinant()
+            };
+            let steps = 20_000;
+            let mut roots = Vec::new();
+            let mut prev = det(-std::f64::consts::PI);
+            for k in 1..=steps {
+                let th = -std::f64::consts::PI + 2.0 * std::f64::consts::PI * k as f64 / steps as f64;
+                let cur = det(th);
+                if prev.signum() != cur.signum() {
+                    roots.push(th);
+                }
+                prev = cur;
+            }
+            up2p_upright([&b[0], &b[1]], [&xw[0], &xw[1]], &mut out);
+            assert_eq!(out.len(), roots.len(), "roots {roots:?}");
+            for th in roots {
+                assert!(out.iter().any(|s| {
+                    let d = (s.r[(0, 2)].atan2(s.r[(0, 0)]) - th).abs();
+                    d.min(2.0 * std::f64::consts::PI - d) < 1e-3
+                }));
+            }
+        }
+    }
+
     #[test]
     fn degenerate_samples_give_no_solution() {
         let mut out = Vec::new();
