@@ -162,6 +162,7 @@ fn covariance_matches_monte_carlo() {
     let emp = centres.iter().map(|c| (c - mean).map(|v| v * v)).sum::<Vector3<f64>>() / (draws - 1) as f64;
     for k in 0..3 {
         let ratio = emp[k] / predicted[k];
+        eprintln!("covariance axis {k}: empirical/predicted = {ratio:.3}");
         assert!((0.5..2.0).contains(&ratio), "axis {k}: empirical {} predicted {}", emp[k], predicted[k]);
     }
 }
