@@ -3,10 +3,10 @@
 
 use nalgebra::{Matrix3, UnitQuaternion, Vector2, Vector3};
 use proptest::prelude::*;
-use rand::{Rng, SeedableRng};
-use rand_distr_free::normal;
 #[allow(unused_imports)]
 use rand::RngCore as _;
+use rand::{Rng, SeedableRng};
+use rand_distr_free::normal;
 use sensloc::pose::rotation::{exp_so3, rotation_angle_deg, WORLD_DOWN};
 use sensloc::pose::{
     estimate_absolute_pose, AbsolutePoseOptions, CamFromWorld, Camera, CameraModel, PoseError, PoseMode,
@@ -173,7 +173,9 @@ fn bad_input_is_a_typed_error() {
     let cam = &s.camera;
     let g = Some((s.gravity, 0.5));
     let opts = AbsolutePoseOptions::with_threshold(PoseMode::P3p, 4.0);
-    let est = |p2: &[Vector2<f64>], p3: &[Vector3<f64>], g, o: &AbsolutePoseOptions| estimate_absolute_pose(p2, p3, cam, g, o);
+    let est = |p2: &[Vector2<f64>], p3: &[Vector3<f64>], g, o: &AbsolutePoseOptions| {
+        estimate_absolute_pose(p2, p3, cam, g, o)
+    };
 
     let mut p2 = s.p2.clone();
     p2[7].x = f64::NAN;

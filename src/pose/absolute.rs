@@ -145,8 +145,7 @@ impl AbsolutePoseResult {
 
     /// 1-σ rotation uncertainty about each world axis, degrees.
     pub fn rotation_axis_std_deg(&self) -> Option<Vector3<f64>> {
-        self.covariance
-            .map(|c| Vector3::new(c[(0, 0)].sqrt(), c[(1, 1)].sqrt(), c[(2, 2)].sqrt()).map(f64::to_degrees))
+        self.covariance.map(|c| Vector3::new(c[(0, 0)].sqrt(), c[(1, 1)].sqrt(), c[(2, 2)].sqrt()).map(f64::to_degrees))
     }
 
     /// Overall 1-σ rotation uncertainty sqrt(tr Σ_ω), degrees.
@@ -170,7 +169,9 @@ pub enum PoseError {
     DegeneratePoints(&'static str),
     #[error("mode {mode} needs a gravity measurement; pass gravity_cam or use mode p3p")]
     GravityRequired { mode: &'static str },
-    #[error("gravity vector ({x}, {y}, {z}) is zero or not finite; expected a unit 'down' direction in the camera frame")]
+    #[error(
+        "gravity vector ({x}, {y}, {z}) is zero or not finite; expected a unit 'down' direction in the camera frame"
+    )]
     InvalidGravity { x: f64, y: f64, z: f64 },
     #[error("gravity accuracy {0} deg must be finite and positive")]
     InvalidGravitySigma(f64),
@@ -224,15 +225,22 @@ impl AbsolutePoseProblem<'_> {
         let r = &m.r;
         (
             [
-                r[(0, 0)] as f32, r[(0, 1)] as f32, r[(0, 2)] as f32,
-                r[(1, 0)] as f32, r[(1, 1)] as f32, r[(1, 2)] as f32,
-                r[(2, 0)] as f32, r[(2, 1)] as f32, r[(2, 2)] as f32,
+                r[(0, 0)] as f32,
+                r[(0, 1)] as f32,
+                r[(0, 2)] as f32,
+                r[(1, 0)] as f32,
+                r[(1, 1)] as f32,
+                r[(1, 2)] as f32,
+                r[(2, 0)] as f32,
+                r[(2, 1)] as f32,
+                r[(2, 2)] as f32,
             ],
             [t.x as f32, t.y as f32, t.z as f32],
         )
     }
 
     #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
     fn err2(r: &[f32; 9], t: &[f32; 3], fx2: f32, fy2: f32, x: f32, y: f32, z: f32, u: f32, v: f32) -> (f32, bool) {
         let px = r[0] * x + r[1] * y + r[2] * z + t[0];
         let py = r[3] * x + r[4] * y + r[5] * z + t[1];
@@ -509,7 +517,11 @@ pub fn estimate_absolute_pose(
         score_thr2: if opts.mode == PoseMode::Up2p { (opts.up2p_score_factor * thr).powi(2) } else { thr * thr },
         gravity,
         cos_gravity_thr: opts.gravity_threshold_deg.to_radians().cos(),
-        lo_opts: RefineOptions { loss: RobustLoss::Truncated(thr), max_iterations: opts.lo_max_iterations, ..opts.refine.clone() },
+        lo_opts: RefineOptions {
+            loss: RobustLoss::Truncated(thr),
+            max_iterations: opts.lo_max_iterations,
+            ..opts.refine.clone()
+        },
         scratch_idx: Vec::with_capacity(n),
     };
     let (best, rstats) = lo_ransac(&mut problem, &opts.ransac).ok_or(PoseError::NoPoseFound(0))?;

@@ -154,14 +154,19 @@ fn median(v: &mut [f64]) -> f64 {
     }
     v.sort_by(|a, b| a.total_cmp(b));
     let m = v.len();
-    if m % 2 == 1 { v[m / 2] } else { 0.5 * (v[m / 2 - 1] + v[m / 2]) }
+    if m % 2 == 1 {
+        v[m / 2]
+    } else {
+        0.5 * (v[m / 2 - 1] + v[m / 2])
+    }
 }
 
 /// Runs the benchmark (single-threaded) and returns one record per problem and mode.
 pub fn run_pnp_bench(cfg: &PnpBenchConfig) -> Result<Vec<PnpRecord>> {
     let mp = cfg.problems.join("manifest.json");
-    let manifest: Manifest = serde_json::from_slice(&std::fs::read(&mp).with_context(|| format!("reading {}", mp.display()))?)
-        .with_context(|| format!("parsing {}", mp.display()))?;
+    let manifest: Manifest =
+        serde_json::from_slice(&std::fs::read(&mp).with_context(|| format!("reading {}", mp.display()))?)
+            .with_context(|| format!("parsing {}", mp.display()))?;
     let entries: Vec<&ManifestEntry> =
         manifest.problems.iter().filter(|e| cfg.limit_per_config.is_none_or(|k| e.index < k)).collect();
     if entries.is_empty() {

@@ -264,7 +264,11 @@ impl Camera {
             }
             u -= step;
         }
-        if u.iter().all(|v| v.is_finite()) { u } else { d }
+        if u.iter().all(|v| v.is_finite()) {
+            u
+        } else {
+            d
+        }
     }
 
     /// Pixel → normalized ray `(x, y, 1)` in the camera frame (undistorted).

@@ -21,6 +21,9 @@
 //! - The RANSAC loop ([`ransac::lo_ransac`]) knows nothing about poses; the estimator
 //!   ([`absolute`]) implements [`ransac::RansacProblem`].
 
+// `!(x > a)` is deliberate throughout: it is also true for NaN, which must be rejected.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
 pub mod absolute;
 pub mod bench;
 pub mod camera;

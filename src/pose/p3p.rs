@@ -271,10 +271,13 @@ mod tests {
     /// Independent root count: parametrise by λ1; constraints (A) and (B) give λ2 and λ3 on
     /// two branches each, and the roots of (C) along each branch are the solutions.
     fn brute_force_depths(b: &[Vector3<f64>], xw: &[Vector3<f64>]) -> Vec<[f64; 3]> {
-        let (a12, a13, a23) = ((xw[0] - xw[1]).norm_squared(), (xw[0] - xw[2]).norm_squared(), (xw[1] - xw[2]).norm_squared());
+        let (a12, a13, a23) =
+            ((xw[0] - xw[1]).norm_squared(), (xw[0] - xw[2]).norm_squared(), (xw[1] - xw[2]).norm_squared());
         let (b12, b13, b23) = (b[0].dot(&b[1]), b[0].dot(&b[2]), b[1].dot(&b[2]));
         let l1max = (a12 / (1.0 - b12 * b12)).sqrt().min((a13 / (1.0 - b13 * b13)).sqrt());
-        let branch = |l1: f64, bij: f64, aij: f64, sign: f64| l1 * bij + sign * (l1 * l1 * (bij * bij - 1.0) + aij).max(0.0).sqrt();
+        let branch = |l1: f64, bij: f64, aij: f64, sign: f64| {
+            l1 * bij + sign * (l1 * l1 * (bij * bij - 1.0) + aij).max(0.0).sqrt()
+        };
         let mut roots = Vec::new();
         for s2 in [-1.0, 1.0] {
             for s3 in [-1.0, 1.0] {
@@ -307,7 +310,11 @@ mod tests {
             let (b, xw) = random_scene(&mut rng, &pose, 3);
             let roots = brute_force_depths(&b, &xw);
             // Skip draws with nearly coincident roots (a grid cannot separate them).
-            let min_gap = roots.iter().enumerate().flat_map(|(i, r)| roots[i + 1..].iter().map(move |q| (r[0] - q[0]).abs())).fold(f64::INFINITY, f64::min);
+            let min_gap = roots
+                .iter()
+                .enumerate()
+                .flat_map(|(i, r)| roots[i + 1..].iter().map(move |q| (r[0] - q[0]).abs()))
+                .fold(f64::INFINITY, f64::min);
             if min_gap < 1e-3 {
                 continue;
             }
@@ -325,7 +332,11 @@ mod tests {
     #[test]
     fn degenerate_samples_give_no_solution() {
         let mut out = Vec::new();
-        let b = [Vector3::new(0.0, 0.0, 1.0), Vector3::new(0.1, 0.0, 1.0).normalize(), Vector3::new(0.0, 0.1, 1.0).normalize()];
+        let b = [
+            Vector3::new(0.0, 0.0, 1.0),
+            Vector3::new(0.1, 0.0, 1.0).normalize(),
+            Vector3::new(0.0, 0.1, 1.0).normalize(),
+        ];
         // collinear world points
         let xw = [Vector3::new(0.0, 0.0, 5.0), Vector3::new(1.0, 0.0, 5.0), Vector3::new(2.0, 0.0, 5.0)];
         p3p_lambda_twist([&b[0], &b[1], &b[2]], [&xw[0], &xw[1], &xw[2]], &mut out);

@@ -76,7 +76,11 @@ pub fn dynamic_trials(inlier_ratio: f64, sample_size: usize, confidence: f64, mu
         return usize::MAX;
     }
     let k = mult * (1.0 - confidence).ln() / (1.0 - p_good).ln();
-    if k.is_finite() && k >= 0.0 { k.ceil().min(usize::MAX as f64 / 2.0) as usize } else { usize::MAX }
+    if k.is_finite() && k >= 0.0 {
+        k.ceil().min(usize::MAX as f64 / 2.0) as usize
+    } else {
+        usize::MAX
+    }
 }
 
 /// Uniform integer in [0, n) by Lemire's multiply-shift (bias below 2⁻³² for n < 2³²).

@@ -118,9 +118,12 @@ const BEHIND_S: f64 = 1e6;
 /// Relative cost decrease below which LM stops.
 const REL_COST_TOL: f64 = 1e-9;
 
-/// Pixel residual and the rows a = ∂r/∂p · R of one correspondence, or `None` if behind.
+/// Pixel residual (rx, ry), rows ax, ay of ∂r/∂p · R, and d = X − C of one correspondence.
+type Residual = (f64, f64, Vector3<f64>, Vector3<f64>, Vector3<f64>);
+
+/// The `Residual` of correspondence `i`, or `None` if the point is behind the camera.
 #[inline]
-fn residual(data: &PoseData, i: usize, r: &Matrix3<f64>, c: &Vector3<f64>) -> Option<(f64, f64, Vector3<f64>, Vector3<f64>, Vector3<f64>)> {
+fn residual(data: &PoseData, i: usize, r: &Matrix3<f64>, c: &Vector3<f64>) -> Option<Residual> {
     let d = data.xw[i] - c;
     let p = r * d;
     if !(p.z > 1e-9) {
@@ -136,7 +139,14 @@ fn residual(data: &PoseData, i: usize, r: &Matrix3<f64>, c: &Vector3<f64>) -> Op
     Some((rx, ry, r.tr_mul(&gx), r.tr_mul(&gy), d))
 }
 
-fn cost(data: &PoseData, idx: &[usize], r: &Matrix3<f64>, c: &Vector3<f64>, g: Option<&GravityPrior>, loss: RobustLoss) -> f64 {
+fn cost(
+    data: &PoseData,
+    idx: &[usize],
+    r: &Matrix3<f64>,
+    c: &Vector3<f64>,
+    g: Option<&GravityPrior>,
+    loss: RobustLoss,
+) -> f64 {
     let mut total = 0.0;
     for &i in idx {
         let d = data.xw[i] - c;
@@ -226,7 +236,13 @@ fn apply_step(r: &Matrix3<f64>, c: &Vector3<f64>, step: &Vector6<f64>) -> (Matri
 }
 
 /// Refines `init` on the correspondences `idx` by LM with the robust loss (and gravity prior).
-pub fn refine_pose(data: &PoseData, idx: &[usize], init: &RtPose, gravity: Option<&GravityPrior>, opts: &RefineOptions) -> RefineResult {
+pub fn refine_pose(
+    data: &PoseData,
+    idx: &[usize],
+    init: &RtPose,
+    gravity: Option<&GravityPrior>,
+    opts: &RefineOptions,
+) -> RefineResult {
     let mut r = init.r;
     let mut c = -(r.transpose() * init.t);
     let mut cur = cost(data, idx, &r, &c, gravity, opts.loss);
@@ -286,7 +302,12 @@ pub fn refine_pose(data: &PoseData, idx: &[usize], init: &RtPose, gravity: Optio
 
 /// Covariance of (ω, C) (see the module docs) at `pose`: (JᵀJ/σ̂² + J_gᵀJ_g)⁻¹, with σ̂² the
 /// residual variance per coordinate Σ|r|²/(2n − 6). `None` when it is not identifiable.
-pub fn pose_covariance(data: &PoseData, idx: &[usize], pose: &RtPose, gravity: Option<&GravityPrior>) -> Option<Matrix6<f64>> {
+pub fn pose_covariance(
+    data: &PoseData,
+    idx: &[usize],
+    pose: &RtPose,
+    gravity: Option<&GravityPrior>,
+) -> Option<Matrix6<f64>> {
     let c = -(pose.r.transpose() * pose.t);
     let (h, _, sum_s, used) = normal_equations(data, idx, &pose.r, &c, None, None);
     if used < 4 {
@@ -306,5 +327,9 @@ pub fn pose_covariance(data: &PoseData, idx: &[usize], pose: &RtPose, gravity: O
     }
     let cov = info.try_inverse()?;
     let sym = (cov + cov.transpose()) * 0.5;
-    if sym.iter().all(|v| v.is_finite()) && (0..6).all(|k| sym[(k, k)] > 0.0) { Some(sym) } else { None }
+    if sym.iter().all(|v| v.is_finite()) && (0..6).all(|k| sym[(k, k)] > 0.0) {
+        Some(sym)
+    } else {
+        None
+    }
 }

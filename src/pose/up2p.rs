@@ -16,11 +16,7 @@ type Row = [f64; 6];
 
 /// Coefficients of the camera-frame point P = R·X + t, one row per component.
 fn point_rows(xw: &Vector3<f64>) -> [Row; 3] {
-    [
-        [1.0, 0.0, 0.0, xw.x, xw.z, 0.0],
-        [0.0, 1.0, 0.0, 0.0, 0.0, xw.y],
-        [0.0, 0.0, 1.0, xw.z, -xw.x, 0.0],
-    ]
+    [[1.0, 0.0, 0.0, xw.x, xw.z, 0.0], [0.0, 1.0, 0.0, 0.0, 0.0, xw.y], [0.0, 0.0, 1.0, xw.z, -xw.x, 0.0]]
 }
 
 fn cross_row(xj: f64, pk: &Row, xk: f64, pj: &Row) -> Row {
@@ -121,7 +117,8 @@ mod tests {
             let mut b = Vec::new();
             let mut xw = Vec::new();
             for _ in 0..2 {
-                let pc = Vector3::new(rng.random_range(-3.0..3.0), rng.random_range(-3.0..3.0), rng.random_range(2.0..20.0));
+                let pc =
+                    Vector3::new(rng.random_range(-3.0..3.0), rng.random_range(-3.0..3.0), rng.random_range(2.0..20.0));
                 xw.push(r.transpose() * (pc - t));
                 b.push(pc.normalize());
             }
@@ -151,14 +148,19 @@ mod tests {
             let mut xw = Vec::new();
             for _ in 0..2 {
                 b.push(Vector3::new(rng.random_range(-0.5..0.5), rng.random_range(-0.5..0.5), 1.0).normalize());
-                xw.push(Vector3::new(rng.random_range(-9.0..9.0), rng.random_range(-3.0..3.0), rng.random_range(-9.0..9.0)));
+                xw.push(Vector3::new(
+                    rng.random_range(-9.0..9.0),
+                    rng.random_range(-3.0..3.0),
+                    rng.random_range(-9.0..9.0),
+                ));
             }
             let e0 = equations(&b[0], &xw[0]);
             let e1 = equations(&b[1], &xw[1]);
             let rows = [e0[0], e0[1], e1[0], e1[1]];
             let det = |th: f64| {
                 let (s, c) = th.sin_cos();
-                Matrix4::from_fn(|i, j| if j < 3 { rows[i][j] } else { rows[i][3] * c + rows[i][4] * s + rows[i][5] }).determinant()
+                Matrix4::from_fn(|i, j| if j < 3 { rows[i][j] } else { rows[i][3] * c + rows[i][4] * s + rows[i][5] })
+                    .determinant()
             };
             let steps = 20_000;
             let mut roots = Vec::new();
