@@ -167,6 +167,22 @@ fn covariance_matches_monte_carlo() {
     }
 }
 
+/// The gravity prior (up2p mode, σ = 0.05°) constrains roll and pitch: the predicted rotation
+/// uncertainty about the horizontal world axes shrinks below the plain estimate and the prior.
+#[test]
+fn gravity_prior_tightens_the_predicted_tilt() {
+    let s = scene(45, 40, 0.0, 1.0, pinhole());
+    let plain = AbsolutePoseOptions::with_threshold(PoseMode::P3p, 4.0);
+    let grav = AbsolutePoseOptions::with_threshold(PoseMode::Up2p, 4.0);
+    let a = estimate_absolute_pose(&s.p2, &s.p3, &s.camera, None, &plain).unwrap();
+    let b = estimate_absolute_pose(&s.p2, &s.p3, &s.camera, Some((s.gravity, 0.05)), &grav).unwrap();
+    let (sa, sb) = (a.rotation_axis_std_deg().unwrap(), b.rotation_axis_std_deg().unwrap());
+    for k in 0..2 {
+        assert!(sb[k] < sa[k] && sb[k] < 0.05, "axis {k}: {} -> {}", sa[k], sb[k]);
+    }
+    assert!(b.rotation_std_deg().unwrap() > 0.0 && b.position_std_m().unwrap().iter().all(|v| *v > 0.0));
+}
+
 #[test]
 fn bad_input_is_a_typed_error() {
     let s = scene(3, 50, 0.0, 1.0, pinhole());

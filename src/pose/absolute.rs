@@ -24,8 +24,11 @@ use super::{CamFromWorld, RtPose};
 /// Which minimal solver and gravity handling the estimator uses.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
 pub enum PoseMode {
+    #[serde(rename = "p3p")]
     P3p,
+    #[serde(rename = "p3p+gravity")]
     P3pGravity,
+    #[serde(rename = "up2p")]
     Up2p,
 }
 

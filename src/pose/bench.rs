@@ -278,3 +278,102 @@ pub fn format_table(records: &[PnpRecord], modes: &[PoseMode]) -> String {
     }
     s
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::pose::rotation::exp_so3;
+    use rand::{Rng, SeedableRng};
+
+    /// Writes one problem in gen_pnp.py's format (JSON header + little-endian .bin).
+    fn write_problem(dir: &Path, name: &str, n: usize, drop_array: Option<&str>) {
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(1);
+        let r = exp_so3(&Vector3::new(-1.5, 0.1, 0.05));
+        let c = Vector3::new(3.0, -2.0, 1.5);
+        let t = -r * c;
+        let (f, cx, cy) = (900.0, 640.0, 480.0);
+        let mut p2 = Vec::new();
+        let mut p3 = Vec::new();
+        for i in 0..n {
+            let (u, v, d): (f64, f64, f64) =
+                (rng.random_range(0.0..1280.0), rng.random_range(0.0..960.0), rng.random_range(4.0..40.0));
+            let pc = Vector3::new((u - cx) / f * d, (v - cy) / f * d, d);
+            p3.extend_from_slice((r.transpose() * (pc - t)).as_slice());
+            if i % 2 == 0 {
+                p2.extend_from_slice(&[u, v]);
+            } else {
+                p2.extend_from_slice(&[rng.random_range(0.0..1280.0), rng.random_range(0.0..960.0)]);
+            }
+        }
+        let g = r * Vector3::new(0.0, 0.0, -1.0);
+        let arrays: Vec<(&str, Vec<usize>, Vec<f64>)> = vec![
+            ("camera_params", vec![4], vec![f, f, cx, cy]),
+            ("image_size", vec![2], vec![1280.0, 960.0]),
+            ("R_gt", vec![3, 3], r.transpose().as_slice().to_vec()), // row-major
+            ("C_gt", vec![3], c.as_slice().to_vec()),
+            ("gravity_prior_cam", vec![3], g.as_slice().to_vec()),
+            ("points2d", vec![n, 2], p2),
+            ("points3d", vec![n, 3], p3),
+        ];
+        let mut bin = Vec::new();
+        let mut layout = Vec::new();
+        for (name, shape, vals) in arrays {
+            if Some(name) == drop_array {
+                continue;
+            }
+            let offset = bin.len();
+            for v in &vals {
+                bin.extend_from_slice(&v.to_le_bytes());
+            }
+            layout.push(serde_json::json!({"name": name, "dtype": "<f8", "shape": shape, "offset": offset,
+                                           "nbytes": vals.len() * 8}));
+        }
+        std::fs::write(dir.join(format!("{name}.bin")), &bin).unwrap();
+        let header = serde_json::json!({"format": "pnp_v1", "bin_file": format!("{name}.bin"),
+                                        "camera_model": "PINHOLE", "arrays": layout});
+        std::fs::write(dir.join(format!("{name}.json")), header.to_string()).unwrap();
+        let manifest = serde_json::json!({"problems": [{"name": name, "N": n, "outlier_ratio": 0.5, "index": 0}]});
+        std::fs::write(dir.join("manifest.json"), manifest.to_string()).unwrap();
+    }
+
+    fn config(dir: &Path) -> PnpBenchConfig {
+        PnpBenchConfig {
+            problems: dir.to_path_buf(),
+            modes: PoseMode::ALL.to_vec(),
+            threshold_px: 4.0,
+            gravity_sigma_deg: 0.5,
+            repeats: 1,
+            limit_per_config: None,
+            seed: 0,
+        }
+    }
+
+    #[test]
+    fn reads_the_gen_pnp_format_and_solves_it() {
+        let dir = tempfile::tempdir().unwrap();
+        write_problem(dir.path(), "pnp_N0200_o50_i00", 200, None);
+        let recs = run_pnp_bench(&config(dir.path())).unwrap();
+        assert_eq!(recs.len(), 3);
+        for r in &recs {
+            assert!(r.success, "{r:?}");
+            assert!(r.rot_err_deg.unwrap() < 1e-3 && r.pos_err_m.unwrap() < 1e-3, "{r:?}");
+            assert_eq!(r.inliers, 100);
+        }
+        let table = format_table(&recs, &PoseMode::ALL);
+        assert_eq!(table.lines().count(), 2 + 3);
+        let json = serde_json::to_value(&recs[0]).unwrap();
+        for k in ["name", "mode", "ms", "rot_err_deg", "pos_err_m", "inliers", "trials", "success"] {
+            assert!(json.get(k).is_some(), "missing {k}");
+        }
+    }
+
+    #[test]
+    fn malformed_problem_is_an_error() {
+        let dir = tempfile::tempdir().unwrap();
+        write_problem(dir.path(), "p", 50, Some("points3d"));
+        let err = run_pnp_bench(&config(dir.path())).unwrap_err().to_string();
+        assert!(err.contains("points3d"), "{err}");
+        let empty = tempfile::tempdir().unwrap();
+        assert!(run_pnp_bench(&config(empty.path())).is_err());
+    }
+}
