@@ -5,4 +5,5 @@
 
 pub mod cli;
 pub mod geodesy;
+pub mod map;
 pub mod pose;

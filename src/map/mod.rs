@@ -1,0 +1,7 @@
+//! Maps: COLMAP import, georeference, the on-disk bundle and the loaded in-memory map.
+//!
+//! A SensLoc map holds the reference images (pose, centre, principal axis, intrinsics, observed
+//! points), one global descriptor per image, and the 3D points with one averaged XFeat descriptor
+//! each. `build` makes a bundle from a COLMAP model; `bundle` loads and validates it.
+
+pub mod colmap;
