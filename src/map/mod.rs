@@ -5,3 +5,6 @@
 //! each. `build` makes a bundle from a COLMAP model; `bundle` loads and validates it.
 
 pub mod colmap;
+pub mod bundle;
+
+pub use bundle::{LoadOptions, Map, MapCamera, MapImage};

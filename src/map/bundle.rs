@@ -1,0 +1,825 @@
+//! The on-disk map bundle and the loaded, validated, memory-mapped [`Map`].
+//!
+//! A bundle is a directory (see `maps/README.md`):
+//! - `manifest.json`: format version, id, name, origin, counts, build parameters, checksums;
+//! - `images.json`: COLMAP id and file name of every reference image;
+//! - `images.safetensors`: cameras, poses, centres, principal axes, CSR image → point ids;
+//! - `points.safetensors`: xyz (f32), descriptor (f16 × 64), observation count, colour;
+//! - `global.safetensors`: the VLAD codebook and one global descriptor per image (f16).
+//!
+//! Loading memory-maps the safetensors files and validates *everything* before a `Map` exists, so a
+//! bad bundle is refused whole. Per-point arrays stay in the page cache (zero copy); images are
+//! decoded into owned structs (they are few and touched by every query).
+
+use std::collections::BTreeMap;
+use std::ops::Range;
+use std::path::{Path, PathBuf};
+
+use half::f16;
+use memmap2::Mmap;
+use nalgebra::{UnitQuaternion, Vector3};
+use rstar::primitives::GeomWithData;
+use rstar::RTree;
+use safetensors::{tensor::TensorView, Dtype, SafeTensors};
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+
+use crate::geodesy::{EnuFrame, Geodetic};
+use crate::pose::camera::CameraModel;
+
+pub const FORMAT_NAME: &str = "sensloc-map";
+/// Bumped on any incompatible change; loaders refuse versions newer than theirs.
+pub const FORMAT_VERSION: u32 = 1;
+/// Dimension of XFeat descriptors.
+pub const DESCRIPTOR_DIM: usize = 64;
+/// Longest camera parameter vector (OPENCV); shorter models are zero-padded on disk.
+const MAX_PARAMS: usize = 8;
+
+pub const FILE_MANIFEST: &str = "manifest.json";
+pub const FILE_IMAGES_JSON: &str = "images.json";
+pub const FILE_IMAGES: &str = "images.safetensors";
+pub const FILE_POINTS: &str = "points.safetensors";
+pub const FILE_GLOBAL: &str = "global.safetensors";
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct Manifest {
+    pub format: String,
+    pub format_version: u32,
+    pub map_id: String,
+    pub name: String,
+    /// WGS84 origin of the map's local ENU frame.
+    pub origin: Geodetic,
+    pub num_cameras: usize,
+    pub num_images: usize,
+    pub num_points: usize,
+    pub num_observations: usize,
+    pub descriptor_dim: usize,
+    pub vlad_clusters: usize,
+    /// Axis-aligned x-y box of the reference camera centres, map metres: [min_x, min_y, max_x, max_y].
+    pub coverage_xy: [f64; 4],
+    pub feature_model_sha256: String,
+    /// Build parameters and statistics (free-form; written by `map build`).
+    pub build: serde_json::Value,
+    /// sha256 (hex) of every file except the manifest.
+    pub files: BTreeMap<String, String>,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum BundleError {
+    #[error("{path}: {source}")]
+    Io { path: PathBuf, source: std::io::Error },
+    #[error("{path}: not a sensloc map manifest: {what}")]
+    Manifest { path: PathBuf, what: String },
+    #[error("{path}: map format version {found} is newer than this sensloc supports ({supported}); upgrade sensloc")]
+    NewerVersion { path: PathBuf, found: u32, supported: u32 },
+    #[error("{path}: sha256 mismatch (manifest {expected}, file {found}): the file is damaged or was changed after the build")]
+    Checksum { path: PathBuf, expected: String, found: String },
+    #[error("{path}: {what}")]
+    Safetensors { path: PathBuf, what: String },
+    #[error("{path}: tensor `{name}`: {what}")]
+    Tensor { path: PathBuf, name: &'static str, what: String },
+    #[error("invalid map: {0}")]
+    Invalid(String),
+    #[error("cannot write bundle {path}: {what}")]
+    Write { path: PathBuf, what: String },
+}
+
+type Result<T> = std::result::Result<T, BundleError>;
+
+/// A camera's intrinsics, COLMAP model and parameter order, in upright-image pixels.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MapCamera {
+    pub model: CameraModel,
+    pub width: u32,
+    pub height: u32,
+    pub params: Vec<f64>,
+}
+
+/// A reference image as stored in the map frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MapImage {
+    /// The image's id in the source COLMAP model.
+    pub colmap_id: u32,
+    pub name: String,
+    /// Index into [`Map::cameras`].
+    pub camera: usize,
+    /// cam_from_world: X_cam = R X_world + t.
+    pub rotation: UnitQuaternion<f64>,
+    pub translation: Vector3<f64>,
+    /// Camera centre in the map frame, −Rᵀt.
+    pub centre: Vector3<f64>,
+    /// Principal (optical) axis in the map frame, Rᵀ (0, 0, 1).
+    pub axis: Vector3<f64>,
+}
+
+impl MapImage {
+    pub fn new(colmap_id: u32, name: String, camera: usize, rotation: UnitQuaternion<f64>, translation: Vector3<f64>) -> Self {
+        let rt = rotation.inverse();
+        let centre = -(rt * translation);
+        let axis = rt * Vector3::z();
+        Self { colmap_id, name, camera, rotation, translation, centre, axis }
+    }
+}
+
+/// Everything a bundle holds, owned; what the builder and the synthetic generator produce.
+#[derive(Debug, Clone)]
+pub struct MapContents {
+    pub map_id: String,
+    pub name: String,
+    pub origin: Geodetic,
+    pub cameras: Vec<MapCamera>,
+    pub images: Vec<MapImage>,
+    /// CSR image → point indices: points of image i are `point_ids[offsets[i]..offsets[i+1]]`.
+    pub image_point_offsets: Vec<u64>,
+    pub image_point_ids: Vec<u32>,
+    pub point_xyz: Vec<[f32; 3]>,
+    /// `num_points × 64`, L2-normalised before rounding to f16.
+    pub point_descriptors: Vec<f16>,
+    pub point_num_obs: Vec<u32>,
+    pub point_rgb: Vec<[u8; 3]>,
+    /// `k × 64` VLAD cluster centres.
+    pub vlad_centroids: Vec<f32>,
+    /// `num_images × k·64`.
+    pub image_global: Vec<f16>,
+    pub feature_model_sha256: String,
+    pub build: serde_json::Value,
+}
+
+#[derive(Serialize, Deserialize)]
+struct ImageEntry {
+    id: u32,
+    name: String,
+}
+
+fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> BundleError + '_ {
+    move |source| BundleError::Io { path: path.to_path_buf(), source }
+}
+
+fn sha256_hex(bytes: &[u8]) -> String {
+    hex::encode(Sha256::digest(bytes))
+}
+
+/// A map id is used in URLs and file names: `[a-z0-9_-]{1,64}`.
+pub fn valid_map_id(id: &str) -> bool {
+    !id.is_empty() && id.len() <= 64 && id.bytes().all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'_' || b == b'-')
+}
+
+// ---------------------------------------------------------------------------------------------
+// Writing
+
+struct Owned {
+    dtype: Dtype,
+    shape: Vec<usize>,
+    bytes: Vec<u8>,
+}
+
+impl safetensors::View for &Owned {
+    fn dtype(&self) -> Dtype {
+        self.dtype
+    }
+    fn shape(&self) -> &[usize] {
+        &self.shape
+    }
+    fn data(&self) -> std::borrow::Cow<'_, [u8]> {
+        std::borrow::Cow::Borrowed(&self.bytes)
+    }
+    fn data_len(&self) -> usize {
+        self.bytes.len()
+    }
+}
+
+fn owned<T: bytemuck::Pod>(dtype: Dtype, shape: Vec<usize>, data: &[T]) -> Owned {
+    Owned { dtype, shape, bytes: bytemuck::cast_slice(data).to_vec() }
+}
+
+fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    let tmp = path.with_extension("partial");
+    std::fs::write(&tmp, bytes).map_err(io_err(&tmp))?;
+    std::fs::rename(&tmp, path).map_err(io_err(path))
+}
+
+fn safetensors_bytes(path: &Path, tensors: Vec<(&str, Owned)>) -> Result<Vec<u8>> {
+    let views: Vec<(&str, &Owned)> = tensors.iter().map(|(n, t)| (*n, t)).collect();
+    safetensors::serialize(views, None).map_err(|e| BundleError::Write { path: path.to_path_buf(), what: e.to_string() })
+}
+
+impl MapContents {
+    /// Checks the owned arrays' shapes (the loader re-checks everything from disk).
+    fn check_shapes(&self) -> std::result::Result<(), String> {
+        let (n, p) = (self.images.len(), self.point_xyz.len());
+        let k = self.vlad_centroids.len() / DESCRIPTOR_DIM;
+        if self.image_point_offsets.len() != n + 1 {
+            return Err(format!("image_point_offsets has {} entries for {n} images", self.image_point_offsets.len()));
+        }
+        if self.point_descriptors.len() != p * DESCRIPTOR_DIM || self.point_num_obs.len() != p || self.point_rgb.len() != p {
+            return Err("per-point arrays disagree in length".into());
+        }
+        if k == 0 || self.vlad_centroids.len() != k * DESCRIPTOR_DIM || self.image_global.len() != n * k * DESCRIPTOR_DIM {
+            return Err("VLAD codebook / global descriptors have the wrong size".into());
+        }
+        if !valid_map_id(&self.map_id) {
+            return Err(format!("map id {:?} must match [a-z0-9_-]{{1,64}}", self.map_id));
+        }
+        Ok(())
+    }
+
+    /// Writes the bundle into `dir` (created if needed). Every file is written to a temporary name
+    /// and renamed; the manifest goes last, so a crash leaves either the old manifest (whose
+    /// checksums then refuse the new files) or a complete new bundle.
+    pub fn write(&self, dir: &Path) -> Result<Manifest> {
+        self.check_shapes().map_err(|what| BundleError::Write { path: dir.to_path_buf(), what })?;
+        std::fs::create_dir_all(dir).map_err(io_err(dir))?;
+        let (n, p, c) = (self.images.len(), self.point_xyz.len(), self.cameras.len());
+        let k = self.vlad_centroids.len() / DESCRIPTOR_DIM;
+        let mut files = BTreeMap::new();
+
+        let entries: Vec<ImageEntry> = self.images.iter().map(|i| ImageEntry { id: i.colmap_id, name: i.name.clone() }).collect();
+        let json = serde_json::to_vec_pretty(&entries).map_err(|e| BundleError::Write { path: dir.to_path_buf(), what: e.to_string() })?;
+        files.insert(FILE_IMAGES_JSON.to_string(), sha256_hex(&json));
+        write_atomic(&dir.join(FILE_IMAGES_JSON), &json)?;
+
+        let mut params = vec![0.0f64; c * MAX_PARAMS];
+        for (i, cam) in self.cameras.iter().enumerate() {
+            params[i * MAX_PARAMS..i * MAX_PARAMS + cam.params.len()].copy_from_slice(&cam.params);
+        }
+        let q: Vec<f64> = self.images.iter().flat_map(|i| {
+            let q = i.rotation.quaternion();
+            [q.w, q.i, q.j, q.k]
+        }).collect();
+        let v3 = |f: &dyn Fn(&MapImage) -> Vector3<f64>| -> Vec<f64> { self.images.iter().flat_map(|i| { let v = f(i); [v.x, v.y, v.z] }).collect() };
+        let tensors = vec![
+            ("camera_model_id", owned(Dtype::I32, vec![c], &self.cameras.iter().map(|c| c.model.colmap_id()).collect::<Vec<_>>())),
+            ("camera_size", owned(Dtype::U32, vec![c, 2], &self.cameras.iter().flat_map(|c| [c.width, c.height]).collect::<Vec<_>>())),
+            ("camera_params", owned(Dtype::F64, vec![c, MAX_PARAMS], &params)),
+            ("image_camera", owned(Dtype::U32, vec![n], &self.images.iter().map(|i| i.camera as u32).collect::<Vec<_>>())),
+            ("image_cam_from_world_q", owned(Dtype::F64, vec![n, 4], &q)),
+            ("image_cam_from_world_t", owned(Dtype::F64, vec![n, 3], &v3(&|i| i.translation))),
+            ("image_center", owned(Dtype::F64, vec![n, 3], &v3(&|i| i.centre))),
+            ("image_axis", owned(Dtype::F64, vec![n, 3], &v3(&|i| i.axis))),
+            ("image_point_offsets", owned(Dtype::U64, vec![n + 1], &self.image_point_offsets)),
+            ("image_point_ids", owned(Dtype::U32, vec![self.image_point_ids.len()], &self.image_point_ids)),
+        ];
+        let path = dir.join(FILE_IMAGES);
+        let bytes = safetensors_bytes(&path, tensors)?;
+        files.insert(FILE_IMAGES.to_string(), sha256_hex(&bytes));
+        write_atomic(&path, &bytes)?;
+
+        let tensors = vec![
+            ("point_xyz", owned(Dtype::F32, vec![p, 3], &self.point_xyz)),
+            ("point_descriptor", owned(Dtype::F16, vec![p, DESCRIPTOR_DIM], &self.point_descriptors)),
+            ("point_num_obs", owned(Dtype::U32, vec![p], &self.point_num_obs)),
+            ("point_rgb", owned(Dtype::U8, vec![p, 3], &self.point_rgb)),
+        ];
+        let path = dir.join(FILE_POINTS);
+        let bytes = safetensors_bytes(&path, tensors)?;
+        files.insert(FILE_POINTS.to_string(), sha256_hex(&bytes));
+        write_atomic(&path, &bytes)?;
+        drop(bytes);
+
+        let tensors = vec![
+            ("vlad_centroids", owned(Dtype::F32, vec![k, DESCRIPTOR_DIM], &self.vlad_centroids)),
+            ("image_global", owned(Dtype::F16, vec![n, k * DESCRIPTOR_DIM], &self.image_global)),
+        ];
+        let path = dir.join(FILE_GLOBAL);
+        let bytes = safetensors_bytes(&path, tensors)?;
+        files.insert(FILE_GLOBAL.to_string(), sha256_hex(&bytes));
+        write_atomic(&path, &bytes)?;
+
+        let mut cov = [f64::INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY];
+        for i in &self.images {
+            cov = [cov[0].min(i.centre.x), cov[1].min(i.centre.y), cov[2].max(i.centre.x), cov[3].max(i.centre.y)];
+        }
+        if n == 0 {
+            cov = [0.0; 4];
+        }
+        let manifest = Manifest {
+            format: FORMAT_NAME.into(),
+            format_version: FORMAT_VERSION,
+            map_id: self.map_id.clone(),
+            name: self.name.clone(),
+            origin: self.origin,
+            num_cameras: c,
+            num_images: n,
+            num_points: p,
+            num_observations: self.image_point_ids.len(),
+            descriptor_dim: DESCRIPTOR_DIM,
+            vlad_clusters: k,
+            coverage_xy: cov,
+            feature_model_sha256: self.feature_model_sha256.clone(),
+            build: self.build.clone(),
+            files,
+        };
+        let json = serde_json::to_vec_pretty(&manifest).map_err(|e| BundleError::Write { path: dir.to_path_buf(), what: e.to_string() })?;
+        write_atomic(&dir.join(FILE_MANIFEST), &json)?;
+        Ok(manifest)
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Loading
+
+#[derive(Debug, Clone, Copy)]
+pub struct LoadOptions {
+    /// Check every file's sha256 against the manifest (default). Off for very large maps.
+    pub verify_checksums: bool,
+}
+
+impl Default for LoadOptions {
+    fn default() -> Self {
+        Self { verify_checksums: true }
+    }
+}
+
+/// A loaded, fully validated map. Per-point arrays are zero-copy views into memory-mapped files.
+pub struct Map {
+    dir: PathBuf,
+    manifest: Manifest,
+    frame: EnuFrame,
+    cameras: Vec<MapCamera>,
+    images: Vec<MapImage>,
+    images_mmap: Mmap,
+    points_mmap: Mmap,
+    global_mmap: Mmap,
+    offsets: Range<usize>,
+    point_ids: Range<usize>,
+    xyz: Range<usize>,
+    desc: Range<usize>,
+    num_obs: Range<usize>,
+    rgb: Range<usize>,
+    centroids: Range<usize>,
+    global: Range<usize>,
+    /// x-y of camera centres → image index.
+    spatial: RTree<GeomWithData<[f64; 2], u32>>,
+}
+
+impl std::fmt::Debug for Map {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Map").field("dir", &self.dir).field("map_id", &self.manifest.map_id).field("num_images", &self.images.len()).field("num_points", &self.manifest.num_points).finish()
+    }
+}
+
+/// A tensor's byte range within its file, after checking dtype and shape.
+fn tensor_range(path: &Path, st: &SafeTensors, base: &[u8], name: &'static str, dtype: Dtype, shape: &[usize]) -> Result<Range<usize>> {
+    let t: TensorView = st.tensor(name).map_err(|_| BundleError::Tensor { path: path.to_path_buf(), name, what: "missing".into() })?;
+    if t.dtype() != dtype {
+        return Err(BundleError::Tensor { path: path.to_path_buf(), name, what: format!("dtype {:?}, expected {dtype:?}", t.dtype()) });
+    }
+    if t.shape() != shape {
+        return Err(BundleError::Tensor { path: path.to_path_buf(), name, what: format!("shape {:?}, expected {shape:?} (from the manifest counts)", t.shape()) });
+    }
+    let start = t.data().as_ptr() as usize - base.as_ptr() as usize;
+    let range = start..start + t.data().len();
+    // Zero-copy casts need natural alignment; the mmap base is page-aligned.
+    let align = dtype.bitsize().div_ceil(8).max(1);
+    if start % align != 0 {
+        return Err(BundleError::Tensor { path: path.to_path_buf(), name, what: format!("data at byte {start} is not {align}-byte aligned") });
+    }
+    Ok(range)
+}
+
+fn cast<T: bytemuck::Pod>(bytes: &[u8]) -> &[T] {
+    // Alignment and length were checked in `tensor_range`; an empty tensor casts to an empty slice.
+    bytemuck::try_cast_slice(bytes).unwrap_or(&[])
+}
+
+fn open_mmap(path: &Path) -> Result<Mmap> {
+    let file = std::fs::File::open(path).map_err(io_err(path))?;
+    // SAFETY: the bundle is treated as immutable while loaded (documented in maps/README.md); it is
+    // fully validated after mapping, and all reads are bounds-checked slices of the mapping.
+    unsafe { Mmap::map(&file) }.map_err(io_err(path))
+}
+
+fn parse_st<'a>(path: &Path, bytes: &'a [u8]) -> Result<SafeTensors<'a>> {
+    SafeTensors::deserialize(bytes).map_err(|e| BundleError::Safetensors { path: path.to_path_buf(), what: format!("not a valid safetensors file: {e}") })
+}
+
+fn verify(path: &Path, bytes: &[u8], manifest: &Manifest, name: &str) -> Result<()> {
+    let expected = manifest.files.get(name).ok_or_else(|| BundleError::Manifest { path: path.to_path_buf(), what: format!("no checksum listed for {name}") })?;
+    let found = sha256_hex(bytes);
+    if !found.eq_ignore_ascii_case(expected) {
+        return Err(BundleError::Checksum { path: path.to_path_buf(), expected: expected.clone(), found });
+    }
+    Ok(())
+}
+
+fn invalid(what: String) -> BundleError {
+    BundleError::Invalid(what)
+}
+
+pub fn read_manifest(dir: &Path) -> Result<Manifest> {
+    let path = dir.join(FILE_MANIFEST);
+    let meta = std::fs::metadata(&path).map_err(io_err(&path))?;
+    if meta.len() > 64 << 20 {
+        return Err(BundleError::Manifest { path, what: format!("{} bytes is too large for a manifest", meta.len()) });
+    }
+    let text = std::fs::read(&path).map_err(io_err(&path))?;
+    let v: serde_json::Value = serde_json::from_slice(&text).map_err(|e| BundleError::Manifest { path: path.clone(), what: e.to_string() })?;
+    // Check the version before the full schema: a newer format may have changed other fields.
+    if v.get("format").and_then(|f| f.as_str()) != Some(FORMAT_NAME) {
+        return Err(BundleError::Manifest { path, what: format!("\"format\" must be \"{FORMAT_NAME}\"") });
+    }
+    let version = v.get("format_version").and_then(|f| f.as_u64()).ok_or_else(|| BundleError::Manifest { path: path.clone(), what: "missing integer \"format_version\"".into() })?;
+    if version > FORMAT_VERSION as u64 {
+        return Err(BundleError::NewerVersion { path, found: version.min(u32::MAX as u64) as u32, supported: FORMAT_VERSION });
+    }
+    if version == 0 {
+        return Err(BundleError::Manifest { path, what: "format_version 0 is not a released version".into() });
+    }
+    let m: Manifest = serde_json::from_value(v).map_err(|e| BundleError::Manifest { path: path.clone(), what: e.to_string() })?;
+    if !valid_map_id(&m.map_id) {
+        return Err(BundleError::Manifest { path, what: format!("map_id {:?} must match [a-z0-9_-]{{1,64}}", m.map_id) });
+    }
+    if m.descriptor_dim != DESCRIPTOR_DIM || m.vlad_clusters == 0 || m.vlad_clusters > 4096 {
+        return Err(BundleError::Manifest { path, what: format!("descriptor_dim must be {DESCRIPTOR_DIM} and vlad_clusters in 1..=4096") });
+    }
+    if m.num_points > u32::MAX as usize || m.num_images > u32::MAX as usize {
+        return Err(BundleError::Manifest { path, what: "num_points and num_images must fit in u32".into() });
+    }
+    Geodetic::new(m.origin.latitude, m.origin.longitude, m.origin.altitude).map_err(|e| BundleError::Manifest { path, what: format!("origin: {e}") })?;
+    Ok(m)
+}
+
+impl Map {
+    /// Loads and validates a bundle; either the whole map or an error.
+    pub fn load(dir: &Path, opts: &LoadOptions) -> Result<Self> {
+        let m = read_manifest(dir)?;
+        let (c, n, p, o, k) = (m.num_cameras, m.num_images, m.num_points, m.num_observations, m.vlad_clusters);
+
+        let names_path = dir.join(FILE_IMAGES_JSON);
+        let names_bytes = std::fs::read(&names_path).map_err(io_err(&names_path))?;
+        let (ip, pp, gp) = (dir.join(FILE_IMAGES), dir.join(FILE_POINTS), dir.join(FILE_GLOBAL));
+        let (images_mmap, points_mmap, global_mmap) = (open_mmap(&ip)?, open_mmap(&pp)?, open_mmap(&gp)?);
+        if opts.verify_checksums {
+            verify(&names_path, &names_bytes, &m, FILE_IMAGES_JSON)?;
+            verify(&ip, &images_mmap, &m, FILE_IMAGES)?;
+            verify(&pp, &points_mmap, &m, FILE_POINTS)?;
+            verify(&gp, &global_mmap, &m, FILE_GLOBAL)?;
+        }
+        let entries: Vec<ImageEntry> = serde_json::from_slice(&names_bytes).map_err(|e| BundleError::Manifest { path: names_path.clone(), what: e.to_string() })?;
+        if entries.len() != n {
+            return Err(invalid(format!("images.json lists {} images, the manifest {n}", entries.len())));
+        }
+
+        // images.safetensors
+        let st = parse_st(&ip, &images_mmap)?;
+        let b: &[u8] = &images_mmap;
+        let r_model = tensor_range(&ip, &st, b, "camera_model_id", Dtype::I32, &[c])?;
+        let r_size = tensor_range(&ip, &st, b, "camera_size", Dtype::U32, &[c, 2])?;
+        let r_params = tensor_range(&ip, &st, b, "camera_params", Dtype::F64, &[c, MAX_PARAMS])?;
+        let r_icam = tensor_range(&ip, &st, b, "image_camera", Dtype::U32, &[n])?;
+        let r_q = tensor_range(&ip, &st, b, "image_cam_from_world_q", Dtype::F64, &[n, 4])?;
+        let r_t = tensor_range(&ip, &st, b, "image_cam_from_world_t", Dtype::F64, &[n, 3])?;
+        let r_c = tensor_range(&ip, &st, b, "image_center", Dtype::F64, &[n, 3])?;
+        let r_a = tensor_range(&ip, &st, b, "image_axis", Dtype::F64, &[n, 3])?;
+        let offsets = tensor_range(&ip, &st, b, "image_point_offsets", Dtype::U64, &[n + 1])?;
+        let point_ids = tensor_range(&ip, &st, b, "image_point_ids", Dtype::U32, &[o])?;
+
+        let mut cameras = Vec::with_capacity(c);
+        let (models, sizes, params) = (cast::<i32>(&b[r_model]), cast::<[u32; 2]>(&b[r_size]), cast::<[f64; MAX_PARAMS]>(&b[r_params]));
+        for i in 0..c {
+            let model = CameraModel::from_colmap_id(models[i]).ok_or_else(|| invalid(format!("camera {i}: unknown model id {}; supported: {}", models[i], CameraModel::supported_names())))?;
+            let [w, h] = sizes[i];
+            let pr = &params[i][..model.num_params()];
+            if w == 0 || h == 0 || !pr.iter().all(|v| v.is_finite()) {
+                return Err(invalid(format!("camera {i}: size {w}x{h} or parameters {pr:?} invalid")));
+            }
+            cameras.push(MapCamera { model, width: w, height: h, params: pr.to_vec() });
+        }
+
+        let (icam, qs, ts, cs, axs) = (cast::<u32>(&b[r_icam]), cast::<[f64; 4]>(&b[r_q]), cast::<[f64; 3]>(&b[r_t]), cast::<[f64; 3]>(&b[r_c]), cast::<[f64; 3]>(&b[r_a]));
+        let mut images = Vec::with_capacity(n);
+        for (i, e) in entries.into_iter().enumerate() {
+            let cam = icam[i] as usize;
+            if cam >= c {
+                return Err(invalid(format!("image {i} ({}): camera index {cam} ≥ {c} cameras", e.name)));
+            }
+            let all = qs[i].iter().chain(&ts[i]).chain(&cs[i]).chain(&axs[i]);
+            if !all.into_iter().all(|v| v.is_finite()) {
+                return Err(invalid(format!("image {i} ({}): non-finite pose, centre or axis", e.name)));
+            }
+            let q = nalgebra::Quaternion::new(qs[i][0], qs[i][1], qs[i][2], qs[i][3]);
+            if (q.norm() - 1.0).abs() > 1e-6 {
+                return Err(invalid(format!("image {i} ({}): rotation quaternion norm {} is not 1", e.name, q.norm())));
+            }
+            // Keep the stored bits when already unit, so a bundle round-trips exactly.
+            let rot = if (q.norm() - 1.0).abs() < 1e-15 { UnitQuaternion::new_unchecked(q) } else { UnitQuaternion::new_normalize(q) };
+            let img = MapImage::new(e.id, e.name, cam, rot, Vector3::from(ts[i]));
+            // Centre and axis are stored for readers of the files; they must agree with the pose.
+            let (dc, da) = ((img.centre - Vector3::from(cs[i])).norm(), (img.axis - Vector3::from(axs[i])).norm());
+            if dc > 1e-6 * (1.0 + img.centre.norm()) || da > 1e-6 {
+                return Err(invalid(format!("image {i} ({}): stored centre/axis disagree with the pose by {dc:.3e} m / {da:.3e}", img.name)));
+            }
+            images.push(img);
+        }
+
+        let offs = cast::<u64>(&b[offsets.clone()]);
+        if offs.first() != Some(&0) || offs.last().copied() != Some(o as u64) || offs.windows(2).any(|w| w[0] > w[1]) {
+            return Err(invalid(format!("image_point_offsets must rise from 0 to num_observations ({o})")));
+        }
+
+        // points.safetensors
+        let stp = parse_st(&pp, &points_mmap)?;
+        let bp: &[u8] = &points_mmap;
+        let xyz = tensor_range(&pp, &stp, bp, "point_xyz", Dtype::F32, &[p, 3])?;
+        let desc = tensor_range(&pp, &stp, bp, "point_descriptor", Dtype::F16, &[p, DESCRIPTOR_DIM])?;
+        let num_obs = tensor_range(&pp, &stp, bp, "point_num_obs", Dtype::U32, &[p])?;
+        let rgb = tensor_range(&pp, &stp, bp, "point_rgb", Dtype::U8, &[p, 3])?;
+
+        // Observation counts must be exactly what the CSR implies.
+        let mut counted = vec![0u32; p];
+        for &id in cast::<u32>(&b[point_ids.clone()]) {
+            let slot = counted.get_mut(id as usize).ok_or_else(|| invalid(format!("image_point_ids holds point {id} ≥ {p} points")))?;
+            *slot += 1;
+        }
+        if counted.as_slice() != cast::<u32>(&bp[num_obs.clone()]) {
+            return Err(invalid("point_num_obs disagrees with the image → point lists".into()));
+        }
+        drop(counted);
+        if let Some(i) = cast::<f32>(&bp[xyz.clone()]).iter().position(|v| !v.is_finite()) {
+            return Err(invalid(format!("point {}: non-finite coordinate", i / 3)));
+        }
+        check_descriptors(cast::<u16>(&bp[desc.clone()]), "point_descriptor")?;
+
+        // global.safetensors
+        let stg = parse_st(&gp, &global_mmap)?;
+        let bg: &[u8] = &global_mmap;
+        let centroids = tensor_range(&gp, &stg, bg, "vlad_centroids", Dtype::F32, &[k, DESCRIPTOR_DIM])?;
+        let global = tensor_range(&gp, &stg, bg, "image_global", Dtype::F16, &[n, k * DESCRIPTOR_DIM])?;
+        if !cast::<f32>(&bg[centroids.clone()]).iter().all(|v| v.is_finite()) {
+            return Err(invalid("vlad_centroids: non-finite value".into()));
+        }
+        if cast::<u16>(&bg[global.clone()]).iter().any(|&h| h & 0x7c00 == 0x7c00) {
+            return Err(invalid("image_global: non-finite value".into()));
+        }
+
+        let spatial = RTree::bulk_load(images.iter().enumerate().map(|(i, im)| GeomWithData::new([im.centre.x, im.centre.y], i as u32)).collect());
+        let frame = EnuFrame::new(m.origin);
+        Ok(Map {
+            dir: dir.to_path_buf(),
+            manifest: m,
+            frame,
+            cameras,
+            images,
+            images_mmap,
+            points_mmap,
+            global_mmap,
+            offsets,
+            point_ids,
+            xyz,
+            desc,
+            num_obs,
+            rgb,
+            centroids,
+            global,
+            spatial,
+        })
+    }
+
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+    pub fn manifest(&self) -> &Manifest {
+        &self.manifest
+    }
+    pub fn id(&self) -> &str {
+        &self.manifest.map_id
+    }
+    /// The map frame: local ENU about `manifest().origin`.
+    pub fn enu_frame(&self) -> &EnuFrame {
+        &self.frame
+    }
+    pub fn cameras(&self) -> &[MapCamera] {
+        &self.cameras
+    }
+    pub fn images(&self) -> &[MapImage] {
+        &self.images
+    }
+    pub fn camera_of(&self, image: usize) -> &MapCamera {
+        &self.cameras[self.images[image].camera]
+    }
+    pub fn num_images(&self) -> usize {
+        self.images.len()
+    }
+    pub fn num_points(&self) -> usize {
+        self.manifest.num_points
+    }
+    pub fn num_observations(&self) -> usize {
+        self.manifest.num_observations
+    }
+    /// Point indices observed by reference image `image` (CSR row).
+    pub fn image_points(&self, image: usize) -> &[u32] {
+        let offs = cast::<u64>(&self.images_mmap[self.offsets.clone()]);
+        let ids = cast::<u32>(&self.images_mmap[self.point_ids.clone()]);
+        &ids[offs[image] as usize..offs[image + 1] as usize]
+    }
+    /// All point positions, map frame metres.
+    pub fn point_xyz(&self) -> &[[f32; 3]] {
+        cast(&self.points_mmap[self.xyz.clone()])
+    }
+    pub fn point_position(&self, point: usize) -> Vector3<f64> {
+        let p = self.point_xyz()[point];
+        Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64)
+    }
+    /// All point descriptors, row-major `num_points × 64`, unit norm (up to f16 rounding).
+    pub fn point_descriptors(&self) -> &[f16] {
+        cast(&self.points_mmap[self.desc.clone()])
+    }
+    pub fn point_descriptor(&self, point: usize) -> &[f16] {
+        &self.point_descriptors()[point * DESCRIPTOR_DIM..(point + 1) * DESCRIPTOR_DIM]
+    }
+    /// Number of reference images that observe each point (track length).
+    pub fn point_num_obs(&self) -> &[u32] {
+        cast(&self.points_mmap[self.num_obs.clone()])
+    }
+    pub fn point_rgb(&self) -> &[[u8; 3]] {
+        cast(&self.points_mmap[self.rgb.clone()])
+    }
+    /// The VLAD codebook, `k × 64` row-major.
+    pub fn vlad_centroids(&self) -> &[f32] {
+        cast(&self.global_mmap[self.centroids.clone()])
+    }
+    pub fn global_dim(&self) -> usize {
+        self.manifest.vlad_clusters * DESCRIPTOR_DIM
+    }
+    /// The global (VLAD) descriptor of a reference image, unit norm.
+    pub fn global_descriptor(&self, image: usize) -> &[f16] {
+        let d = self.global_dim();
+        &cast::<f16>(&self.global_mmap[self.global.clone()])[image * d..(image + 1) * d]
+    }
+    /// Reference images whose camera centre lies within `radius` metres of `xy` (map frame x-y).
+    pub fn images_within(&self, xy: [f64; 2], radius: f64) -> Vec<usize> {
+        if !(radius.is_finite() && radius >= 0.0 && xy[0].is_finite() && xy[1].is_finite()) {
+            return Vec::new();
+        }
+        let mut v: Vec<usize> = self.spatial.locate_within_distance(xy, radius * radius).map(|g| g.data as usize).collect();
+        v.sort_unstable();
+        v
+    }
+    /// Bytes of the memory-mapped arrays (an upper bound on their resident size).
+    pub fn mapped_bytes(&self) -> usize {
+        self.images_mmap.len() + self.points_mmap.len() + self.global_mmap.len()
+    }
+}
+
+/// f16 descriptors must be finite and of unit norm (±5 %, generous for f16 rounding).
+fn check_descriptors(bits: &[u16], name: &str) -> Result<()> {
+    for (i, row) in bits.chunks_exact(DESCRIPTOR_DIM).enumerate() {
+        if row.iter().any(|&h| h & 0x7c00 == 0x7c00) {
+            return Err(invalid(format!("{name} {i}: non-finite value")));
+        }
+        let n2: f32 = row.iter().map(|&h| {
+            let v = f16::from_bits(h).to_f32();
+            v * v
+        }).sum();
+        if !(0.9..=1.1).contains(&n2) {
+            return Err(invalid(format!("{name} {i}: squared norm {n2}, expected 1")));
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+
+    /// A small, hand-made but complete map.
+    pub(crate) fn tiny_contents() -> MapContents {
+        let cam = MapCamera { model: CameraModel::SimpleRadial, width: 640, height: 480, params: vec![500.0, 320.0, 240.0, 0.01] };
+        let mut images = Vec::new();
+        for i in 0..3 {
+            let r = UnitQuaternion::from_euler_angles(-std::f64::consts::FRAC_PI_2, 0.0, 0.3 * i as f64);
+            let centre = Vector3::new(10.0 * i as f64, 5.0, 1.6);
+            images.push(MapImage::new(i + 1, format!("{:02}.jpg", i + 1), 0, r, -(r * centre)));
+        }
+        let mut desc = Vec::new();
+        for p in 0..4 {
+            let mut d = [0.0f32; 64];
+            d[p] = 1.0;
+            desc.extend(d.iter().map(|&v| f16::from_f32(v)));
+        }
+        let k = 2;
+        let mut global = vec![f16::from_f32(0.0); 3 * k * 64];
+        for i in 0..3 {
+            global[i * k * 64 + i] = f16::from_f32(1.0);
+        }
+        MapContents {
+            map_id: "tiny".into(),
+            name: "Tiny test map".into(),
+            origin: Geodetic::new(55.7, 13.2, 37.0).unwrap(),
+            cameras: vec![cam],
+            images,
+            image_point_offsets: vec![0, 3, 5, 7],
+            image_point_ids: vec![0, 1, 2, 1, 3, 0, 3],
+            point_xyz: vec![[0.0, 10.0, 1.0], [5.0, 12.0, 2.0], [1.0, 9.0, 3.0], [20.0, 11.0, 0.5]],
+            point_descriptors: desc,
+            point_num_obs: vec![2, 2, 1, 2],
+            point_rgb: vec![[1, 2, 3]; 4],
+            vlad_centroids: vec![0.125; k * 64],
+            image_global: global,
+            feature_model_sha256: "00".repeat(32),
+            build: serde_json::json!({"test": true}),
+        }
+    }
+
+    #[test]
+    fn round_trip() {
+        let c = tiny_contents();
+        let d = tempfile::tempdir().unwrap();
+        let m = c.write(d.path()).unwrap();
+        assert_eq!((m.num_images, m.num_points, m.num_observations), (3, 4, 7));
+        let map = Map::load(d.path(), &LoadOptions::default()).unwrap();
+        assert_eq!(map.images(), c.images.as_slice());
+        assert_eq!(map.cameras(), c.cameras.as_slice());
+        assert_eq!(map.point_xyz(), c.point_xyz.as_slice());
+        assert_eq!(map.point_descriptors(), c.point_descriptors.as_slice());
+        assert_eq!(map.image_points(1), &[1, 3]);
+        assert_eq!(map.point_num_obs(), &[2, 2, 1, 2]);
+        assert_eq!(map.global_descriptor(2)[2].to_f32(), 1.0);
+        assert_eq!(map.vlad_centroids().len(), 128);
+        assert_eq!(map.images_within([0.0, 5.0], 11.0), vec![0, 1]);
+        assert_eq!(map.images_within([100.0, 5.0], 11.0), Vec::<usize>::new());
+        assert_eq!(*map.manifest(), read_manifest(d.path()).unwrap());
+    }
+
+    fn written() -> tempfile::TempDir {
+        let d = tempfile::tempdir().unwrap();
+        tiny_contents().write(d.path()).unwrap();
+        d
+    }
+
+    #[test]
+    fn flipped_byte_fails_checksum_but_loads_unverified_when_harmless() {
+        let d = written();
+        let p = d.path().join(FILE_POINTS);
+        let mut b = std::fs::read(&p).unwrap();
+        let last = b.len() - 1; // a colour byte: harmless to validation
+        b[last] ^= 0x01;
+        std::fs::write(&p, &b).unwrap();
+        let e = Map::load(d.path(), &LoadOptions::default()).unwrap_err();
+        assert!(matches!(e, BundleError::Checksum { .. }), "{e}");
+        assert!(e.to_string().contains("points.safetensors"));
+        assert!(Map::load(d.path(), &LoadOptions { verify_checksums: false }).is_ok());
+    }
+
+    #[test]
+    fn newer_version_is_refused() {
+        let d = written();
+        let p = d.path().join(FILE_MANIFEST);
+        let mut v: serde_json::Value = serde_json::from_slice(&std::fs::read(&p).unwrap()).unwrap();
+        v["format_version"] = (FORMAT_VERSION + 1).into();
+        v["something_new"] = "x".into();
+        std::fs::write(&p, serde_json::to_vec(&v).unwrap()).unwrap();
+        let e = Map::load(d.path(), &LoadOptions::default()).unwrap_err();
+        assert!(matches!(e, BundleError::NewerVersion { found: 2, supported: 1, .. }), "{e}");
+    }
+
+    /// Rewrites one tensor file with `f` applied, and updates the checksum so that only the
+    /// semantic validation can catch it.
+    fn tamper(f: impl FnOnce(&mut MapContents)) -> BundleError {
+        let mut c = tiny_contents();
+        f(&mut c);
+        let d = tempfile::tempdir().unwrap();
+        // `write` checks shapes; bypass it only for what it cannot see (values).
+        c.write(d.path()).unwrap();
+        Map::load(d.path(), &LoadOptions::default()).unwrap_err()
+    }
+
+    #[test]
+    fn semantic_validation() {
+        let e = tamper(|c| c.image_point_ids[2] = 9);
+        assert!(e.to_string().contains("point 9 ≥ 4 points"), "{e}");
+        let e = tamper(|c| c.point_xyz[1][2] = f32::NAN);
+        assert!(e.to_string().contains("point 1: non-finite"), "{e}");
+        let e = tamper(|c| c.point_num_obs[2] = 5);
+        assert!(e.to_string().contains("point_num_obs"), "{e}");
+        let e = tamper(|c| c.point_descriptors[64] = f16::from_f32(3.0));
+        assert!(e.to_string().contains("point_descriptor 1"), "{e}");
+        let e = tamper(|c| c.images[1].centre.x += 1.0);
+        assert!(e.to_string().contains("disagree with the pose"), "{e}");
+        let e = tamper(|c| c.image_point_offsets[1] = 6);
+        assert!(e.to_string().contains("image_point_offsets"), "{e}");
+    }
+
+    #[test]
+    fn shape_mismatch_with_manifest_is_refused() {
+        let d = written();
+        let p = d.path().join(FILE_MANIFEST);
+        let mut v: serde_json::Value = serde_json::from_slice(&std::fs::read(&p).unwrap()).unwrap();
+        v["num_points"] = 5.into();
+        std::fs::write(&p, serde_json::to_vec(&v).unwrap()).unwrap();
+        let e = Map::load(d.path(), &LoadOptions::default()).unwrap_err().to_string();
+        assert!(e.contains("point_descriptor") || e.contains("point_xyz"), "{e}");
+    }
+
+    #[test]
+    fn truncated_file_and_missing_file() {
+        let d = written();
+        let p = d.path().join(FILE_GLOBAL);
+        let b = std::fs::read(&p).unwrap();
+        std::fs::write(&p, &b[..b.len() / 2]).unwrap();
+        let e = Map::load(d.path(), &LoadOptions { verify_checksums: false }).unwrap_err();
+        assert!(e.to_string().contains("global.safetensors"), "{e}");
+        std::fs::remove_file(&p).unwrap();
+        assert!(matches!(Map::load(d.path(), &LoadOptions::default()).unwrap_err(), BundleError::Io { .. }));
+    }
+}
