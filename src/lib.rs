@@ -4,5 +4,6 @@
 //! request → `sensor` prior → `retrieval` → `matching` → `pose` → response.
 
 pub mod cli;
+pub mod features;
 pub mod geodesy;
 pub mod pose;

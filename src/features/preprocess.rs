@@ -1,0 +1,206 @@
+//! Image decoding and network preprocessing, shared by map building and queries.
+//!
+//! EXIF orientation is applied at decode time: the `UprightImage`, every keypoint and every
+//! intrinsic refer to the rotated (upright) image. A camera model given by the caller is
+//! therefore interpreted in the upright frame (e.g. a portrait phone photo stored landscape with
+//! orientation 6 has width < height after decoding, and fx/cx refer to that portrait image).
+use std::io::Cursor;
+
+use image::metadata::Orientation;
+use image::{DynamicImage, ImageFormat, ImageReader, RgbImage};
+
+use super::error::{FeatureError, ImageError};
+use super::exif::ExifInfo;
+
+pub const DEFAULT_LONG_SIDE: u32 = 640;
+pub const DEFAULT_MAX_PIXELS: u64 = 50_000_000;
+/// The network's stride: network sizes are multiples of this.
+pub const NET_MULTIPLE: u32 = 32;
+
+/// Decode limits, checked on the header before any pixel is decoded.
+#[derive(Clone, Copy, Debug)]
+pub struct ImageLimits {
+    pub max_pixels: u64,
+    /// Both sides must be at least this (smaller images carry no usable features).
+    pub min_side: u32,
+}
+
+impl Default for ImageLimits {
+    fn default() -> Self {
+        ImageLimits { max_pixels: DEFAULT_MAX_PIXELS, min_side: 16 }
+    }
+}
+
+/// Decoded, EXIF-oriented (upright) RGB8 image.
+#[derive(Clone, Debug)]
+pub struct UprightImage {
+    pub width: u32,
+    pub height: u32,
+    pub rgb: RgbImage,
+    pub exif: ExifInfo,
+}
+
+impl UprightImage {
+    /// Wraps pixels that are already upright (no EXIF).
+    pub fn from_rgb(rgb: RgbImage) -> Self {
+        UprightImage { width: rgb.width(), height: rgb.height(), rgb, exif: ExifInfo::default() }
+    }
+}
+
+/// Decodes a JPEG or PNG: header check (size limits) → decode → RGB8 (16-bit, grayscale and
+/// alpha are converted) → EXIF orientation. A garbage orientation value is ignored with a warning.
+pub fn decode_image(bytes: &[u8], limits: &ImageLimits) -> Result<UprightImage, ImageError> {
+    if bytes.is_empty() {
+        return Err(ImageError::Empty);
+    }
+    let format = image::guess_format(bytes).map_err(|_| ImageError::UnknownFormat)?;
+    if !matches!(format, ImageFormat::Jpeg | ImageFormat::Png) {
+        return Err(ImageError::UnsupportedFormat(format!("{format:?}")));
+    }
+    let (width, height) = ImageReader::with_format(Cursor::new(bytes), format)
+        .into_dimensions()
+        .map_err(|e| ImageError::BadHeader(e.to_string()))?;
+    let pixels = width as u64 * height as u64;
+    if pixels > limits.max_pixels {
+        return Err(ImageError::TooManyPixels { width, height, pixels, max_pixels: limits.max_pixels });
+    }
+    if width < limits.min_side || height < limits.min_side {
+        return Err(ImageError::TooSmall { width, height, min_side: limits.min_side });
+    }
+    if format == ImageFormat::Jpeg && !jpeg_has_eoi(bytes) {
+        return Err(ImageError::TruncatedJpeg);
+    }
+    let mut reader = ImageReader::with_format(Cursor::new(bytes), format);
+    let mut lim = image::Limits::default();
+    lim.max_image_width = Some(width);
+    lim.max_image_height = Some(height);
+    // 16-bit RGBA is the largest decoded form (8 bytes/px), plus the RGB8 copy.
+    lim.max_alloc = Some(pixels.saturating_mul(8 + 3).saturating_add(1 << 20));
+    reader.limits(lim);
+    let decoded = reader.decode().map_err(|e| ImageError::Decode(e.to_string()))?;
+    let exif = ExifInfo::parse(bytes);
+    let mut img = match decoded {
+        DynamicImage::ImageRgb8(rgb) => DynamicImage::ImageRgb8(rgb),
+        other => DynamicImage::ImageRgb8(other.to_rgb8()),
+    };
+    if let Some(o) = u8::try_from(exif.orientation).ok().and_then(Orientation::from_exif) {
+        img.apply_orientation(o);
+    }
+    let rgb = img.into_rgb8();
+    Ok(UprightImage { width: rgb.width(), height: rgb.height(), rgb, exif })
+}
+
+/// A JPEG's entropy-coded data ends with EOI (FF D9). Decoders fill a cut-off scan with grey
+/// instead of failing, so a missing EOI is how a truncated upload is recognised. Trailing bytes
+/// after EOI (some cameras append data) are tolerated by searching the last 64 KiB.
+fn jpeg_has_eoi(bytes: &[u8]) -> bool {
+    let tail = &bytes[bytes.len().saturating_sub(65536)..];
+    tail.windows(2).any(|w| w == [0xFF, 0xD9])
+}
+
+/// Network input: RGB in [0, 1], CHW.
+#[derive(Clone, Debug)]
+pub struct NetInput {
+    pub width: u32,
+    pub height: u32,
+    /// [3, height, width].
+    pub chw: Vec<f32>,
+    /// orig px = net px * scale.
+    pub scale_x: f64,
+    pub scale_y: f64,
+    pub orig_width: u32,
+    pub orig_height: u32,
+}
+
+impl NetInput {
+    /// Checks the invariants the network relies on.
+    pub fn validate(&self) -> Result<(), FeatureError> {
+        let bad = |m: String| Err(FeatureError::BadInput(m));
+        if self.width == 0 || self.height == 0 || self.width % NET_MULTIPLE != 0 || self.height % NET_MULTIPLE != 0 {
+            return bad(format!("network size {}x{} must be non-zero multiples of {NET_MULTIPLE}", self.width, self.height));
+        }
+        let n = 3 * self.width as usize * self.height as usize;
+        if self.chw.len() != n {
+            return bad(format!("chw has {} values, expected 3*{}*{} = {n}", self.chw.len(), self.width, self.height));
+        }
+        if !(self.scale_x.is_finite() && self.scale_x > 0.0 && self.scale_y.is_finite() && self.scale_y > 0.0) {
+            return bad(format!("scale ({}, {}) must be finite and positive", self.scale_x, self.scale_y));
+        }
+        if self.chw.iter().any(|v| !v.is_finite()) {
+            return bad("chw contains NaN or infinite values".into());
+        }
+        Ok(())
+    }
+}
+
+/// Network size for an image: long side = `long_side` (rounded to a multiple of 32, at least
+/// 32), the other side scaled by the same factor and rounded to a multiple of 32.
+pub fn net_size(width: u32, height: u32, long_side: u32) -> (u32, u32) {
+    let round32 = |x: f64| ((x / NET_MULTIPLE as f64).round() as u32).max(1) * NET_MULTIPLE;
+    let long = round32(long_side as f64);
+    let s = long as f64 / width.max(height).max(1) as f64;
+    (round32(width as f64 * s), round32(height as f64 * s))
+}
+
+/// Resizes (bilinear with area support when shrinking) and converts to CHW floats; records the
+/// per-axis scale so outputs map back to original pixels exactly (x_orig = x_net * scale_x).
+pub fn preprocess(img: &UprightImage, long_side: u32) -> NetInput {
+    let (w, h) = net_size(img.width, img.height, long_side);
+    resize_to_net(img, w, h)
+}
+
+/// Like [`preprocess`] but to an explicit network size (e.g. 640x640 for the benchmark, which
+/// changes the aspect ratio; the per-axis scales still map outputs back exactly).
+pub fn preprocess_exact(img: &UprightImage, width: u32, height: u32) -> Result<NetInput, FeatureError> {
+    if width == 0 || height == 0 || width % NET_MULTIPLE != 0 || height % NET_MULTIPLE != 0 {
+        return Err(FeatureError::BadInput(format!("network size {width}x{height} must be non-zero multiples of {NET_MULTIPLE}")));
+    }
+    Ok(resize_to_net(img, width, height))
+}
+
+fn resize_to_net(img: &UprightImage, w: u32, h: u32) -> NetInput {
+    let resized;
+    let src = if (w, h) == (img.rgb.width(), img.rgb.height()) {
+        &img.rgb
+    } else {
+        resized = image::imageops::resize(&img.rgb, w, h, image::imageops::FilterType::Triangle);
+        &resized
+    };
+    let plane = (w * h) as usize;
+    let mut chw = vec![0f32; 3 * plane];
+    for (i, p) in src.pixels().enumerate() {
+        chw[i] = p[0] as f32 / 255.0;
+        chw[plane + i] = p[1] as f32 / 255.0;
+        chw[2 * plane + i] = p[2] as f32 / 255.0;
+    }
+    NetInput {
+        width: w,
+        height: h,
+        chw,
+        scale_x: img.width as f64 / w as f64,
+        scale_y: img.height as f64 / h as f64,
+        orig_width: img.width,
+        orig_height: img.height,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn net_sizes_round_to_32() {
+        assert_eq!(net_size(1024, 768, 640), (640, 480));
+        assert_eq!(net_size(768, 1024, 640), (480, 640));
+        assert_eq!(net_size(1024, 768, 1024), (1024, 768));
+        assert_eq!(net_size(3264, 2448, 640), (640, 480));
+        assert_eq!(net_size(1000, 10, 640), (640, 32));
+        assert_eq!(net_size(100, 100, 650), (640, 640));
+    }
+
+    #[test]
+    fn eoi_detection() {
+        assert!(jpeg_has_eoi(&[0xFF, 0xD8, 1, 2, 0xFF, 0xD9]));
+        assert!(!jpeg_has_eoi(&[0xFF, 0xD8, 1, 2, 3]));
+    }
+}

@@ -1,0 +1,211 @@
+//! The XFeat network in an ONNX Runtime session: any batch of same-size inputs in one run.
+use std::path::{Path, PathBuf};
+
+use ort::session::Session;
+use ort::value::TensorRef;
+
+use super::dense::{normalize, DenseFeatures, CELL, DESC_DIM};
+use super::error::FeatureError;
+use super::preprocess::NetInput;
+use super::runtime::{session_builder, RuntimeConfig};
+
+/// Input / output names of `models/xfeat/xfeat_dynamic.onnx` (and of the original export).
+const IN_IMAGE: &str = "input";
+const OUT_DESC: &str = "output";
+const OUT_KPTS: &str = "1266";
+const OUT_REL: &str = "266";
+/// 64 cell pixels + the "no keypoint" dustbin.
+const KPT_CHANNELS: usize = CELL * CELL + 1;
+/// Path of the project-owned model, relative to the repository root.
+pub const MODEL_REL_PATH: &str = "models/xfeat/xfeat_dynamic.onnx";
+
+/// Owns one ONNX Runtime session of XFeat.
+pub struct XFeat {
+    session: Session,
+    path: PathBuf,
+    cfg: RuntimeConfig,
+    /// Reused batch buffer (batches > 1 must be contiguous NCHW).
+    staging: Vec<f32>,
+}
+
+impl XFeat {
+    /// Loads the model; checks it has XFeat's input and outputs.
+    pub fn load(path: impl AsRef<Path>, cfg: &RuntimeConfig) -> Result<Self, FeatureError> {
+        let path = path.as_ref().to_path_buf();
+        let bytes = std::fs::read(&path).map_err(|e| FeatureError::ModelFile { path: path.clone(), message: e.to_string() })?;
+        let session = session_builder(cfg)?.commit_from_memory(&bytes)?;
+        let has_in = session.inputs().iter().any(|o| o.name() == IN_IMAGE);
+        let outs: Vec<&str> = session.outputs().iter().map(|o| o.name()).collect();
+        if !has_in || ![OUT_DESC, OUT_KPTS, OUT_REL].iter().all(|n| outs.contains(n)) {
+            return Err(FeatureError::ModelShape {
+                path,
+                message: format!("expected input `{IN_IMAGE}` and outputs `{OUT_DESC}`, `{OUT_KPTS}`, `{OUT_REL}`; found outputs {outs:?}"),
+            });
+        }
+        Ok(XFeat { session, path, cfg: cfg.clone(), staging: Vec::new() })
+    }
+
+    /// Loads the project model found by [`default_model_path`].
+    pub fn load_default(cfg: &RuntimeConfig) -> Result<Self, FeatureError> {
+        Self::load(default_model_path()?, cfg)
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    pub fn config(&self) -> &RuntimeConfig {
+        &self.cfg
+    }
+
+    /// Runs a batch of same-size inputs in ONE session run. An empty batch returns no features.
+    pub fn run(&mut self, batch: &[&NetInput]) -> Result<Vec<DenseFeatures>, FeatureError> {
+        let Some(first) = batch.first() else { return Ok(Vec::new()) };
+        let (w, h) = (first.width as usize, first.height as usize);
+        for (k, x) in batch.iter().enumerate() {
+            x.validate()?;
+            if (x.width as usize, x.height as usize) != (w, h) {
+                return Err(FeatureError::BadInput(format!(
+                    "batch item {k} is {}x{} but item 0 is {w}x{h}; a batch must share one size",
+                    x.width, x.height
+                )));
+            }
+        }
+        let n = batch.len();
+        let shape = [n as i64, 3, h as i64, w as i64];
+        let input = if n == 1 {
+            TensorRef::from_array_view((shape, first.chw.as_slice()))?
+        } else {
+            self.staging.clear();
+            for x in batch {
+                self.staging.extend_from_slice(&x.chw);
+            }
+            TensorRef::from_array_view((shape, self.staging.as_slice()))?
+        };
+        let outputs = self.session.run(ort::inputs![IN_IMAGE => input])?;
+        let (cw, ch) = (w / CELL, h / CELL);
+        let cells = cw * ch;
+        let expect = |name: &str, c: usize| -> Result<&[f32], FeatureError> {
+            let v = outputs.get(name).ok_or_else(|| FeatureError::Ort(format!("missing output {name}")))?;
+            let (s, data) = v.try_extract_tensor::<f32>()?;
+            let want = [n as i64, c as i64, ch as i64, cw as i64];
+            if s.as_ref() != want {
+                return Err(FeatureError::Ort(format!("output {name} has shape {s:?}, expected {want:?}")));
+            }
+            Ok(data)
+        };
+        let desc = expect(OUT_DESC, DESC_DIM)?;
+        let kpts = expect(OUT_KPTS, KPT_CHANNELS)?;
+        let rel = expect(OUT_REL, 1)?;
+        Ok(batch
+            .iter()
+            .enumerate()
+            .map(|(b, x)| DenseFeatures {
+                cells_w: cw,
+                cells_h: ch,
+                descriptors: descriptors_hwc(&desc[b * DESC_DIM * cells..(b + 1) * DESC_DIM * cells], cells),
+                heatmap: heatmap_from_logits(&kpts[b * KPT_CHANNELS * cells..(b + 1) * KPT_CHANNELS * cells], cw, ch),
+                reliability: rel[b * cells..(b + 1) * cells].to_vec(),
+                scale_x: x.scale_x,
+                scale_y: x.scale_y,
+            })
+            .collect())
+    }
+}
+
+/// [64, cells] channel-major → [cells, 64], each L2-normalised.
+fn descriptors_hwc(chw: &[f32], cells: usize) -> Vec<f32> {
+    let mut out = vec![0f32; cells * DESC_DIM];
+    for c in 0..DESC_DIM {
+        let plane = &chw[c * cells..(c + 1) * cells];
+        for (i, &v) in plane.iter().enumerate() {
+            out[i * DESC_DIM + c] = v;
+        }
+    }
+    out.chunks_exact_mut(DESC_DIM).for_each(normalize);
+    out
+}
+
+/// Softmax over the 65 channels per cell, dustbin dropped, pixel-shuffled: channel ky*8+kx of
+/// cell (i, j) is network pixel (8i+ky, 8j+kx).
+fn heatmap_from_logits(logits: &[f32], cw: usize, ch: usize) -> Vec<f32> {
+    let cells = cw * ch;
+    let mut max = vec![f32::NEG_INFINITY; cells];
+    for c in 0..KPT_CHANNELS {
+        for (m, &v) in max.iter_mut().zip(&logits[c * cells..(c + 1) * cells]) {
+            *m = m.max(v);
+        }
+    }
+    let mut exps = vec![0f32; KPT_CHANNELS * cells];
+    let mut sum = vec![0f32; cells];
+    for c in 0..KPT_CHANNELS {
+        let src = &logits[c * cells..(c + 1) * cells];
+        let dst = &mut exps[c * cells..(c + 1) * cells];
+        for i in 0..cells {
+            let e = (src[i] - max[i]).exp();
+            dst[i] = e;
+            sum[i] += e;
+        }
+    }
+    let width = cw * CELL;
+    let mut heat = vec![0f32; cells * CELL * CELL];
+    for c in 0..CELL * CELL {
+        let (ky, kx) = (c / CELL, c % CELL);
+        let e = &exps[c * cells..(c + 1) * cells];
+        for i in 0..ch {
+            let row = (i * CELL + ky) * width;
+            for j in 0..cw {
+                let k = i * cw + j;
+                heat[row + j * CELL + kx] = e[k] / sum[k];
+            }
+        }
+    }
+    heat
+}
+
+/// Finds `models/xfeat/xfeat_dynamic.onnx` next to the executable (or its ancestors), in the
+/// current directory (or its ancestors), or in the crate root this binary was built from.
+pub fn default_model_path() -> Result<PathBuf, FeatureError> {
+    let mut roots: Vec<PathBuf> = Vec::new();
+    if let Ok(exe) = std::env::current_exe() {
+        roots.extend(exe.ancestors().skip(1).take(5).map(Path::to_path_buf));
+    }
+    if let Ok(cwd) = std::env::current_dir() {
+        roots.extend(cwd.ancestors().take(4).map(Path::to_path_buf));
+    }
+    roots.push(PathBuf::from(env!("CARGO_MANIFEST_DIR")));
+    roots.iter().map(|r| r.join(MODEL_REL_PATH)).find(|p| p.is_file()).ok_or_else(|| FeatureError::ModelFile {
+        path: PathBuf::from(MODEL_REL_PATH),
+        message: "not found next to the executable, in the current directory or the source tree".into(),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn heatmap_softmax_drops_dustbin_and_shuffles() {
+        // One cell: logit 10 at channel 8*3+5 (pixel row 3, col 5), others 0.
+        let mut l = vec![0f32; KPT_CHANNELS];
+        l[3 * 8 + 5] = 10.0;
+        let h = heatmap_from_logits(&l, 1, 1);
+        let e10 = 10f32.exp();
+        let p = e10 / (e10 + 64.0);
+        assert!((h[3 * 8 + 5] - p).abs() < 1e-6);
+        let total: f32 = h.iter().sum();
+        assert!((total - (e10 + 63.0) / (e10 + 64.0)).abs() < 1e-5, "dustbin mass removed");
+    }
+
+    #[test]
+    fn descriptors_transposed_and_normalised() {
+        let cells = 2;
+        let mut chw = vec![0f32; DESC_DIM * cells];
+        chw[0] = 3.0; // channel 0, cell 0
+        chw[cells + 0] = 4.0; // channel 1, cell 0
+        chw[5 * cells + 1] = -2.0; // channel 5, cell 1
+        let d = descriptors_hwc(&chw, cells);
+        assert!((d[0] - 0.6).abs() < 1e-6 && (d[1] - 0.8).abs() < 1e-6);
+        assert!((d[DESC_DIM + 5] + 1.0).abs() < 1e-6);
+    }
+}
