@@ -9,6 +9,7 @@
 pub mod dense;
 pub mod error;
 pub mod exif;
+pub mod keypoints;
 pub mod preprocess;
 
 
@@ -17,7 +18,8 @@ pub mod xfeat;
 
 pub use self::dense::{DenseFeatures, DESC_DIM};
 pub use self::error::{FeatureError, ImageError};
-pub use self::exif::{ExifGps, ExifInfo};
+pub use self::exif::{ExifGps, ExifInfo, FocalSource};
+pub use self::keypoints::{detect_keypoints, Keypoint, KeypointConfig};
 pub use self::preprocess::{decode_image, preprocess, ImageLimits, NetInput, UprightImage, DEFAULT_LONG_SIDE};
 
 

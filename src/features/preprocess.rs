@@ -91,11 +91,24 @@ pub fn decode_image(bytes: &[u8], limits: &ImageLimits) -> Result<UprightImage, 
 }
 
 /// A JPEG's entropy-coded data ends with EOI (FF D9). Decoders fill a cut-off scan with grey
-/// instead of failing, so a missing EOI is how a truncated upload is recognised. Trailing bytes
-/// after EOI (some cameras append data) are tolerated by searching the last 64 KiB.
+/// instead of failing, so a missing EOI after the first scan is how a truncated upload is
+/// recognised. The marker segments before the scan are walked (not searched) because an EXIF
+/// thumbnail inside APP1 carries its own EOI. Inside scan data FF is always stuffed (FF 00),
+/// so FF D9 there can only be the real marker.
 fn jpeg_has_eoi(bytes: &[u8]) -> bool {
-    let tail = &bytes[bytes.len().saturating_sub(65536)..];
-    tail.windows(2).any(|w| w == [0xFF, 0xD9])
+    let mut i = 2;
+    while i + 4 <= bytes.len() {
+        if bytes[i] != 0xFF {
+            return false;
+        }
+        match bytes[i + 1] {
+            0xFF => i += 1, // fill byte
+            0xD8 | 0x01 | 0xD0..=0xD7 => i += 2,
+            0xDA => return bytes[i..].windows(2).any(|w| w == [0xFF, 0xD9]),
+            _ => i += 2 + u16::from_be_bytes([bytes[i + 2], bytes[i + 3]]) as usize,
+        }
+    }
+    false
 }
 
 /// Network input: RGB in [0, 1], CHW.
@@ -200,7 +213,11 @@ mod tests {
 
     #[test]
     fn eoi_detection() {
-        assert!(jpeg_has_eoi(&[0xFF, 0xD8, 1, 2, 0xFF, 0xD9]));
-        assert!(!jpeg_has_eoi(&[0xFF, 0xD8, 1, 2, 3]));
+        // SOI, APP1 (len 6) holding a thumbnail's EOI, SOS (len 2), scan data, then EOI or not.
+        let head = [0xFF, 0xD8, 0xFF, 0xE1, 0, 6, 0xFF, 0xD9, 0, 0, 0xFF, 0xDA, 0, 2, 7, 0xFF, 0x00, 9];
+        let mut full = head.to_vec();
+        full.extend_from_slice(&[0xFF, 0xD9]);
+        assert!(jpeg_has_eoi(&full));
+        assert!(!jpeg_has_eoi(&head), "the thumbnail's EOI does not count");
     }
 }

@@ -1,0 +1,168 @@
+//! Decoding, EXIF and bad input on real images (lund, berlin).
+use std::io::Cursor;
+use std::path::PathBuf;
+
+use image::{ImageFormat, RgbImage};
+use sensloc::features::{
+    decode_image, detect_keypoints, preprocess, FocalSource, ImageError, ImageLimits, KeypointConfig, RuntimeConfig, UprightImage, XFeat,
+};
+
+fn shared(p: &str) -> Vec<u8> {
+    std::fs::read(PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data").join(p)).expect("shared data")
+}
+
+fn png(img: &image::DynamicImage) -> Vec<u8> {
+    let mut out = Vec::new();
+    img.write_to(&mut Cursor::new(&mut out), ImageFormat::Png).unwrap();
+    out
+}
+
+/// The JPEG with its APP1 (EXIF) segments replaced by one holding only `Orientation = value`.
+fn with_orientation(jpeg: &[u8], value: u16) -> Vec<u8> {
+    let mut tiff = b"Exif\0\0MM\0\x2a\0\0\0\x08\0\x01".to_vec();
+    tiff.extend_from_slice(&[0x01, 0x12, 0x00, 0x03, 0, 0, 0, 1]);
+    tiff.extend_from_slice(&value.to_be_bytes());
+    tiff.extend_from_slice(&[0, 0, 0, 0, 0, 0]);
+    let mut out = vec![0xFF, 0xD8, 0xFF, 0xE1];
+    out.extend_from_slice(&((tiff.len() + 2) as u16).to_be_bytes());
+    out.extend_from_slice(&tiff);
+    let mut i = 2;
+    while i + 4 <= jpeg.len() && jpeg[i] == 0xFF && jpeg[i + 1] != 0xDA {
+        let len = u16::from_be_bytes([jpeg[i + 2], jpeg[i + 3]]) as usize;
+        if jpeg[i + 1] != 0xE1 {
+            out.extend_from_slice(&jpeg[i..i + 2 + len]);
+        }
+        i += 2 + len;
+    }
+    out.extend_from_slice(&jpeg[i..]);
+    out
+}
+
+fn crc32(data: &[u8]) -> u32 {
+    let mut c = 0xFFFF_FFFFu32;
+    for &b in data {
+        c ^= b as u32;
+        for _ in 0..8 {
+            c = if c & 1 != 0 { 0xEDB8_8320 ^ (c >> 1) } else { c >> 1 };
+        }
+    }
+    !c
+}
+
+/// A PNG with a valid header claiming `w` x `h` and a tiny garbage IDAT (a decompression bomb
+/// shape: the header promises far more pixels than the file carries).
+fn png_header_only(w: u32, h: u32) -> Vec<u8> {
+    let mut out = b"\x89PNG\r\n\x1a\n".to_vec();
+    let mut chunk = b"IHDR".to_vec();
+    chunk.extend_from_slice(&w.to_be_bytes());
+    chunk.extend_from_slice(&h.to_be_bytes());
+    chunk.extend_from_slice(&[8, 2, 0, 0, 0]);
+    out.extend_from_slice(&13u32.to_be_bytes());
+    out.extend_from_slice(&chunk);
+    out.extend_from_slice(&crc32(&chunk).to_be_bytes());
+    for (name, body) in [(&b"IDAT"[..], &[0x78u8, 0x9c, 1, 2, 3][..]), (b"IEND", &[])] {
+        let mut chunk = name.to_vec();
+        chunk.extend_from_slice(body);
+        out.extend_from_slice(&(body.len() as u32).to_be_bytes());
+        out.extend_from_slice(&chunk);
+        out.extend_from_slice(&crc32(&chunk).to_be_bytes());
+    }
+    out
+}
+
+#[test]
+fn bad_inputs_get_typed_errors() {
+    let lim = ImageLimits::default();
+    let jpeg = shared("lund/images/01.jpg");
+    assert!(matches!(decode_image(&jpeg[..jpeg.len() / 2], &lim), Err(ImageError::TruncatedJpeg)));
+    assert!(matches!(decode_image(b"definitely not an image", &lim), Err(ImageError::UnknownFormat)));
+    assert!(matches!(decode_image(b"", &lim), Err(ImageError::Empty)));
+    let one = png(&image::DynamicImage::ImageRgb8(RgbImage::new(1, 1)));
+    let e = decode_image(&one, &lim).unwrap_err();
+    assert!(matches!(e, ImageError::TooSmall { width: 1, height: 1, .. }), "{e}");
+    assert!(e.to_string().contains("at least 16"));
+    assert!(decode_image(&png_header_only(0, 0), &lim).is_err());
+    let t = std::time::Instant::now();
+    let e = decode_image(&png_header_only(30000, 30000), &lim).unwrap_err();
+    assert!(matches!(e, ImageError::TooManyPixels { pixels: 900_000_000, .. }), "{e}");
+    assert!(t.elapsed().as_millis() < 100, "rejected from the header, before any decode");
+    // The limit is configurable.
+    let e = decode_image(&jpeg, &ImageLimits { max_pixels: 1000, ..lim }).unwrap_err();
+    assert!(matches!(e, ImageError::TooManyPixels { width: 1024, height: 768, .. }));
+    // A corrupt PNG body (valid header, no data) is an error, not a panic.
+    assert!(decode_image(&png_header_only(64, 64), &lim).is_err());
+    let gif = b"GIF89a\x01\x00\x01\x00\x00\x00\x00;";
+    assert!(matches!(decode_image(gif, &lim), Err(ImageError::UnsupportedFormat(_))));
+}
+
+#[test]
+fn sixteen_bit_and_grayscale_png_are_converted() {
+    let lim = ImageLimits::default();
+    let base = decode_image(&shared("lund/images/02.jpg"), &lim).unwrap();
+    let dy = image::DynamicImage::ImageRgb8(base.rgb.clone());
+    let d16 = decode_image(&png(&image::DynamicImage::ImageRgb16(dy.to_rgb16())), &lim).unwrap();
+    assert_eq!((d16.width, d16.height), (1024, 768));
+    assert_eq!(d16.rgb, base.rgb, "16-bit PNG converts back to the same 8-bit pixels");
+    let gray = decode_image(&png(&image::DynamicImage::ImageLuma8(dy.to_luma8())), &lim).unwrap();
+    assert!(gray.rgb.pixels().all(|p| p[0] == p[1] && p[1] == p[2]));
+    let g16 = decode_image(&png(&image::DynamicImage::ImageLuma16(dy.to_luma16())), &lim).unwrap();
+    assert_eq!(g16.rgb, gray.rgb);
+}
+
+#[test]
+fn garbage_orientation_is_ignored_with_a_warning() {
+    let jpeg = with_orientation(&shared("lund/images/03.jpg"), 42);
+    let img = decode_image(&jpeg, &ImageLimits::default()).unwrap();
+    assert_eq!((img.width, img.height), (1024, 768));
+    assert_eq!(img.exif.orientation, 1);
+    assert_eq!(img.exif.orientation_tag, Some(42));
+    assert!(img.exif.warnings.iter().any(|w| w.contains("orientation")));
+}
+
+#[test]
+fn exif_gps_and_focal_fields() {
+    let lund = decode_image(&shared("lund/images/01.jpg"), &ImageLimits::default()).unwrap();
+    let g = lund.exif.gps.clone().expect("lund has GPS");
+    assert!((g.latitude_deg - 55.698166666666665).abs() < 1e-6 && (g.longitude_deg - 13.195388888888889).abs() < 1e-6, "{g:?}");
+    assert!((g.altitude_m.unwrap() - 37.0).abs() < 1e-6);
+    assert!((lund.exif.focal_length_mm.unwrap() - 4.3).abs() < 1e-6);
+    let (f, src) = lund.exif.focal_px(lund.width, lund.height).unwrap();
+    assert_eq!(src, FocalSource::Equivalent35mm);
+    assert!((f - 35.0 / 36.0 * 1024.0).abs() < 1e-6);
+    let berlin = decode_image(&shared("berlin/images/01.jpg"), &ImageLimits::default()).unwrap();
+    let g = berlin.exif.gps.clone().expect("berlin has GPS");
+    assert!((g.latitude_deg - 52.519).abs() < 0.01 && (g.longitude_deg - 13.401).abs() < 0.01, "{g:?}");
+    assert!((g.dop.unwrap() - 5.0).abs() < 1e-9);
+    assert_eq!((berlin.exif.exif_width, berlin.exif.exif_height), (Some(3264), Some(2448)));
+    let (f, _) = berlin.exif.focal_px(berlin.width, berlin.height).unwrap();
+    assert!((f - 35.0 / 36.0 * 3264.0).abs() < 1e-6, "{f}");
+}
+
+#[test]
+fn exif_rotated_image_gives_upright_keypoints() {
+    let jpeg = shared("lund/images/05.jpg");
+    let stored = decode_image(&jpeg, &ImageLimits::default()).unwrap();
+    let mut net = XFeat::load(PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("models/xfeat/xfeat_dynamic.onnx"), &RuntimeConfig::default()).unwrap();
+    let cfg = KeypointConfig { top_k: 300, ..Default::default() };
+    // Orientation 6 = "rotate 90° clockwise to display"; 8 = counter-clockwise.
+    for (tag, rotated) in [(6u16, image::imageops::rotate90(&stored.rgb)), (8, image::imageops::rotate270(&stored.rgb))] {
+        let tagged = decode_image(&with_orientation(&jpeg, tag), &ImageLimits::default()).unwrap();
+        assert_eq!((tagged.width, tagged.height), (768, 1024));
+        // The physically rotated pixels, through a lossless PNG.
+        let physical = decode_image(&png(&image::DynamicImage::ImageRgb8(rotated)), &ImageLimits::default()).unwrap();
+        let run = |img: &UprightImage, net: &mut XFeat| {
+            let x = preprocess(img, 640);
+            assert_eq!((x.width, x.height), (480, 640));
+            detect_keypoints(&net.run(&[&x]).unwrap()[0], &cfg)
+        };
+        let a = run(&tagged, &mut net);
+        let b = run(&physical, &mut net);
+        assert!(a.len() >= 200, "{} keypoints", a.len());
+        let matched = a
+            .iter()
+            .filter(|k| b.iter().any(|q| (k.xy[0] - q.xy[0]).hypot(k.xy[1] - q.xy[1]) <= 1.0))
+            .count();
+        assert!(matched as f64 >= 0.95 * a.len() as f64, "orientation {tag}: {matched}/{} within 1 px", a.len());
+        assert!(a.iter().all(|k| k.xy[0] >= 0.0 && k.xy[0] <= 768.0 && k.xy[1] >= 0.0 && k.xy[1] <= 1024.0));
+    }
+}
