@@ -5,6 +5,7 @@
 //! each. `build` makes a bundle from a COLMAP model; `bundle` loads and validates it.
 
 pub mod colmap;
+pub mod georef;
 pub mod bundle;
 
 pub use bundle::{LoadOptions, Map, MapCamera, MapImage};
