@@ -6,6 +6,7 @@
 
 pub mod colmap;
 pub mod georef;
+pub mod vlad;
 pub mod bundle;
 
 pub use bundle::{LoadOptions, Map, MapCamera, MapImage};
