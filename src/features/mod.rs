@@ -11,6 +11,7 @@ pub mod error;
 pub mod exif;
 pub mod keypoints;
 pub mod preprocess;
+pub mod queue;
 
 
 pub mod runtime;
@@ -21,6 +22,7 @@ pub use self::error::{FeatureError, ImageError};
 pub use self::exif::{ExifGps, ExifInfo, FocalSource};
 pub use self::keypoints::{detect_keypoints, Keypoint, KeypointConfig};
 pub use self::preprocess::{decode_image, preprocess, ImageLimits, NetInput, UprightImage, DEFAULT_LONG_SIDE};
+pub use self::queue::{BatchInfo, Extracted, FeatureQueue, QueueConfig, QueueObserver, Ticket};
 
 
 pub use self::runtime::{ExecutionTarget, RuntimeConfig, ORT_VERSION};
