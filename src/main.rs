@@ -13,11 +13,15 @@ enum Command {
     /// Benchmarks that print figures.
     #[command(subcommand)]
     Bench(sensloc::cli::bench::BenchCommand),
+    /// Build, inspect and plot map bundles.
+    #[command(subcommand)]
+    Map(sensloc::cli::map::MapCommand),
 }
 
 fn main() -> anyhow::Result<()> {
     sensloc::cli::init_tracing();
     match Cli::parse().command {
         Command::Bench(c) => sensloc::cli::bench::run(c),
+        Command::Map(c) => sensloc::cli::map::run(c),
     }
 }

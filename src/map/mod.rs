@@ -7,6 +7,10 @@
 pub mod colmap;
 pub mod georef;
 pub mod vlad;
+pub mod build;
 pub mod bundle;
 
 pub use bundle::{LoadOptions, Map, MapCamera, MapImage};
+pub mod inspect;
+pub mod plot;
+pub mod synth;

@@ -1,0 +1,215 @@
+//! `sensloc map build|inspect|plot|synth` and `sensloc bench map-load`.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{bail, Context};
+
+use crate::map::build::{build_map, BuildConfig, Georef};
+use crate::map::bundle::{LoadOptions, Map};
+use crate::map::{georef, inspect, plot, synth};
+
+#[derive(clap::Subcommand)]
+pub enum MapCommand {
+    /// Build a map bundle from a COLMAP model and its images.
+    Build(BuildArgs),
+    /// Print a human summary of a map bundle (validates it fully).
+    Inspect {
+        dir: PathBuf,
+        /// Skip the sha256 checks (for very large maps).
+        #[arg(long)]
+        skip_verify: bool,
+    },
+    /// Draw a top-down PNG: points, camera centres, viewing directions, scale bar.
+    Plot {
+        dir: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        /// Longest side of the image in pixels.
+        #[arg(long, default_value_t = 1600)]
+        size: u32,
+        #[arg(long)]
+        skip_verify: bool,
+    },
+    /// Write a synthetic (benchmark-only) map bundle of a given size.
+    Synth {
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value_t = 1_000_000)]
+        points: usize,
+        #[arg(long, default_value_t = 2000)]
+        images: usize,
+        /// Observations per point.
+        #[arg(long, default_value_t = 4)]
+        track_len: usize,
+        #[arg(long, default_value_t = 64)]
+        vlad_k: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+}
+
+#[derive(clap::Args)]
+#[command(group(clap::ArgGroup::new("georef").required(true).args(["origin", "align_to_gps"])))]
+pub struct BuildArgs {
+    /// COLMAP model directory (cameras/images/points3D as .bin or .txt).
+    #[arg(long)]
+    pub colmap: PathBuf,
+    /// Directory of the reference images named in the model.
+    #[arg(long)]
+    pub images: PathBuf,
+    /// The model is already local ENU about this WGS84 origin: LAT,LON,ALT.
+    #[arg(long, allow_hyphen_values = true)]
+    pub origin: Option<String>,
+    /// Estimate the SfM → ENU similarity from the images' EXIF GPS (robust Umeyama).
+    #[arg(long)]
+    pub align_to_gps: bool,
+    /// Inlier threshold for --align-to-gps, metres.
+    #[arg(long, default_value_t = 15.0)]
+    pub gps_threshold: f64,
+    /// File of image names to leave out (one per line, `#` comments).
+    #[arg(long)]
+    pub exclude: Option<PathBuf>,
+    /// Display name; the map id is derived from it unless --id is given.
+    #[arg(long)]
+    pub name: Option<String>,
+    /// Map id ([a-z0-9_-]{1,64}); default: from --name, else the output folder's name.
+    #[arg(long)]
+    pub id: Option<String>,
+    #[arg(long)]
+    pub out: PathBuf,
+    #[arg(long, default_value_t = crate::features::DEFAULT_LONG_SIDE)]
+    pub long_side: u32,
+    #[arg(long, default_value_t = 64)]
+    pub vlad_k: usize,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Inference batch size (1 keeps the bundle bit-reproducible).
+    #[arg(long, default_value_t = 1)]
+    pub batch: usize,
+    /// Decode/sampling threads feeding the feature queue.
+    #[arg(long, default_value_t = 2)]
+    pub workers: usize,
+    /// XFeat ONNX model (default: models/xfeat/xfeat_dynamic.onnx).
+    #[arg(long)]
+    pub model: Option<PathBuf>,
+    #[arg(long)]
+    pub no_progress: bool,
+}
+
+#[derive(clap::Args)]
+pub struct MapLoadArgs {
+    pub dir: PathBuf,
+    #[arg(long)]
+    pub skip_verify: bool,
+    #[arg(long, default_value_t = 3)]
+    pub repeat: usize,
+}
+
+fn slug(s: &str) -> String {
+    let mut out: String = s.to_lowercase().chars().map(|c| if c.is_ascii_alphanumeric() || c == '_' || c == '-' { c } else { '-' }).collect();
+    out.truncate(64);
+    out
+}
+
+pub fn run(cmd: MapCommand) -> anyhow::Result<()> {
+    match cmd {
+        MapCommand::Build(a) => run_build(a),
+        MapCommand::Inspect { dir, skip_verify } => {
+            let map = Map::load(&dir, &LoadOptions { verify_checksums: !skip_verify })?;
+            print!("{}", inspect::summary(&map));
+            Ok(())
+        }
+        MapCommand::Plot { dir, out, size, skip_verify } => {
+            let map = Map::load(&dir, &LoadOptions { verify_checksums: !skip_verify })?;
+            let img = plot::render(&map, size);
+            img.save(&out).with_context(|| format!("writing {}", out.display()))?;
+            eprintln!("wrote {} ({}x{})", out.display(), img.width(), img.height());
+            Ok(())
+        }
+        MapCommand::Synth { out, points, images, track_len, vlad_k, seed } => {
+            if points == 0 || images == 0 || points > u32::MAX as usize {
+                bail!("--points must be in 1..=4294967295 and --images ≥ 1");
+            }
+            let t = Instant::now();
+            let c = synth::generate(&synth::SynthConfig { num_points: points, num_images: images, track_len, vlad_k, seed });
+            let m = c.write(&out)?;
+            eprintln!("wrote synthetic map {} ({} points, {} images, {} observations) in {:.1} s", out.display(), m.num_points, m.num_images, m.num_observations, t.elapsed().as_secs_f64());
+            Ok(())
+        }
+    }
+}
+
+fn run_build(a: BuildArgs) -> anyhow::Result<()> {
+    let georef = match (&a.origin, a.align_to_gps) {
+        (Some(o), false) => Georef::Origin(georef::parse_origin(o)?),
+        (None, true) => Georef::AlignToGps { threshold_m: a.gps_threshold },
+        _ => bail!("give exactly one of --origin LAT,LON,ALT and --align-to-gps"),
+    };
+    let name = a.name.clone().unwrap_or_else(|| a.out.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "map".into()));
+    let id = a.id.clone().unwrap_or_else(|| slug(&name));
+    let mut cfg = BuildConfig::new(a.colmap, a.images, georef, id, a.out);
+    cfg.name = name;
+    if let Some(f) = &a.exclude {
+        let text = std::fs::read_to_string(f).with_context(|| format!("reading --exclude file {}", f.display()))?;
+        cfg.exclude = text.lines().map(|l| l.split('#').next().unwrap_or("").trim().to_string()).filter(|l| !l.is_empty()).collect();
+    }
+    cfg.long_side = a.long_side;
+    cfg.vlad_k = a.vlad_k;
+    cfg.seed = a.seed;
+    cfg.batch = a.batch;
+    cfg.workers = a.workers;
+    cfg.model = a.model;
+    cfg.progress = !a.no_progress;
+    let s = build_map(&cfg)?;
+    println!("built map {:?} in {}", cfg.map_id, cfg.out.display());
+    println!("  images        {} ({} excluded)", s.num_images, s.num_excluded);
+    println!("  points        {} ({} dropped: < 2 observations left)", s.num_points, s.num_points_dropped);
+    println!("  observations  {}", s.num_observations);
+    println!("  features      {:.1} s, {:.2} img/s (mean inference {:.0} ms)", s.extract_s, s.images_per_second, s.mean_inference_ms);
+    println!("  k-means       {:.1} s", s.kmeans_s);
+    println!("  self-consistency {:.1} % of observations within one cell", 100.0 * s.self_consistency);
+    if let Some(r) = &s.align {
+        println!("  GPS alignment {} / {} inliers, rmse {:.2} m, median {:.2} m, max {:.2} m, scale {:.4}", r.num_inliers, r.num_with_gps, r.inlier_rmse_m, r.median_m, r.max_m, r.scale);
+    }
+    println!("  total         {:.1} s", s.total_s);
+    Ok(())
+}
+
+/// Resident set size of this process, bytes (Linux; None elsewhere).
+fn rss_bytes() -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = s.lines().find(|l| l.starts_with("VmRSS:"))?;
+    Some(line.split_whitespace().nth(1)?.parse::<u64>().ok()? * 1024)
+}
+
+/// `sensloc bench map-load DIR`: load time and resident memory per point.
+pub fn run_load_bench(a: MapLoadArgs) -> anyhow::Result<()> {
+    let opts = LoadOptions { verify_checksums: !a.skip_verify };
+    let mut times = Vec::new();
+    let mut report = None;
+    for _ in 0..a.repeat.max(1) {
+        let before = rss_bytes();
+        let t = Instant::now();
+        let map = Map::load(&a.dir, &opts)?;
+        let dt = t.elapsed().as_secs_f64();
+        let after = rss_bytes();
+        times.push(dt);
+        let images_file = std::fs::metadata(a.dir.join(crate::map::bundle::FILE_IMAGES)).map(|m| m.len()).unwrap_or(0) as f64;
+        let image_structs: f64 = map.images().iter().map(|i| (std::mem::size_of_val(i) + i.name.len()) as f64).sum();
+        let csr_bytes = (map.num_observations() * 4 + (map.num_images() + 1) * 8) as f64;
+        report = Some((map.num_points(), map.num_images(), map.num_observations(), before.zip(after).map(|(b, a)| a.saturating_sub(b) as f64), images_file, image_structs, csr_bytes));
+        drop(map);
+    }
+    let (np, ni, no, delta, images_file, image_structs, csr) = report.context("no run")?;
+    times.sort_by(f64::total_cmp);
+    let med = times[times.len() / 2];
+    println!("map load ({} checksums): {} points, {} images, {} observations", if a.skip_verify { "without" } else { "with" }, np, ni, no);
+    println!("  load time   median {:.3} s over {} runs (min {:.3}, max {:.3}) = {:.3} s per million points", med, times.len(), times[0], times[times.len() - 1], med / (np as f64 / 1e6));
+    if let Some(d) = delta {
+        // Images (the per-image file minus its CSR, and the decoded structs) are excluded from the per-point figure.
+        let excl = d - (images_file - csr).max(0.0) - image_structs;
+        println!("  resident    +{:.1} MiB after load = {:.1} B/point; excluding images {:.1} B/point (of which CSR {:.1} B/point)", d / 1048576.0, d / np as f64, excl / np as f64, csr / np as f64);
+    }
+    Ok(())
+}

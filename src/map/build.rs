@@ -1,0 +1,495 @@
+//! The map builder: COLMAP model + reference images → bundle.
+//!
+//! The paper's "preprocess" step: every reference image goes through XFeat (via the batching
+//! queue); each 3D point's descriptor is the re-normalised mean of the dense coarse descriptors
+//! bilinearly sampled at its track observations, so query-time matching is a single product
+//! of query cells against point descriptors. Per image it also stores pose, centre, principal axis,
+//! intrinsics and the observed points (CSR), and a VLAD global descriptor.
+//!
+//! Results are consumed in image order (a small reorder buffer), so the bundle is bit-reproducible
+//! whatever order the worker threads finish in (with `batch = 1`, the default).
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::io::{Read, Seek, SeekFrom, Write};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use half::f16;
+use indicatif::{ProgressBar, ProgressStyle};
+use nalgebra::{UnitQuaternion, Vector3};
+use serde::Serialize;
+use sha2::{Digest, Sha256};
+
+use super::bundle::{BundleError, MapCamera, MapContents, MapImage, DESCRIPTOR_DIM};
+use super::colmap::{ColmapError, Reconstruction};
+use super::georef::{self, AlignReport, GeorefError};
+use super::vlad;
+use crate::features::{self, DenseFeatures, FeatureError, FeatureQueue, ImageLimits, QueueConfig, RuntimeConfig, XFeat};
+use crate::geodesy::Geodetic;
+
+const D: usize = DESCRIPTOR_DIM;
+
+#[derive(Debug, Clone)]
+pub enum Georef {
+    /// The model is already in ENU about this origin.
+    Origin(Geodetic),
+    /// Estimate SfM → ENU from EXIF GPS; inlier threshold in metres.
+    AlignToGps { threshold_m: f64 },
+}
+
+#[derive(Debug, Clone)]
+pub struct BuildConfig {
+    pub colmap_dir: PathBuf,
+    pub images_dir: PathBuf,
+    pub georef: Georef,
+    /// Image names (as in the COLMAP model) left out of the map.
+    pub exclude: Vec<String>,
+    pub map_id: String,
+    pub name: String,
+    pub out: PathBuf,
+    /// Network input long side (px).
+    pub long_side: u32,
+    pub vlad_k: usize,
+    pub kmeans_iterations: usize,
+    pub kmeans_samples: usize,
+    pub seed: u64,
+    /// XFeat model; `None` = the project's `models/xfeat/xfeat_dynamic.onnx`.
+    pub model: Option<PathBuf>,
+    /// Largest inference batch (1 keeps the build bit-reproducible).
+    pub batch: usize,
+    /// Decode/sample worker threads feeding the queue.
+    pub workers: usize,
+    pub progress: bool,
+}
+
+impl BuildConfig {
+    pub fn new(colmap_dir: PathBuf, images_dir: PathBuf, georef: Georef, map_id: String, out: PathBuf) -> Self {
+        BuildConfig {
+            colmap_dir,
+            images_dir,
+            georef,
+            exclude: Vec::new(),
+            name: map_id.clone(),
+            map_id,
+            out,
+            long_side: features::DEFAULT_LONG_SIDE,
+            vlad_k: 64,
+            kmeans_iterations: 25,
+            kmeans_samples: 100_000,
+            seed: 0,
+            model: None,
+            batch: 1,
+            workers: 2,
+            progress: true,
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum BuildError {
+    #[error(transparent)]
+    Colmap(#[from] ColmapError),
+    #[error(transparent)]
+    Georef(#[from] GeorefError),
+    #[error(transparent)]
+    Bundle(#[from] BundleError),
+    #[error("feature network: {0}")]
+    Features(#[from] FeatureError),
+    #[error("{path}: reference image listed in the COLMAP model is missing from --images ({dir})")]
+    MissingImage { path: PathBuf, dir: PathBuf },
+    #[error("{path}: cannot read: {source}")]
+    Io { path: PathBuf, source: std::io::Error },
+    #[error("{path}: {what}")]
+    Image { path: PathBuf, what: String },
+    #[error("--exclude names {name:?}, which is not an image of the COLMAP model")]
+    UnknownExclude { name: String },
+    #[error("invalid build: {0}")]
+    Invalid(String),
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct BuildSummary {
+    pub num_images: usize,
+    pub num_excluded: usize,
+    pub num_points: usize,
+    pub num_points_dropped: usize,
+    pub num_observations: usize,
+    pub extract_s: f64,
+    pub images_per_second: f64,
+    pub mean_inference_ms: f64,
+    pub kmeans_s: f64,
+    pub total_s: f64,
+    /// Share of observations whose point descriptor's best cell in the image's own dense map lies
+    /// within one cell of the observation.
+    pub self_consistency: f64,
+    pub align: Option<AlignReport>,
+}
+
+fn bar(show: bool, len: u64, msg: &'static str) -> ProgressBar {
+    if !show {
+        return ProgressBar::hidden();
+    }
+    let pb = ProgressBar::new(len);
+    pb.set_style(ProgressStyle::with_template("{msg:>10} [{bar:40}] {pos}/{len} {per_sec} eta {eta}").unwrap_or_else(|_| ProgressStyle::default_bar()).progress_chars("=> "));
+    pb.set_message(msg);
+    pb
+}
+
+/// One observation of a kept point in a kept image.
+struct Obs {
+    point: u32,
+    xy: [f64; 2],
+}
+
+/// Removes excluded images, their observations, and points left with < 2 observations.
+/// Returns the number of points dropped.
+fn apply_exclude(rec: &mut Reconstruction, exclude: &[String]) -> Result<usize, BuildError> {
+    let names: BTreeMap<&str, u32> = rec.images.values().map(|i| (i.name.as_str(), i.id)).collect();
+    let mut drop_ids = BTreeSet::new();
+    for n in exclude {
+        let id = names.get(n.as_str()).ok_or_else(|| BuildError::UnknownExclude { name: n.clone() })?;
+        drop_ids.insert(*id);
+    }
+    for id in &drop_ids {
+        rec.images.remove(id);
+    }
+    let before = rec.points.len();
+    for p in rec.points.values_mut() {
+        p.track.retain(|t| !drop_ids.contains(&t.image_id));
+    }
+    let gone: Vec<u64> = rec.points.iter().filter(|(_, p)| p.track.len() < 2).map(|(&id, _)| id).collect();
+    for id in &gone {
+        rec.points.remove(id);
+    }
+    for img in rec.images.values_mut() {
+        for p in &mut img.points2d {
+            if p.point3d_id.is_some_and(|id| !rec.points.contains_key(&id)) {
+                p.point3d_id = None;
+            }
+        }
+    }
+    rec.validate()?;
+    Ok(before - rec.points.len())
+}
+
+/// What a worker hands back for one image.
+struct Extracted {
+    index: usize,
+    /// Sampled descriptor per observation, in the image's observation order.
+    sampled: Vec<[f32; D]>,
+    dense: DenseFeatures,
+    inference_ms: f64,
+}
+
+fn file_sha256(path: &Path) -> Result<String, BuildError> {
+    let mut f = std::fs::File::open(path).map_err(|source| BuildError::Io { path: path.to_path_buf(), source })?;
+    let mut h = Sha256::new();
+    let mut buf = vec![0u8; 1 << 20];
+    loop {
+        let n = f.read(&mut buf).map_err(|source| BuildError::Io { path: path.to_path_buf(), source })?;
+        if n == 0 {
+            break;
+        }
+        h.update(&buf[..n]);
+    }
+    Ok(hex::encode(h.finalize()))
+}
+
+/// Dense descriptors of every image, spilled to a scratch file as f16 (they are needed again after
+/// the codebook is trained, and do not fit in memory for large maps). Removed on drop.
+struct Spill {
+    path: PathBuf,
+    file: std::fs::File,
+    /// (byte offset, cells_w, cells_h, scale_x, scale_y) per image.
+    index: Vec<Option<(u64, usize, usize, f64, f64)>>,
+    len: u64,
+}
+
+impl Spill {
+    fn new(dir: &Path, n: usize) -> Result<Self, BuildError> {
+        let path = dir.join(".dense-spill.tmp");
+        let file = std::fs::OpenOptions::new().read(true).write(true).create(true).truncate(true).open(&path).map_err(|source| BuildError::Io { path: path.clone(), source })?;
+        Ok(Spill { path, file, index: vec![None; n], len: 0 })
+    }
+    fn put(&mut self, i: usize, f: &DenseFeatures) -> Result<(), BuildError> {
+        let bytes: Vec<u8> = f.descriptors.iter().flat_map(|&v| f16::from_f32(v).to_bits().to_le_bytes()).collect();
+        self.file.write_all(&bytes).map_err(|source| BuildError::Io { path: self.path.clone(), source })?;
+        self.index[i] = Some((self.len, f.cells_w, f.cells_h, f.scale_x, f.scale_y));
+        self.len += bytes.len() as u64;
+        Ok(())
+    }
+    /// (descriptors as f32, cells_w, cells_h, scale_x, scale_y).
+    fn get(&mut self, i: usize) -> Result<(Vec<f32>, usize, usize, f64, f64), BuildError> {
+        let (off, w, h, sx, sy) = self.index[i].ok_or_else(|| BuildError::Invalid(format!("no features for image {i}")))?;
+        let mut bytes = vec![0u8; w * h * D * 2];
+        let io = |source| BuildError::Io { path: self.path.clone(), source };
+        self.file.seek(SeekFrom::Start(off)).map_err(io)?;
+        self.file.read_exact(&mut bytes).map_err(|source| BuildError::Io { path: self.path.clone(), source })?;
+        let v = bytes.chunks_exact(2).map(|b| f16::from_bits(u16::from_le_bytes([b[0], b[1]])).to_f32()).collect();
+        Ok((v, w, h, sx, sy))
+    }
+}
+
+impl Drop for Spill {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_file(&self.path);
+    }
+}
+
+/// Builds the bundle described by `cfg`.
+pub fn build_map(cfg: &BuildConfig) -> Result<BuildSummary, BuildError> {
+    let t0 = Instant::now();
+    if cfg.long_side < 32 || cfg.vlad_k == 0 || cfg.batch == 0 || cfg.workers == 0 {
+        return Err(BuildError::Invalid("long_side ≥ 32, vlad_k ≥ 1, batch ≥ 1 and workers ≥ 1 are required".into()));
+    }
+    if !super::bundle::valid_map_id(&cfg.map_id) {
+        return Err(BuildError::Invalid(format!("map id {:?} must match [a-z0-9_-]{{1,64}}", cfg.map_id)));
+    }
+    let mut rec = Reconstruction::read(&cfg.colmap_dir)?;
+    let num_points_in = rec.points.len();
+    let dropped = apply_exclude(&mut rec, &cfg.exclude)?;
+    if rec.images.is_empty() || rec.points.is_empty() {
+        return Err(BuildError::Invalid("no images or no points left after --exclude".into()));
+    }
+    // Every reference image must be present before any heavy work starts.
+    for img in rec.images.values() {
+        let p = cfg.images_dir.join(&img.name);
+        if !p.is_file() {
+            return Err(BuildError::MissingImage { path: p, dir: cfg.images_dir.clone() });
+        }
+    }
+    let (origin, align) = match &cfg.georef {
+        Georef::Origin(g) => (*g, None),
+        Georef::AlignToGps { threshold_m } => {
+            let (o, _, report) = georef::align_to_gps(&mut rec, &cfg.images_dir, *threshold_m, cfg.seed)?;
+            tracing::info!(inliers = report.num_inliers, rmse_m = report.inlier_rmse_m, max_m = report.max_m, "aligned to EXIF GPS");
+            (o, Some(report))
+        }
+    };
+
+    // Stable order: images by name, points by COLMAP id.
+    let mut imgs: Vec<_> = rec.images.values().collect();
+    imgs.sort_by(|a, b| a.name.cmp(&b.name));
+    let point_index: BTreeMap<u64, u32> = rec.points.keys().enumerate().map(|(i, &id)| (id, i as u32)).collect();
+    let cam_index: BTreeMap<u32, usize> = rec.cameras.keys().enumerate().map(|(i, &id)| (id, i)).collect();
+    let cameras: Vec<MapCamera> = rec
+        .cameras
+        .values()
+        .map(|c| {
+            Ok(MapCamera {
+                model: c.model,
+                width: u32::try_from(c.width).map_err(|_| BuildError::Invalid(format!("camera {} width", c.id)))?,
+                height: u32::try_from(c.height).map_err(|_| BuildError::Invalid(format!("camera {} height", c.id)))?,
+                params: c.params.clone(),
+            })
+        })
+        .collect::<Result<_, BuildError>>()?;
+    let mut images = Vec::with_capacity(imgs.len());
+    let mut obs: Vec<Vec<Obs>> = Vec::with_capacity(imgs.len());
+    for img in &imgs {
+        let q = nalgebra::Quaternion::new(img.qvec[0], img.qvec[1], img.qvec[2], img.qvec[3]);
+        images.push(MapImage::new(img.id, img.name.clone(), cam_index[&img.camera_id], UnitQuaternion::new_normalize(q), Vector3::from(img.tvec)));
+        let mut o: Vec<Obs> = img.points2d.iter().filter_map(|p| p.point3d_id.map(|id| Obs { point: point_index[&id], xy: p.xy })).collect();
+        o.sort_by_key(|o| o.point);
+        obs.push(o);
+    }
+    let n = images.len();
+    let p = rec.points.len();
+
+    // ---- Phase 1: features through the queue, point descriptor sums, spill of dense maps.
+    let model_path = match &cfg.model {
+        Some(m) => m.clone(),
+        None => features::xfeat::default_model_path()?,
+    };
+    let feature_model_sha256 = file_sha256(&model_path)?;
+    let xfeat = XFeat::load(&model_path, &RuntimeConfig::default())?;
+    let queue = FeatureQueue::start(xfeat, QueueConfig { max_batch: cfg.batch, max_wait: std::time::Duration::from_millis(if cfg.batch > 1 { 20 } else { 0 }), capacity: 2 * cfg.workers.max(cfg.batch) + 2 })?;
+    std::fs::create_dir_all(&cfg.out).map_err(|source| BuildError::Io { path: cfg.out.clone(), source })?;
+    let mut spill = Spill::new(&cfg.out, n)?;
+    let mut sums = vec![0f32; p * D];
+    let mut samples: Vec<f32> = Vec::new();
+    let per_image_samples = (cfg.kmeans_samples / n).max(cfg.vlad_k.div_ceil(n).max(1));
+    let pb = bar(cfg.progress, n as u64, "features");
+    let t_extract = Instant::now();
+    let mut inference_ms = 0.0;
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let (tx, rx) = crossbeam_channel::bounded::<Result<Extracted, BuildError>>(cfg.workers * 2);
+    let result: Result<(), BuildError> = std::thread::scope(|s| {
+        for _ in 0..cfg.workers {
+            let (tx, queue, next, imgs, obs, cameras, images) = (tx.clone(), queue.clone(), &next, &imgs, &obs, &cameras, &images);
+            s.spawn(move || loop {
+                let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                if i >= imgs.len() {
+                    break;
+                }
+                let r = extract_one(cfg, &queue, i, &imgs[i].name, &cameras[images[i].camera], &obs[i]);
+                let failed = r.is_err();
+                if tx.send(r).is_err() || failed {
+                    break;
+                }
+            });
+        }
+        drop(tx);
+        // Owned here so an early error return drops it and unblocks the workers' sends.
+        let rx = rx;
+        // Consume strictly in image order.
+        let mut pending: BTreeMap<usize, Extracted> = BTreeMap::new();
+        let mut want = 0;
+        for r in rx.iter() {
+            let e = r?;
+            pending.insert(e.index, e);
+            while let Some(e) = pending.remove(&want) {
+                inference_ms += e.inference_ms;
+                for (o, d) in obs[want].iter().zip(&e.sampled) {
+                    let acc = &mut sums[o.point as usize * D..(o.point as usize + 1) * D];
+                    acc.iter_mut().zip(d).for_each(|(a, v)| *a += v);
+                }
+                let cells = e.dense.cells_w * e.dense.cells_h;
+                let stride = (cells / per_image_samples).max(1);
+                for c in (0..cells).step_by(stride).take(per_image_samples) {
+                    samples.extend_from_slice(&e.dense.descriptors[c * D..(c + 1) * D]);
+                }
+                spill.put(want, &e.dense)?;
+                pb.inc(1);
+                want += 1;
+            }
+        }
+        if want != n {
+            return Err(BuildError::Invalid(format!("feature extraction stopped after {want} of {n} images")));
+        }
+        Ok(())
+    });
+    result?;
+    pb.finish_and_clear();
+    let extract_s = t_extract.elapsed().as_secs_f64();
+    drop(queue);
+
+    let mut point_descriptors = Vec::with_capacity(p * D);
+    for (i, row) in sums.chunks_exact_mut(D).enumerate() {
+        let norm = row.iter().map(|v| v * v).sum::<f32>().sqrt();
+        if !(norm > 1e-6 && norm.is_finite()) {
+            return Err(BuildError::Invalid(format!("point {i}: its sampled descriptors cancel out (zero mean)")));
+        }
+        point_descriptors.extend(row.iter().map(|v| f16::from_f32(v / norm)));
+    }
+    drop(sums);
+
+    // ---- Phase 2: codebook, VLAD, self-consistency.
+    let t_km = Instant::now();
+    if samples.len() / D < cfg.vlad_k {
+        return Err(BuildError::Invalid(format!("only {} descriptors to train k = {} clusters", samples.len() / D, cfg.vlad_k)));
+    }
+    let spinner = if cfg.progress { ProgressBar::new_spinner() } else { ProgressBar::hidden() };
+    spinner.set_message(format!("k-means: k = {} on {} descriptors", cfg.vlad_k, samples.len() / D));
+    spinner.enable_steady_tick(std::time::Duration::from_millis(200));
+    let centroids = vlad::kmeans(&samples, cfg.vlad_k, cfg.kmeans_iterations, cfg.seed);
+    spinner.finish_and_clear();
+    drop(samples);
+    let kmeans_s = t_km.elapsed().as_secs_f64();
+
+    let pd32: Vec<f32> = point_descriptors.iter().map(|v| v.to_f32()).collect();
+    let pb = bar(cfg.progress, n as u64, "vlad");
+    let mut image_global = Vec::with_capacity(n * cfg.vlad_k * D);
+    let (mut consistent, mut total) = (0usize, 0usize);
+    for i in 0..n {
+        let (dense, w, h, sx, sy) = spill.get(i)?;
+        image_global.extend(vlad::encode(&centroids, &dense).into_iter().map(f16::from_f32));
+        // Self-consistency: best cell of each observed point vs the observation's cell.
+        let od: Vec<f32> = obs[i].iter().flat_map(|o| pd32[o.point as usize * D..(o.point as usize + 1) * D].iter().copied()).collect();
+        if !od.is_empty() {
+            let sim = faer::MatRef::from_row_major_slice(&dense, w * h, D) * faer::MatRef::from_row_major_slice(&od, od.len() / D, D).transpose();
+            for (j, o) in obs[i].iter().enumerate() {
+                let best = (0..w * h).max_by(|&a, &b| sim[(a, j)].total_cmp(&sim[(b, j)])).unwrap_or(0);
+                let (bc, br) = ((best % w) as f64, (best / w) as f64);
+                let (oc, or) = ((o.xy[0] / sx / 8.0).floor(), (o.xy[1] / sy / 8.0).floor());
+                total += 1;
+                if (bc - oc).abs() <= 1.0 && (br - or).abs() <= 1.0 {
+                    consistent += 1;
+                }
+            }
+        }
+        pb.inc(1);
+    }
+    pb.finish_and_clear();
+    drop(spill);
+
+    let mut offsets = Vec::with_capacity(n + 1);
+    offsets.push(0u64);
+    let mut ids = Vec::new();
+    for o in &obs {
+        ids.extend(o.iter().map(|o| o.point));
+        offsets.push(ids.len() as u64);
+    }
+    let mut num_obs = vec![0u32; p];
+    ids.iter().for_each(|&i| num_obs[i as usize] += 1);
+    let point_xyz: Vec<[f32; 3]> = rec.points.values().map(|p| [p.xyz[0] as f32, p.xyz[1] as f32, p.xyz[2] as f32]).collect();
+    let point_rgb: Vec<[u8; 3]> = rec.points.values().map(|p| p.rgb).collect();
+
+    let images_per_second = n as f64 / extract_s.max(1e-9);
+    let self_consistency = if total > 0 { consistent as f64 / total as f64 } else { 0.0 };
+    let mut summary = BuildSummary {
+        num_images: n,
+        num_excluded: cfg.exclude.len(),
+        num_points: p,
+        num_points_dropped: dropped,
+        num_observations: ids.len(),
+        extract_s,
+        images_per_second,
+        mean_inference_ms: inference_ms / n as f64,
+        kmeans_s,
+        total_s: 0.0,
+        self_consistency,
+        align: align.clone(),
+    };
+    let mut excluded = cfg.exclude.clone();
+    excluded.sort();
+    let build = serde_json::json!({
+        "tool": format!("sensloc {}", env!("CARGO_PKG_VERSION")),
+        "source_points": num_points_in,
+        "excluded_images": excluded,
+        "georeference": match &cfg.georef { Georef::Origin(_) => serde_json::json!({"method": "origin"}), Georef::AlignToGps { threshold_m } => serde_json::json!({"method": "align_to_gps", "threshold_m": threshold_m, "report": align}) },
+        "long_side": cfg.long_side,
+        "vlad": {"k": cfg.vlad_k, "kmeans_iterations": cfg.kmeans_iterations, "kmeans_samples": cfg.kmeans_samples, "normalisation": "ssr+intra+l2", "input": "all dense coarse cells"},
+        "seed": cfg.seed,
+        "batch": cfg.batch,
+        "self_consistency": self_consistency,
+    });
+    let contents = MapContents {
+        map_id: cfg.map_id.clone(),
+        name: cfg.name.clone(),
+        origin,
+        cameras,
+        images,
+        image_point_offsets: offsets,
+        image_point_ids: ids,
+        point_xyz,
+        point_descriptors,
+        point_num_obs: num_obs,
+        point_rgb,
+        vlad_centroids: centroids,
+        image_global,
+        feature_model_sha256,
+        build,
+    };
+    contents.write(&cfg.out)?;
+    summary.total_s = t0.elapsed().as_secs_f64();
+    Ok(summary)
+}
+
+/// Decode → check size → preprocess → queue → sample at the observations.
+fn extract_one(cfg: &BuildConfig, queue: &FeatureQueue, index: usize, name: &str, cam: &MapCamera, obs: &[Obs]) -> Result<Extracted, BuildError> {
+    let path = cfg.images_dir.join(name);
+    let bytes = std::fs::read(&path).map_err(|source| BuildError::Io { path: path.clone(), source })?;
+    let img = features::decode_image(&bytes, &ImageLimits::default()).map_err(|e| BuildError::Image { path: path.clone(), what: e.to_string() })?;
+    if (img.width, img.height) != (cam.width, cam.height) {
+        return Err(BuildError::Image {
+            path,
+            what: format!("upright image is {}x{} but its COLMAP camera is {}x{} (EXIF rotation or a different file?)", img.width, img.height, cam.width, cam.height),
+        });
+    }
+    let input = features::preprocess(&img, cfg.long_side);
+    let ex = queue.extract(input)?;
+    let pts: Vec<[f64; 2]> = obs.iter().map(|o| o.xy).collect();
+    let sampled = ex.features.sample_descriptors(&pts);
+    Ok(Extracted { index, sampled, dense: ex.features, inference_ms: ex.inference_ms })
+}

@@ -1,0 +1,141 @@
+//! `map plot`: a top-down PNG of a map (x east → right, y north → up): points coloured by their
+//! RGB, camera centres with viewing directions, and a metric scale bar. Text uses a built-in 3×5
+//! pixel font, so no system fonts are needed.
+
+use image::{Rgb, RgbImage};
+
+use super::bundle::Map;
+
+/// 3×5 glyphs, rows top to bottom, 3 bits each (MSB = left).
+fn glyph(c: char) -> Option<[u8; 5]> {
+    Some(match c {
+        '0' => [7, 5, 5, 5, 7],
+        '1' => [2, 6, 2, 2, 7],
+        '2' => [7, 1, 7, 4, 7],
+        '3' => [7, 1, 7, 1, 7],
+        '4' => [5, 5, 7, 1, 1],
+        '5' => [7, 4, 7, 1, 7],
+        '6' => [7, 4, 7, 5, 7],
+        '7' => [7, 1, 1, 1, 1],
+        '8' => [7, 5, 7, 5, 7],
+        '9' => [7, 5, 7, 1, 7],
+        'm' => [0, 0, 7, 7, 5],
+        'k' => [4, 5, 6, 5, 5],
+        'N' => [5, 7, 7, 7, 5],
+        ' ' => [0; 5],
+        '.' => [0, 0, 0, 0, 2],
+        _ => return None,
+    })
+}
+
+fn text(img: &mut RgbImage, x: i64, y: i64, s: &str, scale: i64, c: Rgb<u8>) {
+    let mut cx = x;
+    for ch in s.chars() {
+        if let Some(g) = glyph(ch) {
+            for (r, bits) in g.iter().enumerate() {
+                for b in 0..3 {
+                    if bits & (4 >> b) != 0 {
+                        rect(img, cx + b * scale, y + r as i64 * scale, scale, scale, c);
+                    }
+                }
+            }
+        }
+        cx += 4 * scale;
+    }
+}
+
+fn put(img: &mut RgbImage, x: i64, y: i64, c: Rgb<u8>) {
+    if x >= 0 && y >= 0 && (x as u32) < img.width() && (y as u32) < img.height() {
+        img.put_pixel(x as u32, y as u32, c);
+    }
+}
+
+fn rect(img: &mut RgbImage, x: i64, y: i64, w: i64, h: i64, c: Rgb<u8>) {
+    for yy in y..y + h {
+        for xx in x..x + w {
+            put(img, xx, yy, c);
+        }
+    }
+}
+
+fn line(img: &mut RgbImage, (x0, y0): (f64, f64), (x1, y1): (f64, f64), w: i64, c: Rgb<u8>) {
+    let steps = ((x1 - x0).abs().max((y1 - y0).abs()).ceil() as usize).clamp(1, 100_000);
+    for s in 0..=steps {
+        let t = s as f64 / steps as f64;
+        let (x, y) = (x0 + t * (x1 - x0), y0 + t * (y1 - y0));
+        rect(img, x.round() as i64 - w / 2, y.round() as i64 - w / 2, w, w, c);
+    }
+}
+
+/// A "nice" scale-bar length (1, 2 or 5 × 10^k metres) near a fifth of the extent.
+fn nice_length(extent_m: f64) -> f64 {
+    let target = (extent_m / 5.0).max(1e-3);
+    let p = 10f64.powf(target.log10().floor());
+    [1.0, 2.0, 5.0, 10.0].into_iter().map(|m| m * p).filter(|&l| l <= target).last().unwrap_or(p)
+}
+
+/// Renders the map; `size` is the longest image side in pixels.
+pub fn render(map: &Map, size: u32) -> RgbImage {
+    let size = size.clamp(200, 8000);
+    // Extent: camera centres and the central 98 % of the points (outliers would squash the plot).
+    let mut xs: Vec<f64> = map.point_xyz().iter().map(|p| p[0] as f64).collect();
+    let mut ys: Vec<f64> = map.point_xyz().iter().map(|p| p[1] as f64).collect();
+    xs.sort_by(f64::total_cmp);
+    ys.sort_by(f64::total_cmp);
+    let q = |v: &[f64], f: f64| if v.is_empty() { 0.0 } else { v[((v.len() - 1) as f64 * f) as usize] };
+    let (mut x0, mut x1, mut y0, mut y1) = (q(&xs, 0.01), q(&xs, 0.99), q(&ys, 0.01), q(&ys, 0.99));
+    for im in map.images() {
+        x0 = x0.min(im.centre.x);
+        x1 = x1.max(im.centre.x);
+        y0 = y0.min(im.centre.y);
+        y1 = y1.max(im.centre.y);
+    }
+    let pad = 0.05 * (x1 - x0).max(y1 - y0).max(1.0);
+    let (x0, x1, y0, y1) = (x0 - pad, x1 + pad, y0 - pad, y1 + pad);
+    let ppm = size as f64 / (x1 - x0).max(y1 - y0); // pixels per metre
+    let (w, h) = (((x1 - x0) * ppm).ceil().max(200.0) as u32, ((y1 - y0) * ppm).ceil().max(200.0) as u32 + 40);
+    let mut img = RgbImage::from_pixel(w, h, Rgb([255, 255, 255]));
+    let to_px = |x: f64, y: f64| ((x - x0) * ppm, (y1 - y) * ppm);
+
+    for (p, c) in map.point_xyz().iter().zip(map.point_rgb()) {
+        let (u, v) = to_px(p[0] as f64, p[1] as f64);
+        // Darken the colours a little so pale facades stay visible on white.
+        let c = Rgb([(c[0] as u16 * 3 / 4) as u8, (c[1] as u16 * 3 / 4) as u8, (c[2] as u16 * 3 / 4) as u8]);
+        rect(&mut img, u as i64 - 1, v as i64 - 1, 2, 2, c);
+    }
+    let arrow = (x1 - x0).max(y1 - y0) * 0.04;
+    for im in map.images() {
+        let (u, v) = to_px(im.centre.x, im.centre.y);
+        let a = nalgebra::Vector2::new(im.axis.x, im.axis.y);
+        if a.norm() > 1e-6 {
+            let a = a.normalize() * arrow;
+            line(&mut img, (u, v), to_px(im.centre.x + a.x, im.centre.y + a.y), 2, Rgb([30, 90, 220]));
+        }
+        rect(&mut img, u as i64 - 3, v as i64 - 3, 7, 7, Rgb([220, 30, 30]));
+    }
+    // Scale bar, bottom left, and a north arrow, top right.
+    let len_m = nice_length(x1 - x0);
+    let (bx, by) = (20.0, h as f64 - 20.0);
+    let bl = len_m * ppm;
+    line(&mut img, (bx, by), (bx + bl, by), 3, Rgb([0, 0, 0]));
+    line(&mut img, (bx, by - 6.0), (bx, by + 2.0), 2, Rgb([0, 0, 0]));
+    line(&mut img, (bx + bl, by - 6.0), (bx + bl, by + 2.0), 2, Rgb([0, 0, 0]));
+    let label = if len_m >= 1000.0 { format!("{} km", len_m / 1000.0) } else { format!("{} m", len_m) };
+    text(&mut img, bx as i64, by as i64 - 22, &label, 3, Rgb([0, 0, 0]));
+    let nx = w as f64 - 30.0;
+    line(&mut img, (nx, 60.0), (nx, 25.0), 3, Rgb([0, 0, 0]));
+    line(&mut img, (nx, 25.0), (nx - 7.0, 35.0), 3, Rgb([0, 0, 0]));
+    line(&mut img, (nx, 25.0), (nx + 7.0, 35.0), 3, Rgb([0, 0, 0]));
+    text(&mut img, nx as i64 - 5, 5, "N", 3, Rgb([0, 0, 0]));
+    img
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn nice_lengths() {
+        assert_eq!(super::nice_length(300.0), 50.0);
+        assert_eq!(super::nice_length(100.0), 20.0);
+        assert_eq!(super::nice_length(9.0), 1.0);
+    }
+}
