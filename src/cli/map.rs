@@ -31,6 +31,8 @@ pub enum MapCommand {
         #[arg(long)]
         skip_verify: bool,
     },
+    /// Write held-out evaluation queries (queries.jsonl + images) from a COLMAP model.
+    Queries(QueriesArgs),
     /// Write a synthetic (benchmark-only) map bundle of a given size.
     Synth {
         #[arg(long)]
@@ -98,6 +100,39 @@ pub struct BuildArgs {
 }
 
 #[derive(clap::Args)]
+pub struct QueriesArgs {
+    #[arg(long)]
+    pub colmap: PathBuf,
+    #[arg(long)]
+    pub images: PathBuf,
+    /// File of image names (one per line, `#` comments): the held-out frames.
+    #[arg(long)]
+    pub names: PathBuf,
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Value of `request.map` (omitted when absent).
+    #[arg(long)]
+    pub map_id: Option<String>,
+    #[arg(long, default_value = "queries")]
+    pub id_prefix: String,
+    #[arg(long, default_value = "day")]
+    pub condition: String,
+    #[arg(long, default_value_t = 10.0)]
+    pub heading_sigma: f64,
+    #[arg(long, default_value_t = 0.5)]
+    pub gravity_sigma: f64,
+    #[arg(long, default_value_t = 10.0)]
+    pub default_gps_accuracy: f64,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+fn read_name_list(f: &std::path::Path) -> anyhow::Result<Vec<String>> {
+    let text = std::fs::read_to_string(f).with_context(|| format!("reading {}", f.display()))?;
+    Ok(text.lines().map(|l| l.split('#').next().unwrap_or("").trim().to_string()).filter(|l| !l.is_empty()).collect())
+}
+
+#[derive(clap::Args)]
 pub struct MapLoadArgs {
     pub dir: PathBuf,
     #[arg(long)]
@@ -127,6 +162,24 @@ pub fn run(cmd: MapCommand) -> anyhow::Result<()> {
             eprintln!("wrote {} ({}x{})", out.display(), img.width(), img.height());
             Ok(())
         }
+        MapCommand::Queries(a) => {
+            let cfg = crate::map::queries::QueryConfig {
+                colmap_dir: a.colmap,
+                images_dir: a.images,
+                names: read_name_list(&a.names)?,
+                out_dir: a.out.clone(),
+                map_id: a.map_id,
+                id_prefix: a.id_prefix,
+                condition: a.condition,
+                heading_sigma_deg: a.heading_sigma,
+                gravity_sigma_deg: a.gravity_sigma,
+                default_gps_accuracy_m: a.default_gps_accuracy,
+                seed: a.seed,
+            };
+            let lines = crate::map::queries::write_queries(&cfg)?;
+            eprintln!("wrote {} queries to {}", lines.len(), a.out.join("queries.jsonl").display());
+            Ok(())
+        }
         MapCommand::Synth { out, points, images, track_len, vlad_k, seed } => {
             if points == 0 || images == 0 || points > u32::MAX as usize {
                 bail!("--points must be in 1..=4294967295 and --images ≥ 1");
@@ -151,8 +204,7 @@ fn run_build(a: BuildArgs) -> anyhow::Result<()> {
     let mut cfg = BuildConfig::new(a.colmap, a.images, georef, id, a.out);
     cfg.name = name;
     if let Some(f) = &a.exclude {
-        let text = std::fs::read_to_string(f).with_context(|| format!("reading --exclude file {}", f.display()))?;
-        cfg.exclude = text.lines().map(|l| l.split('#').next().unwrap_or("").trim().to_string()).filter(|l| !l.is_empty()).collect();
+        cfg.exclude = read_name_list(f)?;
     }
     cfg.long_side = a.long_side;
     cfg.vlad_k = a.vlad_k;

@@ -493,3 +493,83 @@ fn extract_one(cfg: &BuildConfig, queue: &FeatureQueue, index: usize, name: &str
     let sampled = ex.features.sample_descriptors(&pts);
     Ok(Extracted { index, sampled, dense: ex.features, inference_ms: ex.inference_ms })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::map::bundle::{LoadOptions, Map};
+
+    fn lund() -> PathBuf {
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data/lund")
+    }
+
+    fn lund_origin() -> Georef {
+        Georef::Origin(Geodetic::new(55.698166666666665, 13.195388888888889, 37.0).unwrap())
+    }
+
+    const HELD_OUT: [&str; 5] = ["03.jpg", "09.jpg", "15.jpg", "21.jpg", "27.jpg"];
+
+    /// Builds lund (network included) and checks the paper's preprocessing is self-consistent:
+    /// a point's averaged descriptor finds its own observation's cell (±1) in the image's dense map.
+    #[test]
+    fn lund_build_is_self_consistent_and_excludes_queries() {
+        let out = tempfile::tempdir().unwrap();
+        let mut cfg = BuildConfig::new(lund().join("colmap"), lund().join("images"), lund_origin(), "lund".into(), out.path().to_path_buf());
+        cfg.exclude = HELD_OUT.iter().map(|s| s.to_string()).collect();
+        cfg.kmeans_samples = 20_000;
+        cfg.progress = false;
+        let s = build_map(&cfg).unwrap();
+        assert_eq!(s.num_images, 24);
+        assert!(s.self_consistency >= 0.8, "self-consistency {}", s.self_consistency);
+        let map = Map::load(out.path(), &LoadOptions::default()).unwrap();
+        assert_eq!((map.num_images(), map.num_points(), map.num_observations()), (24, s.num_points, s.num_observations));
+        assert!(map.images().iter().all(|i| !HELD_OUT.contains(&i.name.as_str())));
+        assert!(map.point_num_obs().iter().all(|&n| n >= 2), "points left with < 2 observations are dropped");
+        // Global descriptors: an image is most similar to itself, and neighbours along the walk
+        // are more similar than the far end of it.
+        let g = |i: usize| map.global_descriptor(i).iter().map(|v| v.to_f32()).collect::<Vec<f32>>();
+        let dot = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| x * y).sum::<f32>();
+        assert!((dot(&g(0), &g(0)) - 1.0).abs() < 1e-2);
+        assert!(dot(&g(0), &g(1)) > dot(&g(0), &g(23)), "{} vs {}", dot(&g(0), &g(1)), dot(&g(0), &g(23)));
+    }
+
+    #[test]
+    fn missing_image_is_refused_before_any_work() {
+        let imgs = tempfile::tempdir().unwrap();
+        for e in std::fs::read_dir(lund().join("images")).unwrap() {
+            let e = e.unwrap();
+            if e.file_name() != "12.jpg" {
+                std::fs::copy(e.path(), imgs.path().join(e.file_name())).unwrap();
+            }
+        }
+        let out = tempfile::tempdir().unwrap();
+        let cfg = BuildConfig::new(lund().join("colmap"), imgs.path().to_path_buf(), lund_origin(), "lund".into(), out.path().join("m"));
+        let e = build_map(&cfg).unwrap_err();
+        assert!(matches!(e, BuildError::MissingImage { .. }), "{e}");
+        assert!(e.to_string().contains("12.jpg"), "{e}");
+        assert!(!out.path().join("m").exists(), "nothing written");
+    }
+
+    #[test]
+    fn unknown_exclude_and_bad_id_are_refused() {
+        let mut cfg = BuildConfig::new(lund().join("colmap"), lund().join("images"), lund_origin(), "lund".into(), PathBuf::from("/nonexistent/out"));
+        cfg.exclude = vec!["99.jpg".into()];
+        assert!(matches!(build_map(&cfg).unwrap_err(), BuildError::UnknownExclude { .. }));
+        cfg.map_id = "Bad Id".into();
+        assert!(matches!(build_map(&cfg).unwrap_err(), BuildError::Invalid(_)));
+    }
+
+    /// The committed demo map is a valid bundle built by this tool, without its queries.
+    #[test]
+    fn committed_demo_map_is_valid() {
+        let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("maps/lund");
+        let map = Map::load(&dir, &LoadOptions::default()).unwrap();
+        assert_eq!(map.id(), "lund");
+        assert_eq!(map.num_images(), 24);
+        assert!(map.images().iter().all(|i| !HELD_OUT.contains(&i.name.as_str())));
+        let q = std::fs::read_to_string(dir.join("queries/queries.jsonl")).unwrap();
+        let names: Vec<String> = q.lines().map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["image"].as_str().unwrap().to_string()).collect();
+        assert_eq!(names, HELD_OUT);
+        assert!(map.manifest().build["self_consistency"].as_f64().unwrap() >= 0.8);
+    }
+}
