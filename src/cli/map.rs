@@ -247,7 +247,9 @@ pub fn run_load_bench(a: MapLoadArgs) -> anyhow::Result<()> {
         let dt = t.elapsed().as_secs_f64();
         let after = rss_bytes();
         times.push(dt);
-        let images_file = std::fs::metadata(a.dir.join(crate::map::bundle::FILE_IMAGES)).map(|m| m.len()).unwrap_or(0) as f64;
+        let size = |f: &str| std::fs::metadata(a.dir.join(f)).map(|m| m.len()).unwrap_or(0) as f64;
+        // Per-image data: the images file (minus its CSR, counted per point) and the global descriptors.
+        let images_file = size(crate::map::bundle::FILE_IMAGES) + size(crate::map::bundle::FILE_GLOBAL);
         let image_structs: f64 = map.images().iter().map(|i| (std::mem::size_of_val(i) + i.name.len()) as f64).sum();
         let csr_bytes = (map.num_observations() * 4 + (map.num_images() + 1) * 8) as f64;
         report = Some((map.num_points(), map.num_images(), map.num_observations(), before.zip(after).map(|(b, a)| a.saturating_sub(b) as f64), images_file, image_structs, csr_bytes));
@@ -259,7 +261,8 @@ pub fn run_load_bench(a: MapLoadArgs) -> anyhow::Result<()> {
     println!("map load ({} checksums): {} points, {} images, {} observations", if a.skip_verify { "without" } else { "with" }, np, ni, no);
     println!("  load time   median {:.3} s over {} runs (min {:.3}, max {:.3}) = {:.3} s per million points", med, times.len(), times[0], times[times.len() - 1], med / (np as f64 / 1e6));
     if let Some(d) = delta {
-        // Images (the per-image file minus its CSR, and the decoded structs) are excluded from the per-point figure.
+        // Images (pose arrays, global descriptors, decoded structs) are excluded from the per-point figure;
+        // the image → point CSR is counted per point.
         let excl = d - (images_file - csr).max(0.0) - image_structs;
         println!("  resident    +{:.1} MiB after load = {:.1} B/point; excluding images {:.1} B/point (of which CSR {:.1} B/point)", d / 1048576.0, d / np as f64, excl / np as f64, csr / np as f64);
     }
