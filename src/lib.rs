@@ -4,7 +4,9 @@
 //! request → `sensor` prior → `retrieval` → `matching` → `pose` → response.
 
 pub mod cli;
+pub mod features;
 pub mod geodesy;
 pub mod localizer;
+pub mod map;
 pub mod pose;
 pub mod retrieval;

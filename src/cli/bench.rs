@@ -9,6 +9,8 @@ use crate::pose::PoseMode;
 pub enum BenchCommand {
     /// Absolute pose (PnP) LO-RANSAC on problems written by gen_pnp.py (single-threaded).
     Pnp(PnpArgs),
+    /// Map load time and resident memory per point (`sensloc map synth` makes a large map).
+    MapLoad(crate::cli::map::MapLoadArgs),
 }
 
 #[derive(clap::Args)]
@@ -67,5 +69,6 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
             }
             Ok(())
         }
+        BenchCommand::MapLoad(a) => crate::cli::map::run_load_bench(a),
     }
 }
