@@ -8,5 +8,7 @@ pub mod features;
 pub mod geodesy;
 pub mod localizer;
 pub mod map;
+pub mod matching;
 pub mod pose;
 pub mod retrieval;
+pub mod sensor;

@@ -11,6 +11,8 @@ pub enum BenchCommand {
     Pnp(PnpArgs),
     /// Map load time and resident memory per point (`sensloc map synth` makes a large map).
     MapLoad(crate::cli::map::MapLoadArgs),
+    /// Direct 2D-3D matcher: dual-softmax + MNN timing and confidence statistics.
+    Matching(crate::matching::bench::MatchingBenchArgs),
 }
 
 #[derive(clap::Args)]
@@ -70,5 +72,6 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
             Ok(())
         }
         BenchCommand::MapLoad(a) => crate::cli::map::run_load_bench(a),
+        BenchCommand::Matching(a) => crate::matching::bench::run(a),
     }
 }

@@ -1,0 +1,438 @@
+//! Direct 2D-3D matching (SensLoc §3.3): C = <f2d, f3d>/τ, dual-softmax
+//! P = softmax_rows(C) ⊙ softmax_cols(C), mutual nearest neighbours, confidence ≥ θ.
+//!
+//! The M×P correlation is never stored. With unit descriptors C ∈ [-1/τ, 1/τ], so
+//! E = exp(C - 1/τ) cannot overflow and one tiled pass accumulates both the row sums r_i and
+//! the column sums c_j without per-row maxima. In the log domain
+//! log P_ij = 2(C_ij - 1/τ) - ln r_i - ln c_j, so
+//! - the column argmax over i of (2C_ij - ln r_i) is exact after each row tile (r_i is then
+//!   final) and is tracked during the same pass;
+//! - the row argmax over j of (2C_ij - ln c_j) needs the final c_j. Only rows that are some
+//!   column's best can be mutual. Pass 1 keeps, per row, the columns with C_ij ≥ max_j C_ij - Δ;
+//!   any other column scores < 2(max_j C_ij - Δ) - min_j ln c_j, so when the best kept column
+//!   beats that bound the row argmax is certified exact. Uncertified rows (rare; counted in
+//!   `MatchResult::rows_recomputed`) get C recomputed by a second, small product.
+
+use faer::{Accum, MatMut, MatRef, Par};
+
+use super::bf16::{self, PackedPoints};
+use super::int8;
+use super::kernels;
+use super::MatchError;
+
+/// Descriptor dimension of XFeat.
+pub const DESCRIPTOR_DIM: usize = 64;
+
+/// A sub-map's point descriptors, L2-normalised once, row-major [P × 64] in f32.
+#[derive(Debug, Clone, Default)]
+pub struct PointDescriptors {
+    data: Vec<f32>,
+    /// The same, column-major [P × 64] (64 runs of P): the layout the matrix kernel reads fastest.
+    data_t: Vec<f32>,
+    /// bf16 pairs for the AVX512_BF16 kernel, when the CPU has it.
+    bf16: Option<PackedPoints>,
+    /// int8 quads for the AVX512_VNNI kernel, when the CPU has it.
+    int8: Option<int8::PackedPoints>,
+}
+
+impl PointDescriptors {
+    /// From f32 rows; each row is re-normalised (zero rows stay zero and never match strongly).
+    pub fn from_f32(desc: &[f32]) -> Result<Self, MatchError> {
+        let data = normalised_rows(desc, "point descriptors", 1.0)?;
+        let p = data.len() / DESCRIPTOR_DIM;
+        let mut data_t = vec![0.0f32; data.len()];
+        for (j, row) in data.chunks_exact(DESCRIPTOR_DIM).enumerate() {
+            for (k, &v) in row.iter().enumerate() {
+                data_t[k * p + j] = v;
+            }
+        }
+        let bf16 = bf16::available().then(|| bf16::pack_points(&data));
+        let int8 = int8::available().then(|| int8::pack_points(&data));
+        Ok(Self { data, data_t, bf16, int8 })
+    }
+
+    /// From the map's f16 storage, converted once.
+    pub fn from_f16(desc: &[half::f16]) -> Result<Self, MatchError> {
+        let f: Vec<f32> = desc.iter().map(|h| h.to_f32()).collect();
+        Self::from_f32(&f)
+    }
+
+    pub fn len(&self) -> usize {
+        self.data.len() / DESCRIPTOR_DIM
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.data.is_empty()
+    }
+
+    /// The product that `product` resolves to on this CPU (int8 → bf16 → f32 by availability).
+    pub fn effective_product(&self, product: Product) -> Product {
+        match product {
+            Product::Int8 if self.int8.is_some() => Product::Int8,
+            Product::Int8 | Product::Bf16 if self.bf16.is_some() => Product::Bf16,
+            _ => Product::F32,
+        }
+    }
+
+    pub fn as_slice(&self) -> &[f32] {
+        &self.data
+    }
+}
+
+/// Copies rows, L2-normalises them and multiplies by `scale`.
+fn normalised_rows(desc: &[f32], what: &str, scale: f32) -> Result<Vec<f32>, MatchError> {
+    if !desc.len().is_multiple_of(DESCRIPTOR_DIM) {
+        return Err(MatchError::Shape(format!("{what}: {} values is not a multiple of {DESCRIPTOR_DIM}", desc.len())));
+    }
+    if let Some(k) = desc.iter().position(|v| !v.is_finite()) {
+        return Err(MatchError::NonFinite(format!("{what}: value {k} (row {}) is {}", k / DESCRIPTOR_DIM, desc[k])));
+    }
+    let mut out = desc.to_vec();
+    for row in out.chunks_exact_mut(DESCRIPTOR_DIM) {
+        let n = row.iter().map(|v| v * v).sum::<f32>().sqrt();
+        let s = if n > 1e-12 { scale / n } else { 0.0 };
+        row.iter_mut().for_each(|v| *v *= s);
+    }
+    Ok(out)
+}
+
+/// One 2D-3D correspondence: query coarse cell (row-major index) ↔ sub-map point index.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct Match {
+    pub cell: u32,
+    pub point: u32,
+    /// Dual-softmax probability P_ij ∈ (0, 1].
+    pub confidence: f32,
+}
+
+#[derive(Debug, Clone, Default)]
+pub struct MatchResult {
+    /// Mutual nearest neighbours with confidence ≥ threshold, sorted by cell.
+    pub matches: Vec<Match>,
+    /// Number of mutual nearest neighbours before the threshold.
+    pub num_mutual: usize,
+    pub threshold: f32,
+    /// Candidate rows whose argmax could not be certified from pass 1 and were recomputed.
+    pub rows_recomputed: usize,
+}
+
+/// How the product is tiled and threaded.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct DualSoftmaxParams {
+    /// τ; C = <f2d, f3d>/τ. Allowed [0.01, 10]; exp(C - 1/τ) is clamped at e^-87 (the smallest
+    /// normal f32), which only matters for entries that are negligible anyway.
+    pub temperature: f32,
+    /// Query rows per tile (tile = rows × P f32; 128 × 8000 = 4 MiB, L2-to-L3 sized).
+    pub row_block: usize,
+    /// Worker threads; 0 = all available cores.
+    pub threads: usize,
+    /// Δ in cosine units: pass 1 keeps the columns within Δ/τ (in C) of each row's maximum. Larger
+    /// Δ keeps more columns but certifies more rows; results are exact for any Δ ≥ 0.
+    pub candidate_margin: f32,
+    /// Which matrix product computes C. Default int8 (2× faster than f32 here, MNN and confident
+    /// matches unchanged on the tests); falls back to bf16, then f32, where the CPU lacks them.
+    pub product: Product,
+}
+
+/// The arithmetic of the correlation product.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Product {
+    /// faer's f32 product (exact to f32 rounding).
+    F32,
+    /// AVX512_BF16 `vdpbf16ps` (C within ~2e-3 at τ = 0.1).
+    Bf16,
+    /// AVX512_VNNI `vpdpbusd` on per-vector-scaled int8 (C within ~1e-2 at τ = 0.1).
+    Int8,
+}
+
+impl Default for DualSoftmaxParams {
+    fn default() -> Self {
+        Self { temperature: 0.1, row_block: 128, threads: 0, candidate_margin: 0.15, product: Product::Int8 }
+    }
+}
+
+/// Most kept columns per row; beyond that the row is left to the recompute pass.
+const MAX_KEPT_PER_ROW: usize = 256;
+
+/// Per-thread state of pass 1: column accumulators and the kept columns of its rows.
+struct Pass1 {
+    sum: Vec<f32>,
+    best: Vec<f32>,
+    arg: Vec<u32>,
+    /// Kept (column, C) of row k are kept[offsets[k]..offsets[k+1]]; `complete[k]` false when capped.
+    kept: Vec<(u32, f32)>,
+    offsets: Vec<usize>,
+    complete: Vec<bool>,
+    row_max: Vec<f32>,
+}
+
+/// Dual-softmax + MNN + threshold. `query` is [M × 64] (re-normalised here).
+pub fn match_descriptors(query: &[f32], points: &PointDescriptors, params: &DualSoftmaxParams, threshold: f32) -> Result<MatchResult, MatchError> {
+    let tau = params.temperature;
+    if !(tau.is_finite() && (0.01..=10.0).contains(&tau)) {
+        return Err(MatchError::Config(format!("temperature {tau} is outside [0.01, 10]")));
+    }
+    if !(threshold.is_finite() && (0.0..=1.0).contains(&threshold)) {
+        return Err(MatchError::Config(format!("threshold {threshold} is outside [0, 1]")));
+    }
+    // Fold 1/τ into the query so that the product is C directly.
+    let q = normalised_rows(query, "query descriptors", 1.0 / tau)?;
+    let m = q.len() / DESCRIPTOR_DIM;
+    let p = points.len();
+    if m == 0 || p == 0 {
+        return Ok(MatchResult { matches: Vec::new(), num_mutual: 0, threshold, rows_recomputed: 0 });
+    }
+    if m > u32::MAX as usize || p > u32::MAX as usize {
+        return Err(MatchError::Shape(format!("{m} cells × {p} points exceeds the u32 index range")));
+    }
+    let shift = 1.0 / tau;
+    // Cap a tile at 2^22 floats (16 MiB) whatever the sub-map size.
+    let block = params.row_block.clamp(1, 4096).min((1usize << 22) / p.max(1)).max(bf16::QUAD);
+    let threads = effective_threads(params.threads, m, block);
+    let corr = match (points.effective_product(params.product), &points.bf16, &points.int8) {
+        (Product::Bf16, Some(b), _) => Correlator::Bf16(b),
+        (Product::Int8, _, Some(b)) => Correlator::Int8(b),
+        _ => Correlator::F32(points.data_t.as_slice()),
+    };
+    let corr = &corr;
+
+    let margin = if params.candidate_margin.is_finite() { params.candidate_margin.max(0.0) / tau } else { 0.0 };
+
+    // Pass 1: row sums, column sums, column argmax of 2C - ln r, kept columns per row.
+    let mut log_row = vec![0.0f32; m];
+    let rows_per_thread = m.div_ceil(threads).div_ceil(block) * block;
+    let states: Vec<Pass1> = std::thread::scope(|s| {
+        let handles: Vec<_> = log_row
+            .chunks_mut(rows_per_thread)
+            .enumerate()
+            .map(|(t, lr)| {
+                let q = &q;
+                s.spawn(move || pass1(q, corr, p, t * rows_per_thread, lr, block, shift, margin))
+            })
+            .collect();
+        handles.into_iter().map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e))).collect()
+    });
+    let (mut col_sum, mut col_best, mut col_arg) = (vec![0.0f32; p], vec![f32::NEG_INFINITY; p], vec![0u32; p]);
+    for st in &states {
+        for j in 0..p {
+            col_sum[j] += st.sum[j];
+            // Later threads hold later rows: strictly greater keeps the earliest row on ties.
+            if st.best[j] > col_best[j] {
+                col_best[j] = st.best[j];
+                col_arg[j] = st.arg[j];
+            }
+        }
+    }
+    let log_col: Vec<f32> = col_sum.iter().map(|&c| c.max(f32::MIN_POSITIVE).ln()).collect();
+    let min_log_col = log_col.iter().copied().fold(f32::INFINITY, f32::min);
+
+    // Row argmax for the rows that are some column's best.
+    let mut cand: Vec<u32> = col_arg.clone();
+    cand.sort_unstable();
+    cand.dedup();
+    let mut row_best: Vec<(u32, u32, f32)> = Vec::with_capacity(cand.len());
+    let mut recompute: Vec<u32> = Vec::new();
+    for &i in &cand {
+        let (t, k) = ((i as usize) / rows_per_thread, (i as usize) % rows_per_thread);
+        let st = &states[t];
+        let certified = st.complete[k].then(|| {
+            let (mut bj, mut bv) = (0u32, f32::NEG_INFINITY);
+            for &(j, c) in &st.kept[st.offsets[k]..st.offsets[k + 1]] {
+                let v = 2.0 * c - log_col[j as usize];
+                if v > bv {
+                    bj = j;
+                    bv = v;
+                }
+            }
+            // Every column not kept has C < row_max - Δ, hence a score below this bound.
+            let bound = 2.0 * (st.row_max[k] - margin) - min_log_col;
+            (bv >= bound).then_some((bj, bv))
+        });
+        match certified.flatten() {
+            Some((j, v)) => row_best.push((i, j, v)),
+            None => recompute.push(i),
+        }
+    }
+    let rows_recomputed = recompute.len();
+    if !recompute.is_empty() {
+        let per = recompute.len().div_ceil(threads).max(1);
+        let extra: Vec<(u32, u32, f32)> = std::thread::scope(|s| {
+            let handles: Vec<_> = recompute
+                .chunks(per)
+                .map(|rows| {
+                    let (q, log_col) = (&q, &log_col);
+                    s.spawn(move || pass2(q, corr, p, rows, log_col, block))
+                })
+                .collect();
+            handles.into_iter().flat_map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e))).collect()
+        });
+        row_best.extend(extra);
+        row_best.sort_unstable_by_key(|r| r.0);
+    }
+
+    let mut matches = Vec::new();
+    let mut num_mutual = 0;
+    for (i, j, score) in row_best {
+        if col_arg[j as usize] != i {
+            continue;
+        }
+        num_mutual += 1;
+        let log_p = score - 2.0 * shift - log_row[i as usize];
+        let confidence = log_p.min(0.0).exp();
+        if confidence >= threshold {
+            matches.push(Match { cell: i, point: j, confidence });
+        }
+    }
+    Ok(MatchResult { matches, num_mutual, threshold, rows_recomputed })
+}
+
+fn effective_threads(requested: usize, m: usize, block: usize) -> usize {
+    let avail = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    let t = if requested == 0 { avail } else { requested };
+    t.clamp(1, m.div_ceil(block).max(1))
+}
+
+/// Per-thread packing buffers of the SIMD products.
+#[derive(Default)]
+struct Scratch {
+    packed: Vec<u32>,
+    scales: Vec<f32>,
+}
+
+/// The matrix product behind the tiles.
+enum Correlator<'a> {
+    /// faer f32 product with the column-major points.
+    F32(&'a [f32]),
+    Bf16(&'a PackedPoints),
+    Int8(&'a int8::PackedPoints),
+}
+
+impl Correlator<'_> {
+    /// Distance between consecutive rows in a tile.
+    fn stride(&self, p: usize) -> usize {
+        match self {
+            Correlator::F32(_) => p,
+            Correlator::Bf16(b) => b.p_pad,
+            Correlator::Int8(b) => b.p_pad,
+        }
+    }
+
+    fn tile(&self, block: usize, p: usize) -> Vec<f32> {
+        vec![0.0; block.div_ceil(bf16::QUAD) * bf16::QUAD * self.stride(p)]
+    }
+
+    /// Tile C for the query rows in `q_rows` against all points: row k at tile[k·stride..][..p].
+    fn run(&self, q_rows: &[f32], p: usize, tile: &mut [f32], scratch: &mut Scratch) {
+        match self {
+            Correlator::F32(pts_t) => {
+                let rows = q_rows.len() / DESCRIPTOR_DIM;
+                // C_blockᵀ (P × rows, column-major) = points (P × 64, column-major) · q_blockᵀ (64 × rows).
+                let dst = MatMut::from_column_major_slice_mut(&mut tile[..p * rows], p, rows);
+                let lhs = MatRef::from_column_major_slice(pts_t, p, DESCRIPTOR_DIM);
+                let rhs = MatRef::from_column_major_slice(q_rows, DESCRIPTOR_DIM, rows);
+                faer::linalg::matmul::matmul(dst, Accum::Replace, lhs, rhs, 1.0f32, Par::Seq);
+            }
+            Correlator::Bf16(b) => {
+                let n_pad = bf16::pack_query(q_rows, &mut scratch.packed);
+                bf16::correlate(&scratch.packed, n_pad, b, tile);
+            }
+            Correlator::Int8(b) => {
+                let n_pad = int8::pack_query(q_rows, &mut scratch.packed, &mut scratch.scales);
+                int8::correlate(&scratch.packed, &scratch.scales, n_pad, b, tile);
+            }
+        }
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn pass1(q: &[f32], corr: &Correlator, p: usize, row0: usize, log_row: &mut [f32], block: usize, shift: f32, margin: f32) -> Pass1 {
+    let n = log_row.len();
+    let mut st = Pass1 {
+        sum: vec![0.0; p],
+        best: vec![f32::NEG_INFINITY; p],
+        arg: vec![0; p],
+        kept: Vec::with_capacity(n * 16),
+        offsets: Vec::with_capacity(n + 1),
+        complete: Vec::with_capacity(n),
+        row_max: Vec::with_capacity(n),
+    };
+    st.offsets.push(0);
+    let (mut tile, mut scratch, stride) = (corr.tile(block, p), Scratch::default(), corr.stride(p));
+    for (b, lr_block) in log_row.chunks_mut(block).enumerate() {
+        let r0 = row0 + b * block;
+        let rows = lr_block.len();
+        corr.run(&q[r0 * DESCRIPTOR_DIM..(r0 + rows) * DESCRIPTOR_DIM], p, &mut tile, &mut scratch);
+        for (k, lr) in lr_block.iter_mut().enumerate() {
+            let c = &tile[k * stride..k * stride + p];
+            let (r, max) = kernels::exp_row_col_sums(c, shift, &mut st.sum);
+            *lr = r.max(f32::MIN_POSITIVE).ln();
+            let before = st.kept.len();
+            let complete = kernels::col_argmax_collect(c, *lr, (r0 + k) as u32, &mut st.best, &mut st.arg, max - margin, MAX_KEPT_PER_ROW, &mut st.kept);
+            if !complete {
+                st.kept.truncate(before);
+            }
+            st.complete.push(complete);
+            st.row_max.push(max);
+            st.offsets.push(st.kept.len());
+        }
+    }
+    st
+}
+
+fn pass2(q: &[f32], corr: &Correlator, p: usize, rows: &[u32], log_col: &[f32], block: usize) -> Vec<(u32, u32, f32)> {
+    let mut out = Vec::with_capacity(rows.len());
+    let (mut tile, mut scratch, stride) = (corr.tile(block, p), Scratch::default(), corr.stride(p));
+    let mut gathered = vec![0.0f32; block * DESCRIPTOR_DIM];
+    for chunk in rows.chunks(block) {
+        for (k, &i) in chunk.iter().enumerate() {
+            let i = i as usize;
+            gathered[k * DESCRIPTOR_DIM..(k + 1) * DESCRIPTOR_DIM].copy_from_slice(&q[i * DESCRIPTOR_DIM..(i + 1) * DESCRIPTOR_DIM]);
+        }
+        corr.run(&gathered[..chunk.len() * DESCRIPTOR_DIM], p, &mut tile, &mut scratch);
+        for (k, &i) in chunk.iter().enumerate() {
+            let (j, v) = kernels::row_argmax(&tile[k * stride..k * stride + p], log_col);
+            out.push((i, j as u32, v));
+        }
+    }
+    out
+}
+
+/// Benchmark aid: runs only the tiled correlation product (same threads, tiles and product as
+/// `match_descriptors`, no softmax), so the bench can split the time. Returns a checksum.
+#[doc(hidden)]
+pub fn correlation_only(query: &[f32], points: &PointDescriptors, params: &DualSoftmaxParams) -> Result<f32, MatchError> {
+    let tau = params.temperature;
+    let q = normalised_rows(query, "query descriptors", 1.0 / tau)?;
+    let (m, p) = (q.len() / DESCRIPTOR_DIM, points.len());
+    if m == 0 || p == 0 {
+        return Ok(0.0);
+    }
+    let block = params.row_block.clamp(1, 4096).min((1usize << 22) / p.max(1)).max(bf16::QUAD);
+    let threads = effective_threads(params.threads, m, block);
+    let corr = match (points.effective_product(params.product), &points.bf16, &points.int8) {
+        (Product::Bf16, Some(b), _) => Correlator::Bf16(b),
+        (Product::Int8, _, Some(b)) => Correlator::Int8(b),
+        _ => Correlator::F32(points.data_t.as_slice()),
+    };
+    let corr = &corr;
+    let rows_per_thread = m.div_ceil(threads).div_ceil(block) * block;
+    let sums: Vec<f32> = std::thread::scope(|s| {
+        let handles: Vec<_> = q
+            .chunks(rows_per_thread * DESCRIPTOR_DIM)
+            .map(|qt| {
+                s.spawn(move || {
+                    let (mut tile, mut scratch) = (corr.tile(block, p), Scratch::default());
+                    let mut acc = 0.0f32;
+                    for qb in qt.chunks(block * DESCRIPTOR_DIM) {
+                        corr.run(qb, p, &mut tile, &mut scratch);
+                        acc += tile[0];
+                    }
+                    acc
+                })
+            })
+            .collect();
+        handles.into_iter().map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e))).collect()
+    });
+    Ok(sums.iter().sum())
+}
