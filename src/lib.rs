@@ -4,8 +4,10 @@
 //! request → `sensor` prior → `retrieval` → `matching` → `pose` → response.
 
 pub mod cli;
+pub mod features;
 pub mod geodesy;
 pub mod localizer;
+pub mod map;
 pub mod matching;
 pub mod pose;
 pub mod retrieval;

@@ -13,6 +13,9 @@ enum Command {
     /// Benchmarks that print figures.
     #[command(subcommand)]
     Bench(sensloc::cli::bench::BenchCommand),
+    /// Build, inspect and plot map bundles.
+    #[command(subcommand)]
+    Map(sensloc::cli::map::MapCommand),
     /// Serve HTTP and gRPC over every map below --maps.
     Serve(sensloc::cli::serve::ServeArgs),
 }
@@ -21,6 +24,7 @@ fn main() -> anyhow::Result<()> {
     sensloc::cli::init_tracing();
     match Cli::parse().command {
         Command::Bench(c) => sensloc::cli::bench::run(c),
+        Command::Map(c) => sensloc::cli::map::run(c),
         Command::Serve(a) => sensloc::cli::serve::run(a),
     }
 }
