@@ -1,34 +1,17 @@
 //! The sensor gate of SensLoc's retrieval: keep reference images within τ_t (x-y) of the GPS
 //! prior whose principal axis is within τ_o of the prior's, widening once before giving up.
+//! The tests themselves (radius, axis angle) live on [`SensorPrior`]; this is the policy.
 
-use nalgebra::{Vector2, Vector3};
+use nalgebra::Vector3;
 use serde::Serialize;
 
-/// What the sensors say about where the query camera is and where it looks.
-#[derive(Debug, Clone, Copy, Default)]
-pub struct GatePrior {
-    /// Prior camera centre in the map frame (x-y used; GPS altitude is unreliable).
-    pub position_xy: Option<Vector2<f64>>,
-    /// Gate radius in metres: max(τ_t, 3σ_h).
-    pub radius_m: f64,
-    /// Prior optical axis in the map frame, and whether it is a full 3-D axis (heading and
-    /// gravity known) or only an azimuth (heading alone: compare horizontal projections).
-    pub axis: Option<(Vector3<f64>, AxisKind)>,
-    /// Axis gate in degrees: max(τ_o, 3σ_heading).
-    pub axis_gate_deg: f64,
-}
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum AxisKind {
-    Full,
-    Azimuth,
-}
+use crate::sensor::SensorPrior;
 
 /// How the gate ended up being applied; reported in every response.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "SCREAMING_SNAKE_CASE")]
 pub enum GateOutcome {
-    /// No prior at all: every reference image is a candidate.
+    /// No position and no heading: every reference image is a candidate.
     Ungated,
     /// The gate with its nominal size kept at least one image.
     Gated,
@@ -38,123 +21,122 @@ pub enum GateOutcome {
     FellBack,
 }
 
-/// One reference image as the gate sees it.
-#[derive(Debug, Clone, Copy)]
-pub struct GateView {
-    pub center: Vector3<f64>,
-    pub axis: Vector3<f64>,
-}
-
-/// Angle in degrees between two directions, comparing only the horizontal parts for
-/// [`AxisKind::Azimuth`]. Directions with no horizontal part never pass an azimuth gate.
-pub fn axis_angle_deg(a: &Vector3<f64>, b: &Vector3<f64>, kind: AxisKind) -> f64 {
-    let (a, b) = match kind {
-        AxisKind::Full => (*a, *b),
-        AxisKind::Azimuth => (Vector3::new(a.x, a.y, 0.0), Vector3::new(b.x, b.y, 0.0)),
-    };
-    let (na, nb) = (a.norm(), b.norm());
-    if na < 1e-9 || nb < 1e-9 {
-        return 180.0;
+impl GateOutcome {
+    pub fn name(self) -> &'static str {
+        match self {
+            GateOutcome::Ungated => "UNGATED",
+            GateOutcome::Gated => "GATED",
+            GateOutcome::Widened => "WIDENED",
+            GateOutcome::FellBack => "FELL_BACK",
+        }
     }
-    (a.dot(&b) / (na * nb)).clamp(-1.0, 1.0).acos().to_degrees()
 }
 
-/// Applies the gate with a size multiplier. `within_radius(center_xy, r)` is the spatial index's
-/// radius query; it returns candidate indices into `views`.
+/// The result of the gate: the candidates, how many were inside the radius alone, the outcome.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Gated {
+    pub candidates: Vec<usize>,
+    pub num_in_radius: usize,
+    pub outcome: GateOutcome,
+}
+
+/// One pass of the gate with size multiplier `widen`. `within_radius(xy, r)` is the spatial
+/// index's radius query over the reference camera centres; `axes[i]` is image i's optical axis.
 fn gate_once(
-    prior: &GatePrior,
-    views: &[GateView],
-    within_radius: &dyn Fn(Vector2<f64>, f64) -> Vec<usize>,
+    prior: &SensorPrior,
+    axes: &[Vector3<f64>],
+    within_radius: &dyn Fn([f64; 2], f64) -> Vec<usize>,
     widen: f64,
-) -> Vec<usize> {
-    let mut ids: Vec<usize> = match prior.position_xy {
-        Some(p) => within_radius(p, prior.radius_m * widen),
-        None => (0..views.len()).collect(),
+) -> (Vec<usize>, usize) {
+    let mut ids: Vec<usize> = match (prior.position_enu, prior.radius_m) {
+        (Some(p), Some(r)) => within_radius([p.x, p.y], r * widen),
+        _ => (0..axes.len()).collect(),
     };
-    if let Some((axis, kind)) = prior.axis {
-        let limit = (prior.axis_gate_deg * widen).min(180.0);
-        ids.retain(|&i| axis_angle_deg(&views[i].axis, &axis, kind) <= limit);
-    }
+    let in_radius = ids.len();
+    ids.retain(|&i| prior.axis_gate_accepts(&axes[i], widen));
     ids.sort_unstable();
-    ids
+    (ids, in_radius)
 }
 
-/// The gate, with the brief's fallbacks: nominal → 2× → everything.
+/// The gate, with the fallbacks: nominal → 2× → every reference image.
 pub fn sensor_gate(
-    prior: &GatePrior,
-    views: &[GateView],
-    within_radius: &dyn Fn(Vector2<f64>, f64) -> Vec<usize>,
-) -> (Vec<usize>, GateOutcome) {
-    if prior.position_xy.is_none() && prior.axis.is_none() {
-        return ((0..views.len()).collect(), GateOutcome::Ungated);
+    prior: &SensorPrior,
+    axes: &[Vector3<f64>],
+    within_radius: &dyn Fn([f64; 2], f64) -> Vec<usize>,
+) -> Gated {
+    let everything = || (0..axes.len()).collect::<Vec<_>>();
+    if prior.position_enu.is_none() && prior.axis_gate_deg.is_none() {
+        return Gated { candidates: everything(), num_in_radius: axes.len(), outcome: GateOutcome::Ungated };
     }
-    let ids = gate_once(prior, views, within_radius, 1.0);
+    let (ids, n) = gate_once(prior, axes, within_radius, 1.0);
     if !ids.is_empty() {
-        return (ids, GateOutcome::Gated);
+        return Gated { candidates: ids, num_in_radius: n, outcome: GateOutcome::Gated };
     }
-    let ids = gate_once(prior, views, within_radius, 2.0);
+    let (ids, n) = gate_once(prior, axes, within_radius, 2.0);
     if !ids.is_empty() {
-        return (ids, GateOutcome::Widened);
+        return Gated { candidates: ids, num_in_radius: n, outcome: GateOutcome::Widened };
     }
-    ((0..views.len()).collect(), GateOutcome::FellBack)
+    Gated { candidates: everything(), num_in_radius: n, outcome: GateOutcome::FellBack }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
 
-    fn brute_radius(views: &[GateView]) -> impl Fn(Vector2<f64>, f64) -> Vec<usize> + '_ {
-        move |p, r| (0..views.len()).filter(|&i| (views[i].center.xy() - p).norm() <= r).collect()
-    }
-
-    fn view(x: f64, y: f64, az_deg: f64) -> GateView {
-        // Azimuth clockwise from north (+y) towards east (+x).
+    /// Optical axis with azimuth `az_deg` (clockwise from north = +y), horizontal.
+    fn axis(az_deg: f64) -> Vector3<f64> {
         let a = az_deg.to_radians();
-        GateView { center: Vector3::new(x, y, 1.5), axis: Vector3::new(a.sin(), a.cos(), 0.0) }
+        Vector3::new(a.sin(), a.cos(), 0.0)
     }
 
-    fn prior(x: f64, y: f64, az: Option<f64>) -> GatePrior {
-        GatePrior {
-            position_xy: Some(Vector2::new(x, y)),
-            radius_m: 20.0,
-            axis: az.map(|a| (view(0.0, 0.0, a).axis, AxisKind::Azimuth)),
-            axis_gate_deg: 60.0,
+    fn prior(x: f64, y: f64, heading: Option<f64>) -> SensorPrior {
+        SensorPrior {
+            position_enu: Some(Vector3::new(x, y, 0.0)),
+            altitude_known: false,
+            radius_m: Some(20.0),
+            vertical_sigma_m: None,
+            heading_deg: heading,
+            axis_gate_deg: heading.map(|_| 60.0),
+            gravity: None,
+            gravity_gate_deg: None,
+            rotation: None,
         }
+    }
+
+    fn layout(centres: &[[f64; 2]]) -> impl Fn([f64; 2], f64) -> Vec<usize> + '_ {
+        move |p, r| (0..centres.len()).filter(|&i| (centres[i][0] - p[0]).hypot(centres[i][1] - p[1]) <= r).collect()
     }
 
     #[test]
     fn radius_and_axis_gate_on_a_hand_made_layout() {
-        // Two looking north at 5 m and 15 m, one looking south at 10 m, one north at 30 m.
-        let views = [view(5.0, 0.0, 0.0), view(0.0, 15.0, 10.0), view(10.0, 0.0, 180.0), view(30.0, 0.0, 0.0)];
-        let f = brute_radius(&views);
-        let (ids, out) = sensor_gate(&prior(0.0, 0.0, Some(0.0)), &views, &f);
-        assert_eq!((ids, out), (vec![0, 1], GateOutcome::Gated));
+        // North-facing at 5 m and 15 m, south-facing at 10 m, north-facing at 30 m.
+        let centres = [[5.0, 0.0], [0.0, 15.0], [10.0, 0.0], [30.0, 0.0]];
+        let axes = [axis(0.0), axis(10.0), axis(180.0), axis(0.0)];
+        let f = layout(&centres);
+        let g = sensor_gate(&prior(0.0, 0.0, Some(0.0)), &axes, &f);
+        assert_eq!((g.candidates, g.num_in_radius, g.outcome), (vec![0, 1], 3, GateOutcome::Gated));
         // Looking south keeps only the south-facing one.
-        let (ids, _) = sensor_gate(&prior(0.0, 0.0, Some(170.0)), &views, &f);
-        assert_eq!(ids, vec![2]);
+        assert_eq!(sensor_gate(&prior(0.0, 0.0, Some(170.0)), &axes, &f).candidates, vec![2]);
         // Without heading the axis gate is off.
-        let (ids, _) = sensor_gate(&prior(0.0, 0.0, None), &views, &f);
-        assert_eq!(ids, vec![0, 1, 2]);
+        assert_eq!(sensor_gate(&prior(0.0, 0.0, None), &axes, &f).candidates, vec![0, 1, 2]);
+        // 60° is the gate: heading 301° is 59° from image 0 (passes) and 69° from image 1.
+        assert_eq!(sensor_gate(&prior(0.0, 0.0, Some(301.0)), &axes, &f).candidates, vec![0]);
+        // 61° from image 0 alone: empty at 60°, kept by the widened (120°) gate.
+        let one = layout(&centres[..1]);
+        assert_eq!(sensor_gate(&prior(0.0, 0.0, Some(299.0)), &axes[..1], &one).outcome, GateOutcome::Widened);
     }
 
     #[test]
     fn widens_once_then_falls_back() {
-        let views = [view(30.0, 0.0, 0.0), view(100.0, 0.0, 0.0)];
-        let f = brute_radius(&views);
-        let (ids, out) = sensor_gate(&prior(0.0, 0.0, None), &views, &f);
-        assert_eq!((ids, out), (vec![0], GateOutcome::Widened));
-        let (ids, out) = sensor_gate(&prior(-500.0, 0.0, None), &views, &f);
-        assert_eq!((ids, out), (vec![0, 1], GateOutcome::FellBack));
-        let none = GatePrior { position_xy: None, radius_m: 20.0, axis: None, axis_gate_deg: 60.0 };
-        assert_eq!(sensor_gate(&none, &views, &f).1, GateOutcome::Ungated);
-    }
-
-    #[test]
-    fn axis_angles() {
-        let n = Vector3::new(0.0, 1.0, 0.0);
-        let tilted_ne = Vector3::new(1.0, 1.0, -1.0);
-        assert!((axis_angle_deg(&n, &tilted_ne, AxisKind::Azimuth) - 45.0).abs() < 1e-9);
-        assert!(axis_angle_deg(&n, &tilted_ne, AxisKind::Full) > 45.0);
-        assert_eq!(axis_angle_deg(&n, &Vector3::new(0.0, 0.0, -1.0), AxisKind::Azimuth), 180.0);
+        let centres = [[30.0, 0.0], [100.0, 0.0]];
+        let axes = [axis(0.0), axis(0.0)];
+        let f = layout(&centres);
+        let g = sensor_gate(&prior(0.0, 0.0, None), &axes, &f);
+        assert_eq!((g.candidates, g.outcome), (vec![0], GateOutcome::Widened));
+        let g = sensor_gate(&prior(-500.0, 0.0, None), &axes, &f);
+        assert_eq!((g.candidates, g.outcome), (vec![0, 1], GateOutcome::FellBack));
+        let mut none = prior(0.0, 0.0, None);
+        none.position_enu = None;
+        assert_eq!(sensor_gate(&none, &axes, &f).outcome, GateOutcome::Ungated);
     }
 }

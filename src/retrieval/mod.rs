@@ -5,5 +5,5 @@
 pub mod gate;
 pub mod rank;
 
-pub use gate::{axis_angle_deg, sensor_gate, AxisKind, GateOutcome, GatePrior, GateView};
+pub use gate::{sensor_gate, GateOutcome, Gated};
 pub use rank::{rank_top_k, sub_map};

@@ -1,8 +1,10 @@
 //! Ranking the gated references by global-descriptor similarity, and the sub-map they observe.
 
-/// Cosine similarity of L2-normalised global descriptors (a dot product).
-fn cosine(a: &[f32], b: &[f32]) -> f32 {
-    a.iter().zip(b).map(|(x, y)| x * y).sum()
+use half::f16;
+
+/// Cosine similarity of L2-normalised global descriptors (a dot product); the map stores f16.
+fn cosine(a: &[f32], b: &[f16]) -> f32 {
+    a.iter().zip(b).map(|(x, y)| x * y.to_f32()).sum()
 }
 
 /// The `top_k` candidates most similar to `query`, best first, with their similarity.
@@ -10,7 +12,7 @@ fn cosine(a: &[f32], b: &[f32]) -> f32 {
 pub fn rank_top_k<'a>(
     query: &[f32],
     candidates: &[usize],
-    global: impl Fn(usize) -> &'a [f32],
+    global: impl Fn(usize) -> &'a [f16],
     top_k: usize,
 ) -> Vec<(usize, f32)> {
     let mut scored: Vec<(usize, f32)> = candidates.iter().map(|&i| (i, cosine(query, global(i)))).collect();
@@ -47,7 +49,8 @@ mod tests {
 
     #[test]
     fn ranks_by_cosine() {
-        let g = [vec![1.0, 0.0], vec![0.6, 0.8], vec![0.0, 1.0]];
+        let g: Vec<Vec<f16>> =
+            [[1.0, 0.0], [0.6, 0.8], [0.0, 1.0]].iter().map(|v| v.iter().map(|&x| f16::from_f32(x)).collect()).collect();
         let r = rank_top_k(&[0.0, 1.0], &[0, 1, 2], |i| g[i].as_slice(), 2);
         assert_eq!(r.iter().map(|x| x.0).collect::<Vec<_>>(), vec![2, 1]);
     }
