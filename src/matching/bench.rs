@@ -106,14 +106,16 @@ pub fn run(a: MatchingBenchArgs) -> anyhow::Result<()> {
             (q, p, "random unit descriptors (synthetic; NOT XFeat)")
         }
     };
-    let points = PointDescriptors::from_f32(&pts_raw)?;
-    let m = query.len() / DESCRIPTOR_DIM;
     let product = match a.product.as_str() {
         "f32" => Product::F32,
         "bf16" => Product::Bf16,
         _ => Product::Int8,
     };
-    let params = DualSoftmaxParams { temperature: a.temperature, row_block: a.row_block, threads: a.threads, candidate_margin: a.margin, product };
+    let t_pack = Instant::now();
+    let points = PointDescriptors::for_product(&pts_raw, product)?;
+    let pack_ms = t_pack.elapsed().as_secs_f64() * 1e3;
+    let m = query.len() / DESCRIPTOR_DIM;
+    let params = DualSoftmaxParams { temperature: a.temperature, row_block: a.row_block, threads: a.threads, candidate_margin: a.margin };
     let threads = if a.threads == 0 { std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1) } else { a.threads };
     println!("matching bench: {source}");
     println!(
@@ -121,13 +123,14 @@ pub fn run(a: MatchingBenchArgs) -> anyhow::Result<()> {
         points.len(),
         a.temperature,
         a.row_block,
-        match points.effective_product(product) {
+        match points.product() {
             Product::F32 => "f32 (faer)",
             Product::Bf16 => "bf16 (AVX512_BF16)",
             Product::Int8 => "int8 (AVX512_VNNI)",
         }
     );
 
+    println!("  packing the sub-map points (normalise + layout, once per query): {pack_ms:.2} ms");
     for _ in 0..a.warmup {
         match_descriptors(&query, &points, &params, a.threshold)?;
     }

@@ -36,19 +36,37 @@ pub struct PointDescriptors {
 }
 
 impl PointDescriptors {
-    /// From f32 rows; each row is re-normalised (zero rows stay zero and never match strongly).
+    /// From f32 rows for the default product (int8 where the CPU has VNNI); each row is
+    /// re-normalised (zero rows stay zero and never match strongly).
     pub fn from_f32(desc: &[f32]) -> Result<Self, MatchError> {
+        Self::for_product(desc, Product::default())
+    }
+
+    /// From f32 rows, packing only the layout `product` resolves to on this CPU (packing is on
+    /// the per-query path: the sub-map changes with every query).
+    pub fn for_product(desc: &[f32], product: Product) -> Result<Self, MatchError> {
         let data = normalised_rows(desc, "point descriptors", 1.0)?;
-        let p = data.len() / DESCRIPTOR_DIM;
-        let mut data_t = vec![0.0f32; data.len()];
-        for (j, row) in data.chunks_exact(DESCRIPTOR_DIM).enumerate() {
-            for (k, &v) in row.iter().enumerate() {
-                data_t[k * p + j] = v;
+        let (has_bf16, has_int8) = (bf16::available(), int8::available());
+        let chosen = match product {
+            Product::Int8 if has_int8 => Product::Int8,
+            Product::Int8 | Product::Bf16 if has_bf16 => Product::Bf16,
+            _ => Product::F32,
+        };
+        let mut out = Self { data, data_t: Vec::new(), bf16: None, int8: None };
+        match chosen {
+            Product::Int8 => out.int8 = Some(int8::pack_points(&out.data)),
+            Product::Bf16 => out.bf16 = Some(bf16::pack_points(&out.data)),
+            Product::F32 => {
+                let p = out.data.len() / DESCRIPTOR_DIM;
+                out.data_t = vec![0.0f32; out.data.len()];
+                for (j, row) in out.data.chunks_exact(DESCRIPTOR_DIM).enumerate() {
+                    for (k, &v) in row.iter().enumerate() {
+                        out.data_t[k * p + j] = v;
+                    }
+                }
             }
         }
-        let bf16 = bf16::available().then(|| bf16::pack_points(&data));
-        let int8 = int8::available().then(|| int8::pack_points(&data));
-        Ok(Self { data, data_t, bf16, int8 })
+        Ok(out)
     }
 
     /// From the map's f16 storage, converted once.
@@ -65,12 +83,14 @@ impl PointDescriptors {
         self.data.is_empty()
     }
 
-    /// The product that `product` resolves to on this CPU (int8 → bf16 → f32 by availability).
-    pub fn effective_product(&self, product: Product) -> Product {
-        match product {
-            Product::Int8 if self.int8.is_some() => Product::Int8,
-            Product::Int8 | Product::Bf16 if self.bf16.is_some() => Product::Bf16,
-            _ => Product::F32,
+    /// The product these points were packed for (`for_product`); matching uses it.
+    pub fn product(&self) -> Product {
+        if self.int8.is_some() {
+            Product::Int8
+        } else if self.bf16.is_some() {
+            Product::Bf16
+        } else {
+            Product::F32
         }
     }
 
@@ -129,13 +149,13 @@ pub struct DualSoftmaxParams {
     /// Δ in cosine units: pass 1 keeps the columns within Δ/τ (in C) of each row's maximum. Larger
     /// Δ keeps more columns but certifies more rows; results are exact for any Δ ≥ 0.
     pub candidate_margin: f32,
-    /// Which matrix product computes C. Default int8 (2× faster than f32 here, MNN and confident
-    /// matches unchanged on the tests); falls back to bf16, then f32, where the CPU lacks them.
-    pub product: Product,
 }
 
-/// The arithmetic of the correlation product.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+/// The arithmetic of the correlation product, chosen when the points are packed
+/// (`PointDescriptors::for_product`). Default int8: 2× faster than f32 here, and MNN and
+/// confident matches unchanged on the tests; it falls back to bf16, then f32, where the CPU
+/// lacks the instructions.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Product {
     /// faer's f32 product (exact to f32 rounding).
@@ -143,12 +163,13 @@ pub enum Product {
     /// AVX512_BF16 `vdpbf16ps` (C within ~2e-3 at τ = 0.1).
     Bf16,
     /// AVX512_VNNI `vpdpbusd` on per-vector-scaled int8 (C within ~1e-2 at τ = 0.1).
+    #[default]
     Int8,
 }
 
 impl Default for DualSoftmaxParams {
     fn default() -> Self {
-        Self { temperature: 0.1, row_block: 128, threads: 0, candidate_margin: 0.15, product: Product::Int8 }
+        Self { temperature: 0.1, row_block: 128, threads: 0, candidate_margin: 0.15 }
     }
 }
 
@@ -190,11 +211,7 @@ pub fn match_descriptors(query: &[f32], points: &PointDescriptors, params: &Dual
     // Cap a tile at 2^22 floats (16 MiB) whatever the sub-map size.
     let block = params.row_block.clamp(1, 4096).min((1usize << 22) / p.max(1)).max(bf16::QUAD);
     let threads = effective_threads(params.threads, m, block);
-    let corr = match (points.effective_product(params.product), &points.bf16, &points.int8) {
-        (Product::Bf16, Some(b), _) => Correlator::Bf16(b),
-        (Product::Int8, _, Some(b)) => Correlator::Int8(b),
-        _ => Correlator::F32(points.data_t.as_slice()),
-    };
+    let corr = Correlator::of(points);
     let corr = &corr;
 
     let margin = if params.candidate_margin.is_finite() { params.candidate_margin.max(0.0) / tau } else { 0.0 };
@@ -308,7 +325,15 @@ enum Correlator<'a> {
     Int8(&'a int8::PackedPoints),
 }
 
-impl Correlator<'_> {
+impl<'a> Correlator<'a> {
+    fn of(points: &'a PointDescriptors) -> Self {
+        match (&points.int8, &points.bf16) {
+            (Some(b), _) => Correlator::Int8(b),
+            (None, Some(b)) => Correlator::Bf16(b),
+            _ => Correlator::F32(points.data_t.as_slice()),
+        }
+    }
+
     /// Distance between consecutive rows in a tile.
     fn stride(&self, p: usize) -> usize {
         match self {
@@ -410,11 +435,7 @@ pub fn correlation_only(query: &[f32], points: &PointDescriptors, params: &DualS
     }
     let block = params.row_block.clamp(1, 4096).min((1usize << 22) / p.max(1)).max(bf16::QUAD);
     let threads = effective_threads(params.threads, m, block);
-    let corr = match (points.effective_product(params.product), &points.bf16, &points.int8) {
-        (Product::Bf16, Some(b), _) => Correlator::Bf16(b),
-        (Product::Int8, _, Some(b)) => Correlator::Int8(b),
-        _ => Correlator::F32(points.data_t.as_slice()),
-    };
+    let corr = Correlator::of(points);
     let corr = &corr;
     let rows_per_thread = m.div_ceil(threads).div_ceil(block) * block;
     let sums: Vec<f32> = std::thread::scope(|s| {

@@ -158,10 +158,67 @@ macro_rules! dispatch {
     };
 }
 
+/// (Σ_j exp(c_j - shift), max_j c_j) with col_sum[j] += exp(c_j - shift). The AVX-512 path is
+/// the same polynomial written with FMAs (LLVM may not contract the portable mul+add).
+pub(crate) fn exp_row_col_sums(c: &[f32], shift: f32, col_sum: &mut [f32]) -> (f32, f32) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx512f") {
+        // SAFETY: AVX-512F is present (checked above).
+        return unsafe { exp_row_col_sums_avx512(c, shift, col_sum) };
+    }
+    exp_row_col_sums_portable(c, shift, col_sum)
+}
+
 dispatch!(
-    /// Σ_j exp(c_j - shift) with col_sum[j] += exp(c_j - shift).
-    exp_row_col_sums => exp_row_col_sums_body(c: &[f32], shift: f32, col_sum: &mut [f32]) -> (f32, f32)
+    /// Portable/AVX2 version of `exp_row_col_sums`.
+    exp_row_col_sums_portable => exp_row_col_sums_body(c: &[f32], shift: f32, col_sum: &mut [f32]) -> (f32, f32)
 );
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+fn exp_row_col_sums_avx512(c: &[f32], shift: f32, col_sum: &mut [f32]) -> (f32, f32) {
+    use std::arch::x86_64::*;
+    let n = c.len();
+    assert!(col_sum.len() >= n);
+    let (cp, sp) = (c.as_ptr(), col_sum.as_mut_ptr());
+    let shiftv = _mm512_set1_ps(shift);
+    let (lo, hi) = (_mm512_set1_ps(-87.0), _mm512_setzero_ps());
+    let (log2e, magic) = (_mm512_set1_ps(std::f32::consts::LOG2_E), _mm512_set1_ps(12_582_912.0));
+    let (ln2_hi, ln2_lo) = (_mm512_set1_ps(-0.693_145_75), _mm512_set1_ps(-1.428_606_8e-6));
+    let coef = [1.0 / 720.0, 1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0f32].map(|k| _mm512_set1_ps(k));
+    let bias = _mm512_set1_epi32(127 - 0x4B40_0000);
+    let (mut acc, mut mx) = (_mm512_setzero_ps(), _mm512_set1_ps(f32::NEG_INFINITY));
+    let mut j = 0;
+    while j + LANES <= n {
+        // SAFETY: j + 16 ≤ n ≤ len of c and col_sum (asserted above).
+        unsafe {
+            let cv = _mm512_loadu_ps(cp.add(j));
+            mx = _mm512_max_ps(mx, cv);
+            let x = _mm512_min_ps(_mm512_max_ps(_mm512_sub_ps(cv, shiftv), lo), hi);
+            let t = _mm512_fmadd_ps(x, log2e, magic);
+            let nf = _mm512_sub_ps(t, magic);
+            let r = _mm512_fmadd_ps(nf, ln2_lo, _mm512_fmadd_ps(nf, ln2_hi, x));
+            let mut p = coef[0];
+            for k in &coef[1..] {
+                p = _mm512_fmadd_ps(p, r, *k);
+            }
+            let scale = _mm512_castsi512_ps(_mm512_slli_epi32::<23>(_mm512_add_epi32(_mm512_castps_si512(t), bias)));
+            let e = _mm512_mul_ps(p, scale);
+            acc = _mm512_add_ps(acc, e);
+            _mm512_storeu_ps(sp.add(j), _mm512_add_ps(_mm512_loadu_ps(sp.add(j)), e));
+        }
+        j += LANES;
+    }
+    let mut total = _mm512_reduce_add_ps(acc);
+    let mut max = _mm512_reduce_max_ps(mx);
+    for jj in j..n {
+        let e = exp_nonpositive(c[jj] - shift);
+        total += e;
+        col_sum[jj] += e;
+        max = max.max(c[jj]);
+    }
+    (total, max)
+}
 
 
 /// Column argmax update plus the kept columns (c_j ≥ thr); false when more than `cap`.
@@ -244,6 +301,19 @@ mod tests {
         assert!(worst < 5e-7, "worst relative error {worst}");
         assert_eq!(exp_nonpositive(0.0), 1.0);
         assert!(exp_nonpositive(-1000.0) > 0.0);
+    }
+
+    #[test]
+    fn simd_exp_matches_portable() {
+        let c: Vec<f32> = (0..1000).map(|j| ((j * 7919) % 2001) as f32 / 100.0 - 10.0).collect();
+        let (mut a, mut b) = (vec![0.0f32; 1000], vec![0.0f32; 1000]);
+        let (sa, ma) = exp_row_col_sums(&c, 10.0, &mut a);
+        let (sb, mb) = exp_row_col_sums_portable(&c, 10.0, &mut b);
+        assert_eq!(ma, mb);
+        assert!((sa - sb).abs() <= 1e-5 * sb, "{sa} vs {sb}");
+        for (x, y) in a.iter().zip(&b) {
+            assert!((x - y).abs() <= 1e-6 * y.max(1e-30), "{x} vs {y}");
+        }
     }
 
     #[test]

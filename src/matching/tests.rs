@@ -13,9 +13,13 @@ fn rows(v: &[&[f32]]) -> Vec<f32> {
     out
 }
 
-/// Exact f32 product (faer); the bf16 kernel is tested separately against it.
+/// Points for the exact f32 product (faer); the SIMD products are tested against it.
+fn f32_points(p: &[f32]) -> PointDescriptors {
+    PointDescriptors::for_product(p, Product::F32).unwrap()
+}
+
 fn params(threads: usize, block: usize) -> DualSoftmaxParams {
-    DualSoftmaxParams { temperature: 0.1, row_block: block, threads, product: Product::F32, ..Default::default() }
+    DualSoftmaxParams { temperature: 0.1, row_block: block, threads, ..Default::default() }
 }
 
 fn pairs(r: &MatchResult) -> Vec<(u32, u32)> {
@@ -27,7 +31,7 @@ fn two_by_three_hand_computed() {
     // q0 = e1, q1 = e2; p0 = e1, p1 = e2, p2 = (e1 + e2)/√2.  C = 10·[[1, 0, s], [0, 1, s]], s = 1/√2.
     let s = std::f32::consts::FRAC_1_SQRT_2;
     let q = rows(&[&[1.0], &[0.0, 1.0]]);
-    let pts = PointDescriptors::from_f32(&rows(&[&[1.0], &[0.0, 1.0], &[s, s]])).unwrap();
+    let pts = f32_points(&rows(&[&[1.0], &[0.0, 1.0], &[s, s]]));
     let r = match_descriptors(&q, &pts, &params(1, 32), 0.0).unwrap();
     assert_eq!(pairs(&r), vec![(0, 0), (1, 1)]);
     assert_eq!(r.num_mutual, 2);
@@ -41,12 +45,17 @@ fn two_by_three_hand_computed() {
     assert_eq!(match_descriptors(&q, &pts, &params(1, 32), want as f32 + 1e-4).unwrap().matches.len(), 0);
     let r = match_descriptors(&q, &pts, &params(1, 32), want as f32 - 1e-4).unwrap();
     assert_eq!((r.matches.len(), r.num_mutual), (2, 2));
+    // The default (SIMD where available) product: these levels quantise exactly.
+    let fast = PointDescriptors::from_f32(&rows(&[&[1.0], &[0.0, 1.0], &[s, s]])).unwrap();
+    let r = match_descriptors(&q, &fast, &params(2, 32), 0.0).unwrap();
+    assert_eq!(pairs(&r), vec![(0, 0), (1, 1)]);
+    assert!((r.matches[0].confidence as f64 - want).abs() < 1e-3 * want, "{:?}", fast.product());
 }
 
 #[test]
 fn three_by_three_permutation() {
     let q = rows(&[&[1.0], &[0.0, 1.0], &[0.0, 0.0, 1.0]]);
-    let pts = PointDescriptors::from_f32(&rows(&[&[0.0, 0.0, 1.0], &[1.0], &[0.0, 1.0]])).unwrap();
+    let pts = f32_points(&rows(&[&[0.0, 0.0, 1.0], &[1.0], &[0.0, 1.0]]));
     let r = match_descriptors(&q, &pts, &params(2, 1), 0.0).unwrap();
     assert_eq!(pairs(&r), vec![(0, 1), (1, 2), (2, 0)]);
 }
@@ -57,7 +66,7 @@ fn non_mutual_pairs_are_dropped() {
     // is smaller) but q1 prefers p0, so p1 stays unmatched.
     let n = (1.0f32 + 0.01).sqrt();
     let q = rows(&[&[1.0], &[1.0 / n, 0.1 / n]]);
-    let pts = PointDescriptors::from_f32(&rows(&[&[1.0], &[0.0, 0.0, 1.0]])).unwrap();
+    let pts = f32_points(&rows(&[&[1.0], &[0.0, 0.0, 1.0]]));
     let r = match_descriptors(&q, &pts, &params(1, 32), 0.0).unwrap();
     assert_eq!(pairs(&r), vec![(0, 0)]);
     assert_eq!(r.num_mutual, 1);
@@ -126,7 +135,7 @@ fn tiled_threaded_matches_dense_reference() {
     for &(seed, m, n, threads, block) in &[(1, 37, 53, 1, 8), (2, 37, 53, 2, 5), (3, 64, 17, 2, 32), (4, 1, 9, 2, 4), (5, 9, 1, 3, 2), (6, 100, 250, 2, 7)] {
         let (q, p) = random_problem(seed, m, n);
         let want = reference(&q, &p, 0.1);
-        let pts = PointDescriptors::from_f32(&p).unwrap();
+        let pts = f32_points(&p);
         let got = match_descriptors(&q, &pts, &params(threads, block), 0.0).unwrap();
         assert_eq!(pairs(&got), want.iter().map(|w| (w.0, w.1)).collect::<Vec<_>>(), "seed {seed}");
         for (g, w) in got.matches.iter().zip(&want) {
@@ -153,10 +162,10 @@ fn simd_products_agree_with_f32() {
     for (product, tol) in [(Product::Bf16, 0.02f32), (Product::Int8, 0.06)] {
     for &(seed, m, n, block) in &[(11, 37, 53, 8), (12, 100, 250, 7), (13, 300, 500, 128)] {
         let (q, p) = random_problem_planted(seed, m, n, true);
-        let pts = PointDescriptors::from_f32(&p).unwrap();
-        let exact = match_descriptors(&q, &pts, &params(2, block), 0.0).unwrap();
-        let fast = match_descriptors(&q, &pts, &DualSoftmaxParams { product, ..params(2, block) }, 0.0).unwrap();
-        if pts.effective_product(product) == Product::F32 {
+        let exact = match_descriptors(&q, &f32_points(&p), &params(2, block), 0.0).unwrap();
+        let pts = PointDescriptors::for_product(&p, product).unwrap();
+        let fast = match_descriptors(&q, &pts, &params(2, block), 0.0).unwrap();
+        if pts.product() == Product::F32 {
             assert_eq!(pairs(&fast), pairs(&exact));
             continue;
         }
@@ -212,7 +221,7 @@ fn degenerate_and_bad_inputs() {
         assert!(matches!(match_descriptors(&q, &pts, &params(0, 32), th), Err(MatchError::Config(_))));
     }
     // Block of 0 and absurd thread counts are clamped, not fatal.
-    let r = match_descriptors(&q, &pts, &DualSoftmaxParams { temperature: 0.1, row_block: 0, threads: 64, candidate_margin: f32::NAN, ..Default::default() }, 0.0).unwrap();
+    let r = match_descriptors(&q, &pts, &DualSoftmaxParams { temperature: 0.1, row_block: 0, threads: 64, candidate_margin: f32::NAN }, 0.0).unwrap();
     assert_eq!(pairs(&r), vec![(0, 0)]);
 }
 
