@@ -111,9 +111,15 @@ pub fn run(a: MatchingBenchArgs) -> anyhow::Result<()> {
         "bf16" => Product::Bf16,
         _ => Product::Int8,
     };
-    let t_pack = Instant::now();
-    let points = PointDescriptors::for_product(&pts_raw, product)?;
-    let pack_ms = t_pack.elapsed().as_secs_f64() * 1e3;
+    // Packing is per query (the sub-map changes): report the best of 5.
+    let mut pack_ms = f64::INFINITY;
+    let mut packed = None;
+    for _ in 0..5 {
+        let t_pack = Instant::now();
+        packed = Some(PointDescriptors::for_product(&pts_raw, product)?);
+        pack_ms = pack_ms.min(t_pack.elapsed().as_secs_f64() * 1e3);
+    }
+    let points = packed.unwrap_or_default();
     let m = query.len() / DESCRIPTOR_DIM;
     let params = DualSoftmaxParams { temperature: a.temperature, row_block: a.row_block, threads: a.threads, candidate_margin: a.margin };
     let threads = if a.threads == 0 { std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1) } else { a.threads };
@@ -130,7 +136,7 @@ pub fn run(a: MatchingBenchArgs) -> anyhow::Result<()> {
         }
     );
 
-    println!("  packing the sub-map points (normalise + layout, once per query): {pack_ms:.2} ms");
+    println!("  packing the sub-map points (normalise + layout, once per query; best of 5): {pack_ms:.2} ms");
     for _ in 0..a.warmup {
         match_descriptors(&query, &points, &params, a.threshold)?;
     }

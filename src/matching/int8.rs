@@ -22,11 +22,14 @@ pub(crate) fn available() -> bool {
 
 /// Per-row scale and rounded levels in [-127, 127].
 fn quantise(row: &[f32]) -> (f32, [i32; super::DESCRIPTOR_DIM]) {
-    let m = row.iter().fold(0.0f32, |a, v| a.max(v.abs()));
+    let m = row.iter().fold(0.0f32, |a, v| if v.abs() > a { v.abs() } else { a });
     let scale = if m > 0.0 { m / 127.0 } else { 1.0 };
+    let inv = 1.0 / scale;
     let mut q = [0i32; super::DESCRIPTOR_DIM];
     for (o, v) in q.iter_mut().zip(row) {
-        *o = (v / scale).round().clamp(-127.0, 127.0) as i32;
+        // Round half away from zero without libm's `round` (not inlined on baseline x86-64).
+        let x = v * inv;
+        *o = ((x + 0.5f32.copysign(x)) as i32).clamp(-127, 127);
     }
     (scale, q)
 }
