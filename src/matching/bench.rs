@@ -106,14 +106,22 @@ pub fn run(a: MatchingBenchArgs) -> anyhow::Result<()> {
             (q, p, "random unit descriptors (synthetic; NOT XFeat)")
         }
     };
-    let points = PointDescriptors::from_f32(&pts_raw)?;
-    let m = query.len() / DESCRIPTOR_DIM;
     let product = match a.product.as_str() {
         "f32" => Product::F32,
         "bf16" => Product::Bf16,
         _ => Product::Int8,
     };
-    let params = DualSoftmaxParams { temperature: a.temperature, row_block: a.row_block, threads: a.threads, candidate_margin: a.margin, product };
+    // Packing is per query (the sub-map changes): report the best of 5.
+    let mut pack_ms = f64::INFINITY;
+    let mut packed = None;
+    for _ in 0..5 {
+        let t_pack = Instant::now();
+        packed = Some(PointDescriptors::for_product(&pts_raw, product)?);
+        pack_ms = pack_ms.min(t_pack.elapsed().as_secs_f64() * 1e3);
+    }
+    let points = packed.unwrap_or_default();
+    let m = query.len() / DESCRIPTOR_DIM;
+    let params = DualSoftmaxParams { temperature: a.temperature, row_block: a.row_block, threads: a.threads, candidate_margin: a.margin };
     let threads = if a.threads == 0 { std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1) } else { a.threads };
     println!("matching bench: {source}");
     println!(
@@ -121,13 +129,14 @@ pub fn run(a: MatchingBenchArgs) -> anyhow::Result<()> {
         points.len(),
         a.temperature,
         a.row_block,
-        match points.effective_product(product) {
+        match points.product() {
             Product::F32 => "f32 (faer)",
             Product::Bf16 => "bf16 (AVX512_BF16)",
             Product::Int8 => "int8 (AVX512_VNNI)",
         }
     );
 
+    println!("  packing the sub-map points (normalise + layout, once per query; best of 5): {pack_ms:.2} ms");
     for _ in 0..a.warmup {
         match_descriptors(&query, &points, &params, a.threshold)?;
     }
