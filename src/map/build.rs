@@ -195,13 +195,15 @@ fn file_sha256(path: &Path) -> Result<String, BuildError> {
     Ok(hex::encode(h.finalize()))
 }
 
+/// (byte offset, cells_w, cells_h, scale_x, scale_y) of one image's block.
+type SpillEntry = (u64, usize, usize, f64, f64);
+
 /// Dense descriptors of every image, spilled to a scratch file as f16 (they are needed again after
 /// the codebook is trained, and do not fit in memory for large maps). Removed on drop.
 struct Spill {
     path: PathBuf,
     file: std::fs::File,
-    /// (byte offset, cells_w, cells_h, scale_x, scale_y) per image.
-    index: Vec<Option<(u64, usize, usize, f64, f64)>>,
+    index: Vec<Option<SpillEntry>>,
     len: u64,
 }
 
@@ -571,5 +573,24 @@ mod tests {
         let names: Vec<String> = q.lines().map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["image"].as_str().unwrap().to_string()).collect();
         assert_eq!(names, HELD_OUT);
         assert!(map.manifest().build["self_consistency"].as_f64().unwrap() >= 0.8);
+        // The sensor fields agree with the ground truth within their stated noise (3σ).
+        for l in q.lines() {
+            let v: serde_json::Value = serde_json::from_str(l).unwrap();
+            let r = &v["request"];
+            let gt = &v["gt"]["cam_from_world"];
+            let f = |x: &serde_json::Value| x.as_f64().unwrap();
+            let qv: Vec<f64> = gt["rotation_wxyz"].as_array().unwrap().iter().map(f).collect();
+            let rot = UnitQuaternion::new_normalize(nalgebra::Quaternion::new(qv[0], qv[1], qv[2], qv[3]));
+            let t: Vec<f64> = gt["translation"].as_array().unwrap().iter().map(f).collect();
+            let g = Vector3::new(f(&r["gravity"]["x"]), f(&r["gravity"]["y"]), f(&r["gravity"]["z"]));
+            assert!(g.angle(&crate::map::queries::gravity(&rot)).to_degrees() < 1.5, "{l}");
+            let dh = (f(&r["heading"]["degrees"]) - crate::map::queries::heading_deg(&rot) + 540.0).rem_euclid(360.0) - 180.0;
+            assert!(dh.abs() < 30.0, "{dh}");
+            let gps = Geodetic::new(f(&r["gps"]["latitude"]), f(&r["gps"]["longitude"]), f(&r["gps"]["altitude"])).unwrap();
+            let centre = -(rot.inverse() * Vector3::new(t[0], t[1], t[2]));
+            let e = map.enu_frame().to_enu(&gps) - centre;
+            assert!(e.xy().norm() < 3.0 * f(&r["gps"]["horizontal_accuracy_m"]), "GPS {:.1} m from the gt centre", e.xy().norm());
+            assert_eq!(r["camera"]["model"], "SIMPLE_RADIAL");
+        }
     }
 }

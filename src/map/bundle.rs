@@ -371,7 +371,7 @@ fn tensor_range(path: &Path, st: &SafeTensors, base: &[u8], name: &'static str, 
     let range = start..start + t.data().len();
     // Zero-copy casts need natural alignment; the mmap base is page-aligned.
     let align = dtype.bitsize().div_ceil(8).max(1);
-    if start % align != 0 {
+    if !start.is_multiple_of(align) {
         return Err(BundleError::Tensor { path: path.to_path_buf(), name, what: format!("data at byte {start} is not {align}-byte aligned") });
     }
     Ok(range)
@@ -719,6 +719,12 @@ pub(crate) mod tests {
             feature_model_sha256: "00".repeat(32),
             build: serde_json::json!({"test": true}),
         }
+    }
+
+    #[test]
+    fn map_is_shareable_across_threads() {
+        fn assert_send_sync<T: Send + Sync>() {}
+        assert_send_sync::<Map>();
     }
 
     #[test]

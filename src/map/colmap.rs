@@ -418,7 +418,7 @@ pub fn read_images_txt(path: &Path) -> Result<BTreeMap<u32, Image>> {
             what: format!("image {id}: missing the POINTS2D line that follows the image line"),
         })?;
         let toks: Vec<&str> = pl.split_whitespace().collect();
-        if toks.len() % 3 != 0 {
+        if !toks.len().is_multiple_of(3) {
             return Err(ColmapError::Parse {
                 file: path.to_path_buf(),
                 line: pline,
@@ -460,7 +460,7 @@ pub fn read_points3d_txt(path: &Path) -> Result<BTreeMap<u64, Point3D>> {
         }
         let error: f64 = parse(path, line, t.next(), "reprojection error")?;
         let rest: Vec<&str> = t.collect();
-        if rest.len() % 2 != 0 {
+        if !rest.len().is_multiple_of(2) {
             return Err(ColmapError::Parse { file: path.to_path_buf(), line, what: "track must be pairs IMAGE_ID POINT2D_IDX".into() });
         }
         let track = rest

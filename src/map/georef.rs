@@ -19,8 +19,8 @@ use crate::geodesy::{EnuFrame, GeodesyError, Geodetic};
 pub enum GeorefError {
     #[error("origin {input:?}: expected LAT,LON,ALT in degrees and metres (e.g. 55.698,13.195,37.0)")]
     OriginSyntax { input: String },
-    #[error("origin {input:?}: {source}")]
-    OriginRange { input: String, source: GeodesyError },
+    #[error("origin {input:?}: {reason}")]
+    OriginRange { input: String, reason: GeodesyError },
     #[error("{path}: cannot read image for its EXIF GPS: {source}")]
     Io { path: std::path::PathBuf, source: std::io::Error },
     #[error("align-to-gps needs at least 3 reference images with EXIF GPS; found {found} of {total}")]
@@ -76,7 +76,7 @@ pub fn parse_origin(s: &str) -> Result<Geodetic, GeorefError> {
         return Err(syntax());
     }
     let v: Vec<f64> = parts.iter().map(|p| p.parse::<f64>().map_err(|_| syntax())).collect::<Result<_, _>>()?;
-    Geodetic::new(v[0], v[1], v[2]).map_err(|source| GeorefError::OriginRange { input: s.to_string(), source })
+    Geodetic::new(v[0], v[1], v[2]).map_err(|reason| GeorefError::OriginRange { input: s.to_string(), reason })
 }
 
 /// Umeyama (1991): least-squares similarity dst ≈ s R src + t. None when degenerate.

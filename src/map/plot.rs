@@ -71,7 +71,7 @@ fn line(img: &mut RgbImage, (x0, y0): (f64, f64), (x1, y1): (f64, f64), w: i64, 
 fn nice_length(extent_m: f64) -> f64 {
     let target = (extent_m / 5.0).max(1e-3);
     let p = 10f64.powf(target.log10().floor());
-    [1.0, 2.0, 5.0, 10.0].into_iter().map(|m| m * p).filter(|&l| l <= target).last().unwrap_or(p)
+    [1.0, 2.0, 5.0, 10.0].into_iter().map(|m| m * p).rfind(|&l| l <= target).unwrap_or(p)
 }
 
 /// Renders the map; `size` is the longest image side in pixels.
@@ -132,6 +132,18 @@ pub fn render(map: &Map, size: u32) -> RgbImage {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn renders_cameras_points_and_scale_bar() {
+        let d = tempfile::tempdir().unwrap();
+        crate::map::bundle::tests::tiny_contents().write(d.path()).unwrap();
+        let map = crate::map::bundle::Map::load(d.path(), &Default::default()).unwrap();
+        let img = super::render(&map, 400);
+        let count = |c: [u8; 3]| img.pixels().filter(|p| p.0 == c).count();
+        assert!(count([220, 30, 30]) >= 3 * 40, "three camera markers");
+        assert!(count([30, 90, 220]) > 0, "viewing directions");
+        assert!(count([0, 0, 0]) > 50, "scale bar and north arrow");
+    }
+
     #[test]
     fn nice_lengths() {
         assert_eq!(super::nice_length(300.0), 50.0);

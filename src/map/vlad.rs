@@ -62,8 +62,8 @@ pub fn kmeans(data: &[f32], k: usize, iterations: usize, seed: u64) -> Vec<f32> 
             }
         }
         let c = row(pick).to_vec();
-        for i in 0..n {
-            best_d[i] = best_d[i].min(d2(row(i), &c));
+        for (i, b) in best_d.iter_mut().enumerate() {
+            *b = b.min(d2(row(i), &c));
         }
         cents.extend_from_slice(&c);
     }
