@@ -6,6 +6,7 @@
 //! ORIGINAL upright image's pixels, COLMAP convention (pixel centres at +0.5).
 
 
+pub mod bench;
 pub mod dense;
 pub mod error;
 pub mod exif;

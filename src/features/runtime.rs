@@ -129,6 +129,8 @@ fn loaded() -> Result<&'static Loaded, FeatureError> {
             }
             let env = ort::init_from(&path).map_err(|e| FeatureError::RuntimeLoad { path: path.clone(), message: e.to_string() })?;
             let env = env.with_name("sensloc").with_telemetry(false).build()?;
+            // ORT's INFO log (arena growth etc.) would flood the server log; keep warnings.
+            env.set_log_level(ort::logging::LogLevel::Warning);
             tracing::debug!(path = %path.display(), %version, "ONNX Runtime loaded");
             Ok(Loaded { info: RuntimeInfo { path, version }, env })
         };

@@ -26,6 +26,16 @@ pub struct XFeat {
     cfg: RuntimeConfig,
     /// Reused batch buffer (batches > 1 must be contiguous NCHW).
     staging: Vec<f32>,
+    last: RunTiming,
+}
+
+/// Where the time of the last `run` went.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct RunTiming {
+    /// ONNX Runtime's session run.
+    pub session_ms: f64,
+    /// Output decoding: transpose + L2 normalisation, softmax + pixel shuffle.
+    pub decode_ms: f64,
 }
 
 impl XFeat {
@@ -42,7 +52,7 @@ impl XFeat {
                 message: format!("expected input `{IN_IMAGE}` and outputs `{OUT_DESC}`, `{OUT_KPTS}`, `{OUT_REL}`; found outputs {outs:?}"),
             });
         }
-        Ok(XFeat { session, path, cfg: cfg.clone(), staging: Vec::new() })
+        Ok(XFeat { session, path, cfg: cfg.clone(), staging: Vec::new(), last: RunTiming::default() })
     }
 
     /// Loads the project model found by [`default_model_path`].
@@ -56,6 +66,11 @@ impl XFeat {
 
     pub fn config(&self) -> &RuntimeConfig {
         &self.cfg
+    }
+
+    /// Timing of the last successful `run`.
+    pub fn last_timing(&self) -> RunTiming {
+        self.last
     }
 
     /// Runs a batch of same-size inputs in ONE session run. An empty batch returns no features.
@@ -82,7 +97,9 @@ impl XFeat {
             }
             TensorRef::from_array_view((shape, self.staging.as_slice()))?
         };
+        let t0 = std::time::Instant::now();
         let outputs = self.session.run(ort::inputs![IN_IMAGE => input])?;
+        let t1 = std::time::Instant::now();
         let (cw, ch) = (w / CELL, h / CELL);
         let cells = cw * ch;
         let expect = |name: &str, c: usize| -> Result<&[f32], FeatureError> {
@@ -97,7 +114,7 @@ impl XFeat {
         let desc = expect(OUT_DESC, DESC_DIM)?;
         let kpts = expect(OUT_KPTS, KPT_CHANNELS)?;
         let rel = expect(OUT_REL, 1)?;
-        Ok(batch
+        let feats: Vec<DenseFeatures> = batch
             .iter()
             .enumerate()
             .map(|(b, x)| DenseFeatures {
@@ -109,17 +126,24 @@ impl XFeat {
                 scale_x: x.scale_x,
                 scale_y: x.scale_y,
             })
-            .collect())
+            .collect();
+        self.last = RunTiming { session_ms: (t1 - t0).as_secs_f64() * 1e3, decode_ms: t1.elapsed().as_secs_f64() * 1e3 };
+        Ok(feats)
     }
 }
 
-/// [64, cells] channel-major → [cells, 64], each L2-normalised.
+/// [64, cells] channel-major → [cells, 64], each L2-normalised. Blocked by 64 cells so the
+/// scattered writes stay in L1.
 fn descriptors_hwc(chw: &[f32], cells: usize) -> Vec<f32> {
+    const BLOCK: usize = 64;
     let mut out = vec![0f32; cells * DESC_DIM];
-    for c in 0..DESC_DIM {
-        let plane = &chw[c * cells..(c + 1) * cells];
-        for (i, &v) in plane.iter().enumerate() {
-            out[i * DESC_DIM + c] = v;
+    for start in (0..cells).step_by(BLOCK) {
+        let end = (start + BLOCK).min(cells);
+        for c in 0..DESC_DIM {
+            let plane = &chw[c * cells + start..c * cells + end];
+            for (k, &v) in plane.iter().enumerate() {
+                out[(start + k) * DESC_DIM + c] = v;
+            }
         }
     }
     out.chunks_exact_mut(DESC_DIM).for_each(normalize);
@@ -127,7 +151,8 @@ fn descriptors_hwc(chw: &[f32], cells: usize) -> Vec<f32> {
 }
 
 /// Softmax over the 65 channels per cell, dustbin dropped, pixel-shuffled: channel ky*8+kx of
-/// cell (i, j) is network pixel (8i+ky, 8j+kx).
+/// cell (i, j) is network pixel (8i+ky, 8j+kx). Exponentials are written straight to their
+/// heatmap pixel, then scaled by the cell's 1/sum in raster order.
 fn heatmap_from_logits(logits: &[f32], cw: usize, ch: usize) -> Vec<f32> {
     let cells = cw * ch;
     let mut max = vec![f32::NEG_INFINITY; cells];
@@ -136,28 +161,29 @@ fn heatmap_from_logits(logits: &[f32], cw: usize, ch: usize) -> Vec<f32> {
             *m = m.max(v);
         }
     }
-    let mut exps = vec![0f32; KPT_CHANNELS * cells];
-    let mut sum = vec![0f32; cells];
-    for c in 0..KPT_CHANNELS {
-        let src = &logits[c * cells..(c + 1) * cells];
-        let dst = &mut exps[c * cells..(c + 1) * cells];
-        for i in 0..cells {
-            let e = (src[i] - max[i]).exp();
-            dst[i] = e;
-            sum[i] += e;
-        }
-    }
+    // The dustbin's share starts the sums.
+    let dust = &logits[CELL * CELL * cells..KPT_CHANNELS * cells];
+    let mut sum: Vec<f32> = dust.iter().zip(&max).map(|(&l, &m)| (l - m).exp()).collect();
     let width = cw * CELL;
     let mut heat = vec![0f32; cells * CELL * CELL];
     for c in 0..CELL * CELL {
         let (ky, kx) = (c / CELL, c % CELL);
-        let e = &exps[c * cells..(c + 1) * cells];
+        let plane = &logits[c * cells..(c + 1) * cells];
         for i in 0..ch {
-            let row = (i * CELL + ky) * width;
+            let row = &mut heat[(i * CELL + ky) * width..(i * CELL + ky + 1) * width];
             for j in 0..cw {
                 let k = i * cw + j;
-                heat[row + j * CELL + kx] = e[k] / sum[k];
+                let e = (plane[k] - max[k]).exp();
+                row[j * CELL + kx] = e;
+                sum[k] += e;
             }
+        }
+    }
+    let inv: Vec<f32> = sum.iter().map(|s| 1.0 / s).collect();
+    for (y, row) in heat.chunks_exact_mut(width).enumerate() {
+        let inv_row = &inv[(y / CELL) * cw..(y / CELL + 1) * cw];
+        for (px, cell) in row.chunks_exact_mut(CELL).zip(inv_row) {
+            px.iter_mut().for_each(|p| *p *= cell);
         }
     }
     heat
