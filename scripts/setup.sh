@@ -3,12 +3,25 @@
 # libonnxruntime.so sensloc loads at run time (ort `load-dynamic`). Idempotent.
 #   bash scripts/setup.sh          # runtime only
 #   bash scripts/setup.sh --dev    # + tools for tests, model export and peer benchmarks
+#   bash scripts/setup.sh --gpu    # + onnxruntime-gpu (CUDA 12 / cuDNN 9) in .venv-gpu, its libraries
+#                                  #   in third_party/onnxruntime-gpu/ (use with `--features cuda` and
+#                                  #   ORT_DYLIB_PATH=third_party/onnxruntime-gpu/libonnxruntime.so)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 ORT_VERSION=1.31.1   # keep in sync with src/features/runtime.rs (ORT_VERSION) and ort's api-31 feature
 PY=${PYTHON:-python3}
 [ -x .venv/bin/python ] || "$PY" -m venv .venv
 .venv/bin/pip install -q --disable-pip-version-check "onnxruntime==${ORT_VERSION}" "numpy==2.4.6"
+if [ "${1:-}" = "--gpu" ]; then
+  [ -x .venv-gpu/bin/python ] || "$PY" -m venv .venv-gpu
+  .venv-gpu/bin/pip install -q --disable-pip-version-check "onnxruntime-gpu==${ORT_VERSION}"
+  gdir=$(.venv-gpu/bin/python -c 'import onnxruntime, os; print(os.path.join(os.path.dirname(onnxruntime.__file__), "capi"))')
+  mkdir -p third_party/onnxruntime-gpu
+  # The CUDA provider is a separate library that ONNX Runtime loads from its own folder.
+  cp -f "$gdir"/libonnxruntime.so* "$gdir"/libonnxruntime_providers_*.so third_party/onnxruntime-gpu/
+  for f in third_party/onnxruntime-gpu/libonnxruntime.so.*; do [ -e "$f" ] && cp -f "$f" third_party/onnxruntime-gpu/libonnxruntime.so; break; done
+  echo "onnxruntime-gpu ${ORT_VERSION}: export ORT_DYLIB_PATH=$PWD/third_party/onnxruntime-gpu/libonnxruntime.so"
+fi
 if [ "${1:-}" = "--dev" ]; then
   .venv/bin/pip install -q --disable-pip-version-check "onnx==1.20.1" \
     -r ../shared/bench/pnp/requirements.txt 2>/dev/null \

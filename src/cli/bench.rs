@@ -30,6 +30,10 @@ pub struct FeaturesArgs {
     threads: Vec<usize>,
     #[arg(long, value_delimiter = ',', default_value = "1,4,8")]
     batches: Vec<usize>,
+    /// Run on the CUDA execution provider (build with `--features cuda`, onnxruntime-gpu via
+    /// ORT_DYLIB_PATH); falls back to CPU with a warning.
+    #[arg(long)]
+    cuda: bool,
     /// Network sizes WxH (multiples of 32).
     #[arg(long, value_delimiter = ',', default_value = "640x640,640x480,1024x768")]
     sizes: Vec<String>,
@@ -67,5 +71,6 @@ fn features(a: FeaturesArgs) -> anyhow::Result<()> {
         threads: a.threads,
         batches: a.batches,
         sizes,
+        target: if a.cuda { crate::features::ExecutionTarget::Cuda { device_id: 0 } } else { crate::features::ExecutionTarget::Cpu },
     })
 }

@@ -22,6 +22,7 @@ pub struct BenchOptions {
     pub threads: Vec<usize>,
     pub batches: Vec<usize>,
     pub sizes: Vec<(u32, u32)>,
+    pub target: super::ExecutionTarget,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -120,7 +121,10 @@ pub fn run(o: &BenchOptions) -> anyhow::Result<()> {
     );
     let mut records = Vec::new();
     for &threads in &o.threads {
-        let mut net = XFeat::load(&o.model, &RuntimeConfig { intra_threads: threads, ..Default::default() })?;
+        let mut net = XFeat::load(&o.model, &RuntimeConfig { intra_threads: threads, target: o.target, ..Default::default() })?;
+        if threads == o.threads[0] {
+            eprintln!("execution target: {:?}", net.execution_target());
+        }
         for &(w, h) in &o.sizes {
             let inputs: Vec<NetInput> = images.iter().map(|im| preprocess_exact(im, w, h)).collect::<Result<_, _>>()?;
             for &batch in &o.batches {

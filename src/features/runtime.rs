@@ -142,7 +142,8 @@ fn loaded() -> Result<&'static Loaded, FeatureError> {
 
 /// A session builder with the project's CPU tuning: full graph optimisation, fixed intra-op
 /// pool, sequential execution (XFeat is a chain), memory-pattern planning (re-planned per shape).
-pub(crate) fn session_builder(cfg: &RuntimeConfig) -> Result<SessionBuilder, FeatureError> {
+/// Returns the builder and the target actually registered (CPU after a CUDA fallback).
+pub(crate) fn session_builder(cfg: &RuntimeConfig) -> Result<(SessionBuilder, ExecutionTarget), FeatureError> {
     let b = ort::session::Session::builder(&loaded()?.env)?
         .with_optimization_level(GraphOptimizationLevel::All)?
         .with_intra_threads(cfg.intra_threads)?
@@ -154,13 +155,16 @@ pub(crate) fn session_builder(cfg: &RuntimeConfig) -> Result<SessionBuilder, Fea
 }
 
 #[cfg(feature = "cuda")]
-fn register_target(mut b: SessionBuilder, target: ExecutionTarget) -> Result<SessionBuilder, FeatureError> {
+fn register_target(mut b: SessionBuilder, target: ExecutionTarget) -> Result<(SessionBuilder, ExecutionTarget), FeatureError> {
     use ort::ep::ExecutionProvider;
     if let ExecutionTarget::Cuda { device_id } = target {
         let cuda = ort::ep::CUDA::default().with_device_id(device_id);
         match ort::ep::CUDA::is_available() {
             Ok(true) => match cuda.register(&mut b) {
-                Ok(()) => tracing::info!(device_id, "CUDA execution provider registered"),
+                Ok(()) => {
+                    tracing::info!(device_id, "CUDA execution provider registered");
+                    return Ok((b, target));
+                }
                 Err(e) => tracing::warn!("CUDA execution provider failed to register ({}); running on CPU", e.message()),
             },
             _ => tracing::warn!(
@@ -168,15 +172,15 @@ fn register_target(mut b: SessionBuilder, target: ExecutionTarget) -> Result<Ses
             ),
         }
     }
-    Ok(b)
+    Ok((b, ExecutionTarget::Cpu))
 }
 
 #[cfg(not(feature = "cuda"))]
-fn register_target(b: SessionBuilder, target: ExecutionTarget) -> Result<SessionBuilder, FeatureError> {
+fn register_target(b: SessionBuilder, target: ExecutionTarget) -> Result<(SessionBuilder, ExecutionTarget), FeatureError> {
     if let ExecutionTarget::Cuda { .. } = target {
         tracing::warn!("CUDA requested but sensloc was built without the `cuda` cargo feature; running on CPU");
     }
-    Ok(b)
+    Ok((b, ExecutionTarget::Cpu))
 }
 
 #[cfg(test)]

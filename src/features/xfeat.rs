@@ -7,7 +7,7 @@ use ort::value::TensorRef;
 use super::dense::{normalize, DenseFeatures, CELL, DESC_DIM};
 use super::error::FeatureError;
 use super::preprocess::NetInput;
-use super::runtime::{session_builder, RuntimeConfig};
+use super::runtime::{session_builder, ExecutionTarget, RuntimeConfig};
 
 /// Input / output names of `models/xfeat/xfeat_dynamic.onnx` (and of the original export).
 const IN_IMAGE: &str = "input";
@@ -27,6 +27,7 @@ pub struct XFeat {
     /// Reused batch buffer (batches > 1 must be contiguous NCHW).
     staging: Vec<f32>,
     last: RunTiming,
+    target: ExecutionTarget,
 }
 
 /// Where the time of the last `run` went.
@@ -43,7 +44,8 @@ impl XFeat {
     pub fn load(path: impl AsRef<Path>, cfg: &RuntimeConfig) -> Result<Self, FeatureError> {
         let path = path.as_ref().to_path_buf();
         let bytes = std::fs::read(&path).map_err(|e| FeatureError::ModelFile { path: path.clone(), message: e.to_string() })?;
-        let session = session_builder(cfg)?.commit_from_memory(&bytes)?;
+        let (mut builder, target) = session_builder(cfg)?;
+        let session = builder.commit_from_memory(&bytes)?;
         let has_in = session.inputs().iter().any(|o| o.name() == IN_IMAGE);
         let outs: Vec<&str> = session.outputs().iter().map(|o| o.name()).collect();
         if !has_in || ![OUT_DESC, OUT_KPTS, OUT_REL].iter().all(|n| outs.contains(n)) {
@@ -52,7 +54,7 @@ impl XFeat {
                 message: format!("expected input `{IN_IMAGE}` and outputs `{OUT_DESC}`, `{OUT_KPTS}`, `{OUT_REL}`; found outputs {outs:?}"),
             });
         }
-        Ok(XFeat { session, path, cfg: cfg.clone(), staging: Vec::new(), last: RunTiming::default() })
+        Ok(XFeat { session, path, cfg: cfg.clone(), staging: Vec::new(), last: RunTiming::default(), target })
     }
 
     /// Loads the project model found by [`default_model_path`].
@@ -66,6 +68,11 @@ impl XFeat {
 
     pub fn config(&self) -> &RuntimeConfig {
         &self.cfg
+    }
+
+    /// The execution provider in use (CPU when a requested CUDA provider was unavailable).
+    pub fn execution_target(&self) -> ExecutionTarget {
+        self.target
     }
 
     /// Timing of the last successful `run`.
