@@ -172,20 +172,7 @@ pub fn preprocess_exact(img: &UprightImage, width: u32, height: u32) -> Result<N
 }
 
 fn resize_to_net(img: &UprightImage, w: u32, h: u32) -> NetInput {
-    let resized;
-    let src = if (w, h) == (img.rgb.width(), img.rgb.height()) {
-        &img.rgb
-    } else {
-        resized = image::imageops::resize(&img.rgb, w, h, image::imageops::FilterType::Triangle);
-        &resized
-    };
-    let plane = (w * h) as usize;
-    let mut chw = vec![0f32; 3 * plane];
-    for (i, p) in src.pixels().enumerate() {
-        chw[i] = p[0] as f32 / 255.0;
-        chw[plane + i] = p[1] as f32 / 255.0;
-        chw[2 * plane + i] = p[2] as f32 / 255.0;
-    }
+    let chw = resize_rgb8_to_chw(&img.rgb, w as usize, h as usize);
     NetInput {
         width: w,
         height: h,
@@ -195,6 +182,85 @@ fn resize_to_net(img: &UprightImage, w: u32, h: u32) -> NetInput {
         orig_width: img.width,
         orig_height: img.height,
     }
+}
+
+/// Per output sample: first input index and normalised weights of a triangle (bilinear) filter
+/// whose support widens with the shrink factor (area-like antialiasing), with the pixel-centre
+/// convention x_in + 0.5 = (x_out + 0.5) * ratio. Same filter as `image`'s `FilterType::Triangle`.
+fn triangle_taps(inp: usize, out: usize) -> Vec<(usize, Vec<f32>)> {
+    let ratio = inp as f64 / out as f64;
+    let sratio = ratio.max(1.0);
+    (0..out)
+        .map(|o| {
+            let centre = (o as f64 + 0.5) * ratio;
+            let left = ((centre - sratio).floor().max(0.0) as usize).min(inp - 1);
+            let right = ((centre + sratio).ceil() as usize).clamp(left + 1, inp);
+            let c = centre - 0.5;
+            let mut w: Vec<f32> = (left..right).map(|i| (1.0 - ((i as f64 - c) / sratio).abs()).max(0.0) as f32).collect();
+            let sum: f32 = w.iter().sum();
+            if sum > 0.0 {
+                w.iter_mut().for_each(|x| *x /= sum);
+            } else {
+                w.iter_mut().for_each(|x| *x = 0.0);
+                let nearest = (c.round().max(left as f64) as usize).min(right - 1) - left;
+                w[nearest] = 1.0;
+            }
+            (left, w)
+        })
+        .collect()
+}
+
+/// Separable resize of RGB8 straight into CHW floats in [0, 1]: horizontal pass per input row,
+/// then vertical pass per output row, writing the three planes.
+fn resize_rgb8_to_chw(src: &RgbImage, w: usize, h: usize) -> Vec<f32> {
+    let (sw, sh) = (src.width() as usize, src.height() as usize);
+    let raw = src.as_raw();
+    let plane = w * h;
+    let mut chw = vec![0f32; 3 * plane];
+    if (sw, sh) == (w, h) {
+        for (i, p) in raw.chunks_exact(3).enumerate() {
+            chw[i] = p[0] as f32 / 255.0;
+            chw[plane + i] = p[1] as f32 / 255.0;
+            chw[2 * plane + i] = p[2] as f32 / 255.0;
+        }
+        return chw;
+    }
+    let htaps = triangle_taps(sw, w);
+    let vtaps = triangle_taps(sh, h);
+    // Horizontal: [sh, w, 3].
+    let mut tmp = vec![0f32; sh * w * 3];
+    for y in 0..sh {
+        let row = &raw[y * sw * 3..(y + 1) * sw * 3];
+        let out = &mut tmp[y * w * 3..(y + 1) * w * 3];
+        for (x, (left, ws)) in htaps.iter().enumerate() {
+            let mut acc = [0f32; 3];
+            for (k, &wk) in ws.iter().enumerate() {
+                let p = &row[(left + k) * 3..(left + k) * 3 + 3];
+                acc[0] += wk * p[0] as f32;
+                acc[1] += wk * p[1] as f32;
+                acc[2] += wk * p[2] as f32;
+            }
+            out[x * 3..x * 3 + 3].copy_from_slice(&acc);
+        }
+    }
+    // Vertical, then de-interleave into planes.
+    let mut acc = vec![0f32; w * 3];
+    for (y, (top, ws)) in vtaps.iter().enumerate() {
+        acc.iter_mut().for_each(|a| *a = 0.0);
+        for (k, &wk) in ws.iter().enumerate() {
+            let r = &tmp[(top + k) * w * 3..(top + k + 1) * w * 3];
+            for (a, &v) in acc.iter_mut().zip(r) {
+                *a += wk * v;
+            }
+        }
+        for x in 0..w {
+            let i = y * w + x;
+            chw[i] = acc[x * 3] / 255.0;
+            chw[plane + i] = acc[x * 3 + 1] / 255.0;
+            chw[2 * plane + i] = acc[x * 3 + 2] / 255.0;
+        }
+    }
+    chw
 }
 
 #[cfg(test)]
@@ -209,6 +275,25 @@ mod tests {
         assert_eq!(net_size(3264, 2448, 640), (640, 480));
         assert_eq!(net_size(1000, 10, 640), (640, 32));
         assert_eq!(net_size(100, 100, 650), (640, 640));
+    }
+
+    #[test]
+    fn resize_matches_image_crate_triangle() {
+        // A deterministic textured image, shrunk 1.6x (like 1024 -> 640) and enlarged.
+        let src = RgbImage::from_fn(103, 77, |x, y| image::Rgb([(x * 7 + y * 3) as u8, ((x * y) % 251) as u8, (x ^ y) as u8 * 2]));
+        for (w, h) in [(64, 48), (160, 128), (103, 77)] {
+            let ours = resize_rgb8_to_chw(&src, w, h);
+            let theirs = image::imageops::resize(&src, w as u32, h as u32, image::imageops::FilterType::Triangle);
+            let plane = w * h;
+            let mut worst = 0f32;
+            for (i, p) in theirs.pixels().enumerate() {
+                for c in 0..3 {
+                    worst = worst.max((ours[c * plane + i] - p[c] as f32 / 255.0).abs());
+                }
+            }
+            // `image` rounds to u8 (0.5/255); allow float-order slack on top.
+            assert!(worst <= 1.01 / 255.0, "{w}x{h}: max diff {} levels", worst * 255.0);
+        }
     }
 
     #[test]
