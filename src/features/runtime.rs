@@ -195,6 +195,15 @@ mod tests {
     }
 
     #[test]
+    fn setup_script_pins_the_same_version() {
+        let setup = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts/setup.sh")).unwrap();
+        let line = setup.lines().find(|l| l.starts_with("ORT_VERSION=")).expect("ORT_VERSION= in setup.sh");
+        let v = line["ORT_VERSION=".len()..].split_whitespace().next().unwrap_or("");
+        assert_eq!(v, ORT_VERSION);
+        assert!(ORT_VERSION.starts_with(ORT_MAJOR_MINOR));
+    }
+
+    #[test]
     fn missing_library_error_names_setup_command() {
         let e = FeatureError::RuntimeNotFound { searched: "x".into(), version: ORT_VERSION };
         assert!(e.to_string().contains("bash scripts/setup.sh"));
