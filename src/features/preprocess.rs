@@ -129,7 +129,7 @@ impl NetInput {
     /// Checks the invariants the network relies on.
     pub fn validate(&self) -> Result<(), FeatureError> {
         let bad = |m: String| Err(FeatureError::BadInput(m));
-        if self.width == 0 || self.height == 0 || self.width % NET_MULTIPLE != 0 || self.height % NET_MULTIPLE != 0 {
+        if self.width == 0 || self.height == 0 || !self.width.is_multiple_of(NET_MULTIPLE) || !self.height.is_multiple_of(NET_MULTIPLE) {
             return bad(format!("network size {}x{} must be non-zero multiples of {NET_MULTIPLE}", self.width, self.height));
         }
         let n = 3 * self.width as usize * self.height as usize;
@@ -165,7 +165,7 @@ pub fn preprocess(img: &UprightImage, long_side: u32) -> NetInput {
 /// Like [`preprocess`] but to an explicit network size (e.g. 640x640 for the benchmark, which
 /// changes the aspect ratio; the per-axis scales still map outputs back exactly).
 pub fn preprocess_exact(img: &UprightImage, width: u32, height: u32) -> Result<NetInput, FeatureError> {
-    if width == 0 || height == 0 || width % NET_MULTIPLE != 0 || height % NET_MULTIPLE != 0 {
+    if width == 0 || height == 0 || !width.is_multiple_of(NET_MULTIPLE) || !height.is_multiple_of(NET_MULTIPLE) {
         return Err(FeatureError::BadInput(format!("network size {width}x{height} must be non-zero multiples of {NET_MULTIPLE}")));
     }
     Ok(resize_to_net(img, width, height))

@@ -235,7 +235,7 @@ mod tests {
         let cells = 2;
         let mut chw = vec![0f32; DESC_DIM * cells];
         chw[0] = 3.0; // channel 0, cell 0
-        chw[cells + 0] = 4.0; // channel 1, cell 0
+        chw[cells] = 4.0; // channel 1, cell 0
         chw[5 * cells + 1] = -2.0; // channel 5, cell 1
         let d = descriptors_hwc(&chw, cells);
         assert!((d[0] - 0.6).abs() < 1e-6 && (d[1] - 0.8).abs() < 1e-6);
