@@ -34,6 +34,9 @@ pub struct FeaturesArgs {
     /// ORT_DYLIB_PATH); falls back to CPU with a warning.
     #[arg(long)]
     cuda: bool,
+    /// Let intra-op threads spin (ONNX Runtime's and Python's default; sensloc's is off).
+    #[arg(long)]
+    spin: bool,
     /// Network sizes WxH (multiples of 32).
     #[arg(long, value_delimiter = ',', default_value = "640x640,640x480,1024x768")]
     sizes: Vec<String>,
@@ -71,6 +74,7 @@ fn features(a: FeaturesArgs) -> anyhow::Result<()> {
         threads: a.threads,
         batches: a.batches,
         sizes,
+        spinning: a.spin,
         target: if a.cuda { crate::features::ExecutionTarget::Cuda { device_id: 0 } } else { crate::features::ExecutionTarget::Cpu },
     })
 }

@@ -23,6 +23,7 @@ pub struct BenchOptions {
     pub batches: Vec<usize>,
     pub sizes: Vec<(u32, u32)>,
     pub target: super::ExecutionTarget,
+    pub spinning: bool,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -121,7 +122,7 @@ pub fn run(o: &BenchOptions) -> anyhow::Result<()> {
     );
     let mut records = Vec::new();
     for &threads in &o.threads {
-        let mut net = XFeat::load(&o.model, &RuntimeConfig { intra_threads: threads, target: o.target, ..Default::default() })?;
+        let mut net = XFeat::load(&o.model, &RuntimeConfig { intra_threads: threads, target: o.target, spinning: o.spinning })?;
         if threads == o.threads[0] {
             eprintln!("execution target: {:?}", net.execution_target());
         }

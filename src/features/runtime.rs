@@ -35,13 +35,16 @@ pub struct RuntimeConfig {
     /// Intra-op threads (the convolution thread pool). 0 = ONNX Runtime's default (all cores).
     pub intra_threads: usize,
     pub target: ExecutionTarget,
-    /// Let idle pool threads spin (lower latency, burns CPU between runs).
+    /// Let idle pool threads spin between parallel sections. Off by default: on a busy machine
+    /// (and in the server, where matching and RANSAC share the cores) spinning workers steal the
+    /// CPU the other threads need; measured 640x480 2 threads under load 7-9: 143-162 ms with
+    /// spinning vs 73-98 ms without. On an idle machine spinning gains a few percent at most.
     pub spinning: bool,
 }
 
 impl Default for RuntimeConfig {
     fn default() -> Self {
-        RuntimeConfig { intra_threads: 2, target: ExecutionTarget::Cpu, spinning: true }
+        RuntimeConfig { intra_threads: 2, target: ExecutionTarget::Cpu, spinning: false }
     }
 }
 
