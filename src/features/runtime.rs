@@ -35,13 +35,16 @@ pub struct RuntimeConfig {
     /// Intra-op threads (the convolution thread pool). 0 = ONNX Runtime's default (all cores).
     pub intra_threads: usize,
     pub target: ExecutionTarget,
-    /// Let idle pool threads spin (lower latency, burns CPU between runs).
+    /// Let idle pool threads spin between parallel sections. Off by default: on a busy machine
+    /// (and in the server, where matching and RANSAC share the cores) spinning workers steal the
+    /// CPU the other threads need; measured 640x480 2 threads under load 7-9: 143-162 ms with
+    /// spinning vs 73-98 ms without. On an idle machine spinning gains a few percent at most.
     pub spinning: bool,
 }
 
 impl Default for RuntimeConfig {
     fn default() -> Self {
-        RuntimeConfig { intra_threads: 2, target: ExecutionTarget::Cpu, spinning: true }
+        RuntimeConfig { intra_threads: 2, target: ExecutionTarget::Cpu, spinning: false }
     }
 }
 
@@ -129,6 +132,8 @@ fn loaded() -> Result<&'static Loaded, FeatureError> {
             }
             let env = ort::init_from(&path).map_err(|e| FeatureError::RuntimeLoad { path: path.clone(), message: e.to_string() })?;
             let env = env.with_name("sensloc").with_telemetry(false).build()?;
+            // ORT's INFO log (arena growth etc.) would flood the server log; keep warnings.
+            env.set_log_level(ort::logging::LogLevel::Warning);
             tracing::debug!(path = %path.display(), %version, "ONNX Runtime loaded");
             Ok(Loaded { info: RuntimeInfo { path, version }, env })
         };
@@ -140,7 +145,8 @@ fn loaded() -> Result<&'static Loaded, FeatureError> {
 
 /// A session builder with the project's CPU tuning: full graph optimisation, fixed intra-op
 /// pool, sequential execution (XFeat is a chain), memory-pattern planning (re-planned per shape).
-pub(crate) fn session_builder(cfg: &RuntimeConfig) -> Result<SessionBuilder, FeatureError> {
+/// Returns the builder and the target actually registered (CPU after a CUDA fallback).
+pub(crate) fn session_builder(cfg: &RuntimeConfig) -> Result<(SessionBuilder, ExecutionTarget), FeatureError> {
     let b = ort::session::Session::builder(&loaded()?.env)?
         .with_optimization_level(GraphOptimizationLevel::All)?
         .with_intra_threads(cfg.intra_threads)?
@@ -152,13 +158,16 @@ pub(crate) fn session_builder(cfg: &RuntimeConfig) -> Result<SessionBuilder, Fea
 }
 
 #[cfg(feature = "cuda")]
-fn register_target(mut b: SessionBuilder, target: ExecutionTarget) -> Result<SessionBuilder, FeatureError> {
+fn register_target(mut b: SessionBuilder, target: ExecutionTarget) -> Result<(SessionBuilder, ExecutionTarget), FeatureError> {
     use ort::ep::ExecutionProvider;
     if let ExecutionTarget::Cuda { device_id } = target {
         let cuda = ort::ep::CUDA::default().with_device_id(device_id);
         match ort::ep::CUDA::is_available() {
             Ok(true) => match cuda.register(&mut b) {
-                Ok(()) => tracing::info!(device_id, "CUDA execution provider registered"),
+                Ok(()) => {
+                    tracing::info!(device_id, "CUDA execution provider registered");
+                    return Ok((b, target));
+                }
                 Err(e) => tracing::warn!("CUDA execution provider failed to register ({}); running on CPU", e.message()),
             },
             _ => tracing::warn!(
@@ -166,15 +175,15 @@ fn register_target(mut b: SessionBuilder, target: ExecutionTarget) -> Result<Ses
             ),
         }
     }
-    Ok(b)
+    Ok((b, ExecutionTarget::Cpu))
 }
 
 #[cfg(not(feature = "cuda"))]
-fn register_target(b: SessionBuilder, target: ExecutionTarget) -> Result<SessionBuilder, FeatureError> {
+fn register_target(b: SessionBuilder, target: ExecutionTarget) -> Result<(SessionBuilder, ExecutionTarget), FeatureError> {
     if let ExecutionTarget::Cuda { .. } = target {
         tracing::warn!("CUDA requested but sensloc was built without the `cuda` cargo feature; running on CPU");
     }
-    Ok(b)
+    Ok((b, ExecutionTarget::Cpu))
 }
 
 #[cfg(test)]
@@ -186,6 +195,15 @@ mod tests {
         let info = init_runtime().expect("run `bash scripts/setup.sh` first");
         assert!(info.version.starts_with(ORT_MAJOR_MINOR), "{}", info.version);
         assert!(info.path.ends_with("libonnxruntime.so"));
+    }
+
+    #[test]
+    fn setup_script_pins_the_same_version() {
+        let setup = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts/setup.sh")).unwrap();
+        let line = setup.lines().find(|l| l.starts_with("ORT_VERSION=")).expect("ORT_VERSION= in setup.sh");
+        let v = line["ORT_VERSION=".len()..].split_whitespace().next().unwrap_or("");
+        assert_eq!(v, ORT_VERSION);
+        assert!(ORT_VERSION.starts_with(ORT_MAJOR_MINOR));
     }
 
     #[test]
