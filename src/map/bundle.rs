@@ -655,6 +655,21 @@ impl Map {
         v.sort_unstable();
         v
     }
+    /// Appends the descriptors of `points` as f32, row-major `points.len() × 64` (a sub-map's
+    /// matrix for the 2D-3D correlation). Out-of-range ids are a caller bug and panic.
+    pub fn gather_descriptors(&self, points: &[u32], out: &mut Vec<f32>) {
+        let all = self.point_descriptors();
+        out.reserve(points.len() * DESCRIPTOR_DIM);
+        for &p in points {
+            out.extend(all[p as usize * DESCRIPTOR_DIM..(p as usize + 1) * DESCRIPTOR_DIM].iter().map(|v| v.to_f32()));
+        }
+    }
+    /// Whether a WGS84 position falls inside the camera-centre box grown by `margin_m` metres.
+    pub fn covers(&self, g: &Geodetic, margin_m: f64) -> bool {
+        let p = self.frame.to_enu(g);
+        let [x0, y0, x1, y1] = self.manifest.coverage_xy;
+        p.x >= x0 - margin_m && p.x <= x1 + margin_m && p.y >= y0 - margin_m && p.y <= y1 + margin_m
+    }
     /// Bytes of the memory-mapped arrays (an upper bound on their resident size).
     pub fn mapped_bytes(&self) -> usize {
         self.images_mmap.len() + self.points_mmap.len() + self.global_mmap.len()
@@ -745,6 +760,12 @@ pub(crate) mod tests {
         assert_eq!(map.images_within([0.0, 5.0], 11.0), vec![0, 1]);
         assert_eq!(map.images_within([100.0, 5.0], 11.0), Vec::<usize>::new());
         assert_eq!(*map.manifest(), read_manifest(d.path()).unwrap());
+        let mut g = Vec::new();
+        map.gather_descriptors(&[3, 1], &mut g);
+        assert_eq!((g.len(), g[3], g[64 + 1]), (128, 1.0, 1.0));
+        let near = map.enu_frame().to_geodetic(&Vector3::new(10.0, 5.0, 0.0));
+        let far = map.enu_frame().to_geodetic(&Vector3::new(5000.0, 5.0, 0.0));
+        assert!(map.covers(&near, 50.0) && !map.covers(&far, 50.0));
     }
 
     fn written() -> tempfile::TempDir {
