@@ -21,7 +21,7 @@ RUST_LOG=warn "$BIN" map queries --colmap "$SRC/colmap" --images "$SRC/images" \
   --names "$OUT/queries/holdout.txt" --out "$OUT/queries" --map-id lund --id-prefix lund/day \
   --condition day --heading-sigma 10 --gravity-sigma 0.5 --default-gps-accuracy 10 --seed "$SEED"
 
-cp "$SRC/LICENSE" "$OUT/LICENSE"
-cp "$SRC/LICENSE" "$OUT/queries/LICENSE"
+install -m 0644 "$SRC/LICENSE" "$OUT/LICENSE"
+install -m 0644 "$SRC/LICENSE" "$OUT/queries/LICENSE"
 "$BIN" map plot "$OUT" --out "$OUT/map.png" --size 1200 2>/dev/null
 "$BIN" map inspect "$OUT" 2>/dev/null
