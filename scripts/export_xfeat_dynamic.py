@@ -7,7 +7,13 @@ The provided graph hard-codes its input size in three places:
     (output channel = ky*8 + kx), so the whole chain becomes one node;
   * the two bilinear Resizes (x4, x5 -> x3 size) use the constant sizes [80, 80]; they now read the
     size of x3 at run time (Shape -> Slice[2:4]).
-Everything else (weights, op attributes, opset 12) is copied unchanged.
+Everything else (weights, op attributes, opset 12) is copied unchanged, except one exact
+reparametrisation for CPU speed ("s2d stem", --no-s2d-stem to skip): the first two convolutions
+(1->4 channels 3x3 stride 1 at full resolution, ReLU, 4->8 3x3 stride 2) are rewritten on
+SpaceToDepth(2) of the input: 4->16 channels 3x3 at half resolution (the 4 output phases of each
+2x2 block as channels), ReLU, then 16->8 2x2 with padding (1,1,0,0). Same arithmetic, but no
+full-resolution 4-channel tensor (ONNX Runtime pads it to 16 channels in its blocked layout: 4x
+the memory traffic, which made large batches slower per image than batch 1).
 
 Usage:
   .venv/bin/python scripts/export_xfeat_dynamic.py [--src ../shared/models/xfeat/xfeat.onnx]
@@ -32,7 +38,56 @@ FIXED_SIZES = ("1339", "1343")
 OUTPUTS = {"output": ("N", 64, "H8", "W8"), "1266": ("N", 65, "H8", "W8"), "266": ("N", 1, "H8", "W8")}
 
 
-def rebuild(src_path):
+def s2d_stem(nodes, inits, x="126", conv1_out="1267", relu_out="131", conv2_out="1270"):
+    """Rewrites Conv(x)->Relu->Conv(stride 2) on SpaceToDepth(x, 2); returns the new node list and
+    initializers to add. See the module docstring."""
+    from onnx import numpy_helper
+    byout = {n.output[0]: n for n in nodes}
+    c1, r1, c2 = byout[conv1_out], byout[relu_out], byout[conv2_out]
+    attrs = lambda n: {a.name: helper.get_attribute_value(a) for a in n.attribute}
+    assert c1.input[0] == x and r1.input[0] == conv1_out and c2.input[0] == relu_out
+    assert attrs(c1)["pads"] == [1, 1, 1, 1] and attrs(c1)["strides"] == [1, 1]
+    assert attrs(c2)["pads"] == [1, 1, 1, 1] and attrs(c2)["strides"] == [2, 2]
+    w1 = numpy_helper.to_array(inits[c1.input[1]]); b1 = numpy_helper.to_array(inits[c1.input[2]])
+    w2 = numpy_helper.to_array(inits[c2.input[1]]); b2 = numpy_helper.to_array(inits[c2.input[2]])
+    c_mid, c_in = w1.shape[0], w1.shape[1]
+    assert c_in == 1 and w1.shape[2:] == (3, 3) and w2.shape[1] == c_mid
+    # Stem conv: output channel (py*2+px)*c_mid + c at half-res (I, J) is full-res pixel
+    # (2I+py, 2J+px); full-res tap offset a in {-1,0,1} reads s2d block I + floor((py+a)/2),
+    # phase (py+a) mod 2.
+    k1 = np.zeros((4 * c_mid, 4, 3, 3), np.float32)
+    for py in range(2):
+        for px in range(2):
+            for a in (-1, 0, 1):
+                for b in (-1, 0, 1):
+                    ky, dy = (py + a) // 2 + 1, (py + a) % 2
+                    kx, dx = (px + b) // 2 + 1, (px + b) % 2
+                    for c in range(c_mid):
+                        k1[(py * 2 + px) * c_mid + c, dy * 2 + dx, ky, kx] += w1[c, 0, a + 1, b + 1]
+    kb1 = np.tile(b1, 4).astype(np.float32)
+    # Stride-2 conv: tap offset a reads block I + floor(a/2) (0 or -1), phase a mod 2.
+    k2 = np.zeros((w2.shape[0], 4 * c_mid, 2, 2), np.float32)
+    for a in (-1, 0, 1):
+        for b in (-1, 0, 1):
+            ky, py = a // 2 + 1, a % 2
+            kx, px = b // 2 + 1, b % 2
+            for c in range(c_mid):
+                k2[:, (py * 2 + px) * c_mid + c, ky, kx] += w2[:, c, a + 1, b + 1]
+    new_inits = [numpy_helper.from_array(k1, "stem_s2d_w1"), numpy_helper.from_array(kb1, "stem_s2d_b1"),
+                 numpy_helper.from_array(k2, "stem_s2d_w2"), numpy_helper.from_array(b2.astype(np.float32), "stem_s2d_b2")]
+    repl = {
+        id(c1): [helper.make_node("SpaceToDepth", [x], ["stem_s2d_x"], blocksize=2, name="stem_s2d"),
+                 helper.make_node("Conv", ["stem_s2d_x", "stem_s2d_w1", "stem_s2d_b1"], ["stem_s2d_c1"], kernel_shape=[3, 3], pads=[1, 1, 1, 1], strides=[1, 1], name="stem_s2d_conv1")],
+        id(r1): [helper.make_node("Relu", ["stem_s2d_c1"], ["stem_s2d_r1"], name="stem_s2d_relu1")],
+        id(c2): [helper.make_node("Conv", ["stem_s2d_r1", "stem_s2d_w2", "stem_s2d_b2"], [conv2_out], kernel_shape=[2, 2], pads=[1, 1, 0, 0], strides=[1, 1], name="stem_s2d_conv2")],
+    }
+    out = []
+    for n in nodes:
+        out.extend(repl.get(id(n), [n]))
+    return out, new_inits
+
+
+def rebuild(src_path, stem=True):
     m = onnx.load(src_path)
     g = m.graph
     producers = {o: n for n in g.node for o in n.output}
@@ -73,8 +128,11 @@ def rebuild(src_path):
     # Insert the new nodes right after their inputs exist (topological: after X3's producer).
     x3_idx = next(k for k, n in enumerate(kept) if X3 in n.output)
     nodes = kept[: x3_idx + 1] + new_nodes + kept[x3_idx + 1:]
+    extra = []
+    if stem:
+        nodes, extra = s2d_stem(nodes, inits)
     used = {i for n in nodes for i in n.input}
-    initializers = [i for i in g.initializer if i.name in used]
+    initializers = [i for i in g.initializer if i.name in used] + extra
 
     inp = helper.make_tensor_value_info("input", TensorProto.FLOAT, ["N", 3, "H", "W"])
     outs = [helper.make_tensor_value_info(k, TensorProto.FLOAT, list(v)) for k, v in OUTPUTS.items()]
@@ -136,9 +194,10 @@ def main():
     ap.add_argument("--dst", default=os.path.join(root, "models/xfeat/xfeat_dynamic.onnx"))
     ap.add_argument("--images", default=os.path.join(root, "../shared/data/lund/images"))
     ap.add_argument("--check-only", action="store_true")
+    ap.add_argument("--no-s2d-stem", action="store_true", help="keep the original first two convolutions")
     args = ap.parse_args()
     if not args.check_only:
-        model, n_before, n_after = rebuild(args.src)
+        model, n_before, n_after = rebuild(args.src, stem=not args.no_s2d_stem)
         onnx.save(model, args.dst)
         print(f"wrote {args.dst}: {n_before} -> {n_after} nodes")
     with open(args.dst, "rb") as f:

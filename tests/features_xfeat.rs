@@ -97,3 +97,12 @@ fn other_sizes_and_bad_inputs() {
     let e = XFeat::load(root().join("Cargo.toml"), &RuntimeConfig::default()).err().unwrap();
     assert!(matches!(e, sensloc::features::FeatureError::Ort(_)), "{e}");
 }
+
+#[test]
+fn committed_model_matches_its_sha256sums() {
+    use sha2::Digest;
+    let sums = std::fs::read_to_string(root().join("models/xfeat/SHA256SUMS")).unwrap();
+    let (want, name) = sums.split_once("  ").expect("sha256sum format");
+    let bytes = std::fs::read(root().join("models/xfeat").join(name.trim())).unwrap();
+    assert_eq!(hex::encode(sha2::Sha256::digest(&bytes)), want);
+}

@@ -34,6 +34,9 @@ pub struct FeaturesArgs {
     /// ORT_DYLIB_PATH); falls back to CPU with a warning.
     #[arg(long)]
     cuda: bool,
+    /// Back-to-back Python/sensloc rounds at 640x640 2 threads for the headline ratio.
+    #[arg(long, default_value_t = 3)]
+    pairs: usize,
     /// Let intra-op threads spin (ONNX Runtime's and Python's default; sensloc's is off).
     #[arg(long)]
     spin: bool,
@@ -75,6 +78,7 @@ fn features(a: FeaturesArgs) -> anyhow::Result<()> {
         batches: a.batches,
         sizes,
         spinning: a.spin,
+        pairs: a.pairs,
         target: if a.cuda { crate::features::ExecutionTarget::Cuda { device_id: 0 } } else { crate::features::ExecutionTarget::Cpu },
     })
 }

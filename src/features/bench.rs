@@ -24,6 +24,8 @@ pub struct BenchOptions {
     pub sizes: Vec<(u32, u32)>,
     pub target: super::ExecutionTarget,
     pub spinning: bool,
+    /// Back-to-back python/sensloc rounds for the headline ratio.
+    pub pairs: usize,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -40,8 +42,17 @@ struct Report<'a> {
     records: &'a [Record],
     /// Python onnxruntime on the original model, before and after the grid.
     python_reference: &'a [Record],
+    /// Back-to-back rounds (python, then sensloc) at 640x640, 2 threads, batch 1.
+    paired: &'a [Pair],
     checks: &'a [Check],
     note: &'static str,
+}
+
+#[derive(Serialize)]
+struct Pair {
+    python_ms: f64,
+    sensloc_ms: f64,
+    ratio: f64,
 }
 
 #[derive(Serialize)]
@@ -84,9 +95,9 @@ fn load_images(dir: &Path) -> anyhow::Result<Vec<super::UprightImage>> {
         .collect()
 }
 
-fn python_reference(o: &BenchOptions) -> anyhow::Result<Vec<Record>> {
+fn python_reference(o: &BenchOptions, threads: &[usize]) -> anyhow::Result<Vec<Record>> {
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts/bench_xfeat_python.py");
-    let threads: Vec<String> = o.threads.iter().map(|t| t.to_string()).collect();
+    let threads: Vec<String> = threads.iter().map(|t| t.to_string()).collect();
     let out = Command::new(&o.python)
         .arg(&script)
         .args(["--model".as_ref(), o.original.as_os_str(), "--images".as_ref(), o.images.as_os_str()])
@@ -114,7 +125,7 @@ pub fn run(o: &BenchOptions) -> anyhow::Result<()> {
     let mut python = Vec::new();
     if have_python {
         eprintln!("python onnxruntime on {} (pass 1)...", o.original.display());
-        python.extend(python_reference(o)?);
+        python.extend(python_reference(o, &o.threads)?);
     }
     let total: usize = o.threads.len() * o.sizes.len() * o.batches.len();
     let bar = indicatif::ProgressBar::new(total as u64).with_style(
@@ -128,27 +139,51 @@ pub fn run(o: &BenchOptions) -> anyhow::Result<()> {
         }
         for &(w, h) in &o.sizes {
             let inputs: Vec<NetInput> = images.iter().map(|im| preprocess_exact(im, w, h)).collect::<Result<_, _>>()?;
+            // Batches are interleaved run by run, so load drift on a shared machine hits them alike.
+            let pick = |k: usize, batch: usize| -> Vec<&NetInput> { (0..batch).map(|b| &inputs[(k * batch + b) % inputs.len()]).collect() };
             for &batch in &o.batches {
-                bar.set_message(format!("{w}x{h} batch {batch} threads {threads}"));
-                let runs = (o.images_per_config / batch).max(3);
-                let pick = |k: usize| -> Vec<&NetInput> { (0..batch).map(|b| &inputs[(k * batch + b) % inputs.len()]).collect() };
-                net.run(&pick(0))?; // warm-up: shape-specific planning and allocation
-                let mut ms = Vec::with_capacity(runs);
-                for k in 0..runs {
-                    let b = pick(k + 1);
+                net.run(&pick(0, batch))?; // warm-up: shape-specific planning and allocation
+            }
+            let rounds = (o.images_per_config / 3).max(5);
+            let mut ms: Vec<Vec<f64>> = vec![Vec::with_capacity(rounds); o.batches.len()];
+            bar.set_message(format!("{w}x{h} threads {threads}"));
+            for k in 0..rounds {
+                for (bi, &batch) in o.batches.iter().enumerate() {
+                    let b = pick(k + 1, batch);
                     let t = Instant::now();
                     net.run(&b)?;
-                    ms.push(t.elapsed().as_secs_f64() * 1e3 / batch as f64);
+                    ms[bi].push(t.elapsed().as_secs_f64() * 1e3 / batch as f64);
                 }
-                records.push(Record { width: w, height: h, batch, threads, ms_per_image: median(&mut ms) });
+            }
+            for (bi, &batch) in o.batches.iter().enumerate() {
+                records.push(Record { width: w, height: h, batch, threads, ms_per_image: median(&mut ms[bi]) });
                 bar.inc(1);
             }
         }
     }
     bar.finish_and_clear();
+    // Paired rounds for the headline ratio: Python then ours, back to back, 640x640 2 threads.
+    let mut pairs: Vec<Pair> = Vec::new();
+    if have_python && o.pairs > 0 {
+        let mut net = XFeat::load(&o.model, &RuntimeConfig { intra_threads: 2, target: o.target, spinning: o.spinning })?;
+        let inputs: Vec<NetInput> = images.iter().map(|im| preprocess_exact(im, 640, 640)).collect::<Result<_, _>>()?;
+        net.run(&[&inputs[0]])?;
+        for round in 0..o.pairs {
+            eprintln!("paired round {}/{}: python then sensloc, 640x640 2 threads batch 1", round + 1, o.pairs);
+            let py = python_reference(o, &[2])?.first().map(|r| r.ms_per_image).context("python printed no record")?;
+            let mut ms: Vec<f64> = Vec::new();
+            for k in 0..o.images_per_config.max(3) {
+                let t = Instant::now();
+                net.run(&[&inputs[k % inputs.len()]])?;
+                ms.push(t.elapsed().as_secs_f64() * 1e3);
+            }
+            let ours = median(&mut ms);
+            pairs.push(Pair { python_ms: py, sensloc_ms: ours, ratio: ours / py });
+        }
+    }
     if have_python {
         eprintln!("python onnxruntime (pass 2)...");
-        python.extend(python_reference(o)?);
+        python.extend(python_reference(o, &o.threads)?);
     }
 
     println!("XFeat ({}), ms per image, median; includes output decoding (softmax, transpose, L2)", o.model.display());
@@ -161,11 +196,12 @@ pub fn run(o: &BenchOptions) -> anyhow::Result<()> {
     }
     let find = |w, h, b, t| records.iter().find(|r| (r.width, r.height, r.batch, r.threads) == (w, h, b, t)).map(|r| r.ms_per_image);
     let mut checks = Vec::new();
-    if let Some(ours) = find(640, 640, 1, 2) {
-        let py = python.iter().filter(|r| r.threads == 2).map(|r| r.ms_per_image).fold(f64::INFINITY, f64::min);
-        if py.is_finite() {
-            checks.push(Check { name: "640x640 2 threads batch 1: ours / python (faster pass)".into(), value: ours / py, target: 1.1, pass: ours / py <= 1.1 });
-        }
+    for p in &pairs {
+        println!("paired 640x640 2 threads batch 1: python {:.2} ms, sensloc {:.2} ms, ratio {:.3}", p.python_ms, p.sensloc_ms, p.ratio);
+    }
+    if !pairs.is_empty() {
+        let r = median(&mut pairs.iter().map(|p| p.ratio).collect::<Vec<_>>());
+        checks.push(Check { name: format!("640x640 2 threads batch 1: sensloc / python (median of {} pairs)", pairs.len()), value: r, target: 1.1, pass: r <= 1.1 });
     }
     if let Some(ms) = find(640, 480, 1, 2) {
         checks.push(Check { name: "640x480 2 threads batch 1 ms/image".into(), value: ms, target: 40.0, pass: ms <= 40.0 });
@@ -183,7 +219,7 @@ pub fn run(o: &BenchOptions) -> anyhow::Result<()> {
     let note = "timings on a shared machine are noisy; rerun on a quiet machine for final figures";
     println!("note: {note}");
     if let Some(path) = &o.json {
-        let report = Report { records: &records, python_reference: &python, checks: &checks, note };
+        let report = Report { records: &records, python_reference: &python, paired: &pairs, checks: &checks, note };
         std::fs::write(path, serde_json::to_string_pretty(&report)?).with_context(|| format!("writing {}", path.display()))?;
         eprintln!("wrote {}", path.display());
     }

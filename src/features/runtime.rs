@@ -145,8 +145,9 @@ fn loaded() -> Result<&'static Loaded, FeatureError> {
 
 /// A session builder with the project's CPU tuning: full graph optimisation, fixed intra-op
 /// pool, sequential execution (XFeat is a chain), memory-pattern planning (re-planned per shape).
-/// Returns the builder and the target actually registered (CPU after a CUDA fallback).
-pub(crate) fn session_builder(cfg: &RuntimeConfig) -> Result<(SessionBuilder, ExecutionTarget), FeatureError> {
+/// Returns the builder and the target actually registered (CPU after a CUDA fallback). Other
+/// ONNX models of sensloc should start from this builder too (one environment per process).
+pub fn session_builder(cfg: &RuntimeConfig) -> Result<(SessionBuilder, ExecutionTarget), FeatureError> {
     let b = ort::session::Session::builder(&loaded()?.env)?
         .with_optimization_level(GraphOptimizationLevel::All)?
         .with_intra_threads(cfg.intra_threads)?
