@@ -60,6 +60,9 @@ fn features(a: FeaturesArgs) -> anyhow::Result<()> {
             Ok((w.trim().parse()?, h.trim().parse()?))
         })
         .collect::<anyhow::Result<Vec<(u32, u32)>>>()?;
+    if let Some((w, h)) = sizes.iter().find(|(w, h): &&(u32, u32)| *w == 0 || *h == 0 || w % 32 != 0 || h % 32 != 0) {
+        anyhow::bail!("size {w}x{h}: width and height must be non-zero multiples of 32");
+    }
     if a.batches.iter().chain(&a.threads).any(|&v| v == 0) || a.images_per_config == 0 {
         anyhow::bail!("batches, threads and --images-per-config must be at least 1");
     }

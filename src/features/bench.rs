@@ -46,6 +46,9 @@ struct Report<'a> {
     paired: &'a [Pair],
     checks: &'a [Check],
     note: &'static str,
+    load_before: Option<f64>,
+    load_after: Option<f64>,
+    cpus: usize,
 }
 
 #[derive(Serialize)]
@@ -116,8 +119,14 @@ fn python_reference(o: &BenchOptions, threads: &[usize]) -> anyhow::Result<Vec<R
     Ok(recs)
 }
 
+/// 1-minute load average (Linux), to judge how noisy the figures are.
+fn load_average() -> Option<f64> {
+    std::fs::read_to_string("/proc/loadavg").ok()?.split_whitespace().next()?.parse().ok()
+}
+
 pub fn run(o: &BenchOptions) -> anyhow::Result<()> {
     let images = load_images(&o.images)?;
+    let load_before = load_average();
     let have_python = o.python.is_file() && o.original.is_file();
     if !have_python {
         eprintln!("python reference skipped: need {} and {}", o.python.display(), o.original.display());
@@ -217,9 +226,12 @@ pub fn run(o: &BenchOptions) -> anyhow::Result<()> {
         println!("{} {:<58} {:>8.3} (target {})", if c.pass { "PASS" } else { "FAIL" }, c.name, c.value, c.target);
     }
     let note = "timings on a shared machine are noisy; rerun on a quiet machine for final figures";
+    let load_after = load_average();
+    let cpus = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(0);
+    println!("load average (1 min) before {:?}, after {:?}, on {cpus} CPUs", load_before, load_after);
     println!("note: {note}");
     if let Some(path) = &o.json {
-        let report = Report { records: &records, python_reference: &python, paired: &pairs, checks: &checks, note };
+        let report = Report { records: &records, python_reference: &python, paired: &pairs, checks: &checks, note, load_before, load_after, cpus };
         std::fs::write(path, serde_json::to_string_pretty(&report)?).with_context(|| format!("writing {}", path.display()))?;
         eprintln!("wrote {}", path.display());
     }
