@@ -85,9 +85,15 @@ impl DenseFeatures {
         pts.iter().map(|&p| self.sample_descriptor(p)).collect()
     }
 
+    /// Cell grid non-empty and consistent with the buffers (the fields are public).
+    fn consistent(&self) -> bool {
+        let cells = self.cells_w * self.cells_h;
+        cells > 0 && self.descriptors.len() == cells * DESC_DIM && self.reliability.len() == cells
+    }
+
     pub fn sample_descriptor(&self, p: [f64; 2]) -> [f32; DESC_DIM] {
         let mut out = [0f32; DESC_DIM];
-        if !(p[0].is_finite() && p[1].is_finite()) || self.cells_w == 0 || self.cells_h == 0 {
+        if !(p[0].is_finite() && p[1].is_finite()) || !self.consistent() {
             return out;
         }
         let [u, v] = self.to_cell(p);
@@ -104,7 +110,7 @@ impl DenseFeatures {
 
     /// Bilinear reliability at a point in original-image pixels (border-clamped; 0 if non-finite).
     pub fn sample_reliability(&self, p: [f64; 2]) -> f32 {
-        if !(p[0].is_finite() && p[1].is_finite()) || self.cells_w == 0 || self.cells_h == 0 {
+        if !(p[0].is_finite() && p[1].is_finite()) || !self.consistent() {
             return 0.0;
         }
         let [u, v] = self.to_cell(p);
@@ -194,5 +200,8 @@ mod tests {
         let z = f.sample_descriptor([f64::NAN, 3.0]);
         assert!(z.iter().all(|&x| x == 0.0));
         assert_eq!(f.sample_reliability([f64::INFINITY, 0.0]), 0.0);
+        let mut broken = toy();
+        broken.descriptors.truncate(10);
+        assert!(broken.sample_descriptor([1.0, 1.0]).iter().all(|&x| x == 0.0), "inconsistent buffers: zero, no panic");
     }
 }

@@ -217,6 +217,11 @@ fn resize_rgb8_to_chw(src: &RgbImage, w: usize, h: usize) -> Vec<f32> {
     let raw = src.as_raw();
     let plane = w * h;
     let mut chw = vec![0f32; 3 * plane];
+    if sw == 0 || sh == 0 {
+        // Only reachable through `UprightImage::from_rgb` of an empty image (decode refuses it).
+        tracing::warn!("preprocess: empty source image; network input is all zero");
+        return chw;
+    }
     if (sw, sh) == (w, h) {
         for (i, p) in raw.chunks_exact(3).enumerate() {
             chw[i] = p[0] as f32 / 255.0;
@@ -294,6 +299,12 @@ mod tests {
             // `image` rounds to u8 (0.5/255); allow float-order slack on top.
             assert!(worst <= 1.01 / 255.0, "{w}x{h}: max diff {} levels", worst * 255.0);
         }
+    }
+
+    #[test]
+    fn empty_upright_image_does_not_panic() {
+        let x = preprocess(&UprightImage::from_rgb(RgbImage::new(0, 0)), 640);
+        assert_eq!(x.chw.len(), 3 * x.width as usize * x.height as usize);
     }
 
     #[test]
