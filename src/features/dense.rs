@@ -93,7 +93,7 @@ impl DenseFeatures {
 
     pub fn sample_descriptor(&self, p: [f64; 2]) -> [f32; DESC_DIM] {
         let mut out = [0f32; DESC_DIM];
-        if !(p[0].is_finite() && p[1].is_finite()) || !self.consistent() {
+        if !(p[0].is_finite() && p[1].is_finite() && self.consistent()) {
             return out;
         }
         let [u, v] = self.to_cell(p);
@@ -110,7 +110,7 @@ impl DenseFeatures {
 
     /// Bilinear reliability at a point in original-image pixels (border-clamped; 0 if non-finite).
     pub fn sample_reliability(&self, p: [f64; 2]) -> f32 {
-        if !(p[0].is_finite() && p[1].is_finite()) || !self.consistent() {
+        if !(p[0].is_finite() && p[1].is_finite() && self.consistent()) {
             return 0.0;
         }
         let [u, v] = self.to_cell(p);
