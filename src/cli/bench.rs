@@ -44,6 +44,9 @@ pub struct FeaturesArgs {
     /// ORT_DYLIB_PATH); falls back to CPU with a warning.
     #[arg(long)]
     cuda: bool,
+    /// Back-to-back Python/sensloc rounds at 640x640 2 threads for the headline ratio.
+    #[arg(long, default_value_t = 3)]
+    pairs: usize,
     /// Let intra-op threads spin (ONNX Runtime's and Python's default; sensloc's is off).
     #[arg(long)]
     spin: bool,
@@ -123,6 +126,9 @@ fn features(a: FeaturesArgs) -> anyhow::Result<()> {
             Ok((w.trim().parse()?, h.trim().parse()?))
         })
         .collect::<anyhow::Result<Vec<(u32, u32)>>>()?;
+    if let Some((w, h)) = sizes.iter().find(|(w, h): &&(u32, u32)| *w == 0 || *h == 0 || w % 32 != 0 || h % 32 != 0) {
+        anyhow::bail!("size {w}x{h}: width and height must be non-zero multiples of 32");
+    }
     if a.batches.iter().chain(&a.threads).any(|&v| v == 0) || a.images_per_config == 0 {
         anyhow::bail!("batches, threads and --images-per-config must be at least 1");
     }
@@ -141,6 +147,7 @@ fn features(a: FeaturesArgs) -> anyhow::Result<()> {
         batches: a.batches,
         sizes,
         spinning: a.spin,
+        pairs: a.pairs,
         target: if a.cuda { crate::features::ExecutionTarget::Cuda { device_id: 0 } } else { crate::features::ExecutionTarget::Cpu },
     })
 }
