@@ -1,7 +1,467 @@
 //! The localizer: request → sensor prior → retrieval → matching → pose → `LocalizeResult`.
+//!
+//! [`Localizer::localize`] reads top to bottom as the paper's figure: validate the metadata and
+//! decode the frame, build the sensor prior in the chosen map's frame, run XFeat through the
+//! batching queue, gate and rank the reference images, match the query's coarse cells to the
+//! sub-map's 3-D points, and estimate the pose with gravity-guided LO-RANSAC.
 
+pub mod camera;
+pub mod decision;
 pub mod error;
 pub mod result;
 
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use nalgebra::{Rotation3, Vector2, Vector3};
+use serde::{Deserialize, Serialize};
+
+pub use decision::DecisionConfig;
 pub use error::LocalizeError;
 pub use result::{Accuracy, GeoPose, InlierStats, LocalizeResult, Reason, RetrievalInfo, Rigid, Status};
+
+use crate::features::{self, runtime::RuntimeConfig, FeatureError, FeatureQueue, ImageLimits, QueueConfig};
+use crate::map::{vlad, LoadOptions, Map};
+use crate::matching::{self, KeypointHeatmap, MatcherConfig, PointDescriptors};
+use crate::pose::{self, AbsolutePoseOptions, CamFromWorld, PoseMode};
+use crate::retrieval::{self, GateOutcome};
+use crate::sensor::{self, PriorConfig, RequestMetadata, SensorPrior, ValidatedRequest};
+
+/// Every knob of the pipeline; defaults are the calibrated values (README, "Calibration").
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(default)]
+pub struct LocalizerConfig {
+    pub prior: PriorConfig,
+    /// Retrieval: references kept after ranking, and the sub-map's point cap.
+    pub top_k: usize,
+    pub max_points: usize,
+    pub matcher: MatcherConfig,
+    /// None: up2p when gravity is known, else p3p.
+    pub pose_mode: Option<PoseMode>,
+    /// RANSAC inlier threshold in pixels for a 1024-pixel long side; scaled with the image.
+    pub reproj_threshold_px: f64,
+    pub ransac_seed: u64,
+    pub decision: DecisionConfig,
+    /// Network input long side.
+    pub long_side: u32,
+    pub max_pixels: u64,
+    pub queue_capacity: usize,
+    pub max_batch: usize,
+    pub max_wait_ms: f64,
+    pub intra_threads: usize,
+    /// The feature model; None finds `models/xfeat/xfeat_dynamic.onnx`.
+    pub model: Option<PathBuf>,
+    pub verify_map_checksums: bool,
+}
+
+impl Default for LocalizerConfig {
+    fn default() -> Self {
+        let mut matcher = MatcherConfig::default();
+        // Calibrated on the demo map (README, "Calibration"): XFeat's dual-softmax is flatter
+        // than the paper's network; at τ = 0.1 no pair reaches θ = 0.05.
+        matcher.dual_softmax.temperature = CALIBRATED_TAU;
+        matcher.threshold = CALIBRATED_THETA_DAY;
+        matcher.low_light_threshold = CALIBRATED_THETA_NIGHT;
+        Self {
+            prior: PriorConfig::default(),
+            top_k: 10,
+            max_points: 8000,
+            matcher,
+            pose_mode: None,
+            reproj_threshold_px: 12.0,
+            ransac_seed: 0,
+            decision: DecisionConfig::default(),
+            long_side: features::DEFAULT_LONG_SIDE,
+            max_pixels: features::preprocess::DEFAULT_MAX_PIXELS,
+            queue_capacity: 64,
+            max_batch: 8,
+            max_wait_ms: 2.0,
+            intra_threads: 2,
+            model: None,
+            verify_map_checksums: true,
+        }
+    }
+}
+
+/// τ and θ for XFeat (see the README's calibration table).
+pub const CALIBRATED_TAU: f32 = 0.05;
+pub const CALIBRATED_THETA_DAY: f32 = 0.005;
+pub const CALIBRATED_THETA_NIGHT: f32 = 0.002;
+
+/// Per-query switches for evaluation and ablations; the server uses the defaults.
+#[derive(Debug, Clone, Default)]
+pub struct QueryOptions {
+    /// Ignore the image's EXIF GPS when the request has none (to simulate "no GPS").
+    pub no_exif_gps: bool,
+    pub pose_mode: Option<PoseMode>,
+    pub theta: Option<f32>,
+    pub top_k: Option<usize>,
+    /// Skip the sensor gate and rank every reference image.
+    pub ungated: bool,
+}
+
+/// A map and what the server says about it.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct MapSummary {
+    pub id: String,
+    pub name: String,
+    pub version: String,
+    pub origin: crate::geodesy::Geodetic,
+    pub num_images: usize,
+    pub num_points: usize,
+    /// Centre of the reference cameras' x-y box, and the radius that covers it (m).
+    pub coverage_center: crate::geodesy::Geodetic,
+    pub coverage_radius_m: f64,
+}
+
+struct LoadedMap {
+    map: Map,
+    version: String,
+    axes: Vec<Vector3<f64>>,
+}
+
+/// The stateless core shared by the CLI, HTTP and gRPC. Send + Sync; share it as `Arc`.
+pub struct Localizer {
+    maps: Vec<LoadedMap>,
+    queue: FeatureQueue,
+    cfg: LocalizerConfig,
+}
+
+impl Localizer {
+    /// Loads the given bundles and starts the feature network.
+    pub fn new(map_dirs: &[PathBuf], cfg: LocalizerConfig) -> anyhow::Result<Self> {
+        let opts = LoadOptions { verify_checksums: cfg.verify_map_checksums };
+        let mut maps = Vec::new();
+        for dir in map_dirs {
+            let map = Map::load(dir, &opts).map_err(|e| anyhow::anyhow!("map {}: {e}", dir.display()))?;
+            if maps.iter().any(|m: &LoadedMap| m.map.id() == map.id()) {
+                anyhow::bail!("two bundles have the map id '{}' ({})", map.id(), dir.display());
+            }
+            let version = map.manifest().files.values().next().map(|h| h[..12.min(h.len())].to_string()).unwrap_or_default();
+            let axes = map.images().iter().map(|i| i.axis).collect();
+            maps.push(LoadedMap { map, version, axes });
+        }
+        if maps.is_empty() {
+            anyhow::bail!("no map bundles given");
+        }
+        let model = match &cfg.model {
+            Some(p) => p.clone(),
+            None => features::xfeat::default_model_path()?,
+        };
+        let xfeat = features::XFeat::load(&model, &RuntimeConfig { intra_threads: cfg.intra_threads, ..Default::default() })?;
+        let served = crate::map::build::file_sha256(&model)?;
+        for m in &maps {
+            let built = &m.map.manifest().feature_model_sha256;
+            if built != &served {
+                // Point descriptors from another network do not match this one's query features.
+                anyhow::bail!("map '{}' was built with feature model {built}, but {} is {served}; rebuild the map", m.map.id(), model.display());
+            }
+        }
+        let queue = FeatureQueue::start(
+            xfeat,
+            QueueConfig {
+                max_batch: cfg.max_batch,
+                max_wait: std::time::Duration::from_secs_f64(cfg.max_wait_ms / 1000.0),
+                capacity: cfg.queue_capacity,
+            },
+        )?;
+        Ok(Self { maps, queue, cfg })
+    }
+
+    /// Loads every bundle (a folder with `manifest.json`) at or below `dir`.
+    pub fn from_maps_dir(dir: &Path, cfg: LocalizerConfig) -> anyhow::Result<Self> {
+        let dirs = find_bundles(dir)?;
+        if dirs.is_empty() {
+            anyhow::bail!("no map bundle (a folder with manifest.json) under {}", dir.display());
+        }
+        Self::new(&dirs, cfg)
+    }
+
+    pub fn config(&self) -> &LocalizerConfig {
+        &self.cfg
+    }
+
+    pub fn queue(&self) -> &FeatureQueue {
+        &self.queue
+    }
+
+    pub fn maps(&self) -> Vec<MapSummary> {
+        self.maps.iter().map(summary).collect()
+    }
+
+    /// Ids of the maps whose coverage intersects the circle.
+    pub fn coverage(&self, lat: f64, lon: f64, radius_m: f64) -> Vec<String> {
+        let Ok(g) = crate::geodesy::Geodetic::new(lat, lon, 0.0) else { return Vec::new() };
+        self.maps.iter().filter(|m| m.map.covers(&g, radius_m.max(0.0))).map(|m| m.map.id().to_string()).collect()
+    }
+
+    /// One real inference through the queue (readiness checks call this).
+    pub fn warm_up(&self) -> Result<(), LocalizeError> {
+        let img = features::UprightImage::from_rgb(image::RgbImage::from_pixel(64, 48, image::Rgb([128, 128, 128])));
+        let input = features::preprocess(&img, self.cfg.long_side);
+        self.queue.extract(input).map(|_| ()).map_err(feature_error)
+    }
+
+    pub fn localize(&self, image: &[u8], meta: &RequestMetadata) -> Result<LocalizeResult, LocalizeError> {
+        self.localize_with(image, meta, &QueryOptions::default())
+    }
+
+    pub fn localize_with(&self, image: &[u8], meta: &RequestMetadata, opts: &QueryOptions) -> Result<LocalizeResult, LocalizeError> {
+        let t_start = Instant::now();
+        let mut timing = BTreeMap::new();
+        let lap = |timing: &mut BTreeMap<String, f64>, name: &str, t: Instant| {
+            timing.insert(name.to_string(), t.elapsed().as_secs_f64() * 1e3);
+        };
+
+        // 1. Request: validated metadata and the upright frame.
+        let t = Instant::now();
+        let mut req = sensor::validate(meta).map_err(camera::validation)?;
+        let img = features::decode_image(image, &ImageLimits { max_pixels: self.cfg.max_pixels, ..Default::default() })
+            .map_err(|e| LocalizeError::validation("image", e.to_string(), "a JPEG or PNG image"))?;
+        if req.gps.is_none() && !opts.no_exif_gps {
+            req.gps = exif_gps(&img.exif);
+        }
+        let cam = camera::query_camera(req.camera.as_ref(), &img)?;
+        lap(&mut timing, "decode", t);
+
+        // 2. Map and sensor prior.
+        let lm = match self.select_map(&req)? {
+            Some(m) => m,
+            None => return Ok(self.not_localized(None, Reason::NoMapCoverage, timing, t_start, &req)),
+        };
+        let map = &lm.map;
+        let prior = SensorPrior::from_request(&req, map.enu_frame(), &self.cfg.prior);
+
+        // 3. Features: coarse descriptors and keypoint heatmap through the batching queue.
+        let input = features::preprocess(&img, self.cfg.long_side);
+        let brightness = matching::mean_brightness_chw(&input.chw);
+        let ex = self.queue.extract(input).map_err(feature_error)?;
+        timing.insert("queue".into(), ex.queue_ms);
+        timing.insert("inference".into(), ex.inference_ms);
+        let f = ex.features;
+
+        // 4. Sensor-guided retrieval → sub-map.
+        let t = Instant::now();
+        let gated = if opts.ungated {
+            retrieval::Gated { candidates: (0..map.num_images()).collect(), num_in_radius: map.num_images(), outcome: GateOutcome::Ungated }
+        } else {
+            retrieval::sensor_gate(&prior, &lm.axes, &|xy, r| map.images_within(xy, r))
+        };
+        let query_global = vlad::encode(map.vlad_centroids(), &f.descriptors);
+        let top_k = opts.top_k.unwrap_or(self.cfg.top_k);
+        let chosen = retrieval::rank_top_k(&query_global, &gated.candidates, |i| map.global_descriptor(i), top_k);
+        let chosen_ids: Vec<usize> = chosen.iter().map(|c| c.0).collect();
+        let submap = retrieval::sub_map(&chosen_ids, |i| map.image_points(i), self.cfg.max_points);
+        lap(&mut timing, "retrieval", t);
+        let retrieval_info = RetrievalInfo {
+            num_in_radius: gated.num_in_radius,
+            num_gated: gated.candidates.len(),
+            gate: gated.outcome.name().into(),
+            fell_back: gated.outcome == GateOutcome::FellBack,
+            reference_ids: chosen_ids.iter().map(|&i| map.images()[i].name.clone()).collect(),
+            num_submap_points: submap.len(),
+        };
+        let mut result = self.not_localized(Some(lm), Reason::NoCandidates, BTreeMap::new(), t_start, &req);
+        result.retrieval = retrieval_info;
+        if submap.is_empty() {
+            result.timing_ms = finish(timing, t_start);
+            return Ok(result);
+        }
+
+        // 5. Direct 2D-3D matching: dual-softmax + MNN over the sub-map, then sub-pixel refinement.
+        let t = Instant::now();
+        let mut desc = Vec::new();
+        map.gather_descriptors(&submap, &mut desc);
+        let points = PointDescriptors::from_f32(&desc).map_err(internal)?;
+        let heat = KeypointHeatmap::new(&f.heatmap, f.cells_w, f.cells_h).map_err(internal)?;
+        let theta = opts.theta.unwrap_or_else(|| self.cfg.matcher.threshold_for(req.is_night(), brightness));
+        let (corr, _) =
+            matching::match_and_refine(&f.descriptors, &heat, [f.scale_x, f.scale_y], &points, &self.cfg.matcher, theta)
+                .map_err(internal)?;
+        lap(&mut timing, "matching", t);
+        result.inliers.num_matches = corr.len();
+
+        // 6. Gravity-guided LO-RANSAC PnP.
+        let t = Instant::now();
+        let gravity = prior.gravity.map(|g| (g.into_inner(), req.gravity.and_then(|g| g.accuracy_deg).unwrap_or(1.0)));
+        let mode = opts.pose_mode.or(self.cfg.pose_mode).unwrap_or(if gravity.is_some() { PoseMode::Up2p } else { PoseMode::P3p });
+        let mode = if gravity.is_none() { PoseMode::P3p } else { mode };
+        if corr.len() < mode.sample_size().max(4) {
+            result.reason = Some(Reason::TooFewMatches);
+            result.timing_ms = finish(timing, t_start);
+            return Ok(result);
+        }
+        let p2: Vec<Vector2<f64>> = corr.iter().map(|c| Vector2::new(c.xy[0], c.xy[1])).collect();
+        let p3: Vec<Vector3<f64>> = corr.iter().map(|c| map.point_position(submap[c.point as usize] as usize)).collect();
+        let scale = img.width.max(img.height) as f64 / 1024.0;
+        let mut popts = AbsolutePoseOptions::with_threshold(mode, self.cfg.reproj_threshold_px * scale);
+        popts.gravity_threshold_deg = prior.gravity_gate_deg.unwrap_or(self.cfg.prior.tau_eps_deg);
+        popts.ransac.seed = self.cfg.ransac_seed;
+        let est = pose::estimate_absolute_pose(&p2, &p3, &cam, gravity, &popts);
+        lap(&mut timing, "pose", t);
+        let est = match est {
+            Ok(e) => e,
+            Err(pose::PoseError::NoPoseFound(_)) | Err(pose::PoseError::DegeneratePoints(_)) => {
+                result.reason = Some(Reason::PoseNotFound);
+                result.timing_ms = finish(timing, t_start);
+                return Ok(result);
+            }
+            Err(e) => return Err(internal(e)),
+        };
+        let s = &est.stats;
+        result.inliers = InlierStats {
+            num_matches: corr.len(),
+            num_inliers: s.num_inliers,
+            inlier_ratio: s.inlier_ratio,
+            median_reproj_error_px: s.median_reproj_error_px,
+            ransac_trials: s.trials,
+            gravity_rejected: s.gravity_rejected,
+        };
+
+        // 7. Decision and response.
+        let accuracy = decision::accuracy(&est);
+        let centre = est.pose.centre();
+        let gps = prior.position_enu.zip(prior.radius_m);
+        let verdict = decision::judge(&self.cfg.decision, s.num_inliers, accuracy.as_ref(), &centre, gps);
+        fill_pose(&mut result, &est.pose, map, accuracy);
+        result.status = if verdict.is_none() { Status::Localized } else { Status::NotLocalized };
+        result.reason = verdict;
+        if verdict.is_some() {
+            // Never a fallback pose: a refused pose is not returned as if it were one.
+            result.cam_from_world = None;
+            result.world_from_cam = None;
+            result.geo = None;
+        }
+        result.timing_ms = finish(timing, t_start);
+        Ok(result)
+    }
+
+    /// The request's map: by id, else the one whose coverage holds the GPS fix, else the only one.
+    /// `Ok(None)` is "no coverage" (a result, not an error).
+    fn select_map(&self, req: &ValidatedRequest) -> Result<Option<&LoadedMap>, LocalizeError> {
+        let ids = || self.maps.iter().map(|m| m.map.id()).collect::<Vec<_>>().join(", ");
+        let gps = req.gps.as_ref().map(|g| (g.position, self.cfg.prior.radius_m(g.horizontal_accuracy_m)));
+        if let Some(id) = &req.map {
+            let m = self.maps.iter().find(|m| m.map.id() == id).ok_or_else(|| LocalizeError::UnknownMap { id: id.clone(), available: ids() })?;
+            return Ok(match gps {
+                Some((g, r)) if !m.map.covers(&g, r) => None,
+                _ => Some(m),
+            });
+        }
+        match gps {
+            Some((g, r)) => {
+                let hits: Vec<&LoadedMap> = self.maps.iter().filter(|m| m.map.covers(&g, r)).collect();
+                match hits.len() {
+                    0 => Ok(None),
+                    1 => Ok(Some(hits[0])),
+                    _ => Err(LocalizeError::validation(
+                        "map",
+                        format!("the GPS position is covered by several maps: {}", hits.iter().map(|m| m.map.id()).collect::<Vec<_>>().join(", ")),
+                        "one of those map ids",
+                    )),
+                }
+            }
+            None if self.maps.len() == 1 => Ok(Some(&self.maps[0])),
+            None => Err(LocalizeError::validation("map", "missing, and there is no GPS to choose a map by", format!("one of: {}", ids()))),
+        }
+    }
+
+    fn not_localized(
+        &self,
+        map: Option<&LoadedMap>,
+        reason: Reason,
+        timing: BTreeMap<String, f64>,
+        t_start: Instant,
+        req: &ValidatedRequest,
+    ) -> LocalizeResult {
+        LocalizeResult {
+            status: Status::NotLocalized,
+            reason: Some(reason),
+            map: map.map(|m| m.map.id().to_string()).unwrap_or_default(),
+            map_version: map.map(|m| m.version.clone()).unwrap_or_default(),
+            cam_from_world: None,
+            world_from_cam: None,
+            geo: None,
+            accuracy: None,
+            inliers: InlierStats::default(),
+            retrieval: RetrievalInfo::default(),
+            timing_ms: finish(timing, t_start),
+            capture_time: req.capture_time.clone(),
+        }
+    }
+}
+
+fn fill_pose(result: &mut LocalizeResult, pose: &CamFromWorld, map: &Map, accuracy: Option<Accuracy>) {
+    let centre = pose.centre();
+    let inv = pose.rotation.inverse();
+    result.cam_from_world = Some(Rigid { rotation_wxyz: pose.to_wxyz(), translation: pose.translation.into() });
+    result.world_from_cam = Some(Rigid { rotation_wxyz: crate::pose::rotation::quat_to_wxyz(&inv), translation: centre.into() });
+    let g = map.enu_frame().to_geodetic(&centre);
+    let o = sensor::prior::orientation_from_rotation(&Rotation3::from(pose.rotation));
+    result.geo = Some(GeoPose {
+        latitude: g.latitude,
+        longitude: g.longitude,
+        altitude: g.altitude,
+        heading_deg: o.heading_deg,
+        pitch_deg: o.pitch_deg,
+        roll_deg: o.roll_deg,
+    });
+    result.accuracy = accuracy;
+}
+
+fn finish(mut timing: BTreeMap<String, f64>, t_start: Instant) -> BTreeMap<String, f64> {
+    timing.insert("total".into(), t_start.elapsed().as_secs_f64() * 1e3);
+    timing
+}
+
+fn summary(m: &LoadedMap) -> MapSummary {
+    let man = m.map.manifest();
+    let [x0, y0, x1, y1] = man.coverage_xy;
+    let centre = Vector3::new((x0 + x1) / 2.0, (y0 + y1) / 2.0, 0.0);
+    MapSummary {
+        id: man.map_id.clone(),
+        name: man.name.clone(),
+        version: m.version.clone(),
+        origin: man.origin,
+        num_images: man.num_images,
+        num_points: man.num_points,
+        coverage_center: m.map.enu_frame().to_geodetic(&centre),
+        coverage_radius_m: ((x1 - x0).hypot(y1 - y0)) / 2.0,
+    }
+}
+
+/// EXIF GPS as a prior; its accuracy is the DOP read as metres (phones write ~5–10), else 10 m.
+fn exif_gps(exif: &features::ExifInfo) -> Option<sensor::validate::ValidGps> {
+    let g = exif.gps.as_ref()?;
+    let position = crate::geodesy::Geodetic::new(g.latitude_deg, g.longitude_deg, g.altitude_m.unwrap_or(0.0)).ok()?;
+    let h = g.horizontal_error_m.or(g.dop).filter(|v| v.is_finite() && *v > 0.0).unwrap_or(10.0);
+    Some(sensor::validate::ValidGps { position, altitude_known: g.altitude_m.is_some(), horizontal_accuracy_m: Some(h), vertical_accuracy_m: None })
+}
+
+fn feature_error(e: FeatureError) -> LocalizeError {
+    match e {
+        FeatureError::Overloaded { capacity } => LocalizeError::Overloaded(format!("{capacity} requests already in the feature queue")),
+        other => LocalizeError::Internal(other.to_string()),
+    }
+}
+
+fn internal(e: impl std::fmt::Display) -> LocalizeError {
+    LocalizeError::Internal(e.to_string())
+}
+
+/// Bundles (folders holding `manifest.json`) at or below `dir`, sorted.
+pub fn find_bundles(dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
+    let mut out = Vec::new();
+    if dir.join("manifest.json").is_file() {
+        out.push(dir.to_path_buf());
+        return Ok(out);
+    }
+    let entries = std::fs::read_dir(dir).map_err(|e| anyhow::anyhow!("reading maps folder {}: {e}", dir.display()))?;
+    let mut subdirs: Vec<PathBuf> = entries.filter_map(|e| e.ok()).map(|e| e.path()).filter(|p| p.is_dir()).collect();
+    subdirs.sort();
+    for d in subdirs {
+        out.extend(find_bundles(&d)?);
+    }
+    Ok(out)
+}

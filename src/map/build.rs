@@ -181,7 +181,7 @@ struct Extracted {
     inference_ms: f64,
 }
 
-fn file_sha256(path: &Path) -> Result<String, BuildError> {
+pub fn file_sha256(path: &Path) -> Result<String, BuildError> {
     let mut f = std::fs::File::open(path).map_err(|source| BuildError::Io { path: path.to_path_buf(), source })?;
     let mut h = Sha256::new();
     let mut buf = vec![0u8; 1 << 20];
