@@ -16,6 +16,8 @@ enum Command {
     /// Build, inspect and plot map bundles.
     #[command(subcommand)]
     Map(sensloc::cli::map::MapCommand),
+    /// Localize one image, or the demo queries against their ground truth.
+    Localize(sensloc::cli::localize::LocalizeArgs),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -23,5 +25,6 @@ fn main() -> anyhow::Result<()> {
     match Cli::parse().command {
         Command::Bench(c) => sensloc::cli::bench::run(c),
         Command::Map(c) => sensloc::cli::map::run(c),
+        Command::Localize(a) => sensloc::cli::localize::run(a),
     }
 }

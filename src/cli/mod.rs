@@ -1,6 +1,7 @@
 //! Command-line front ends, one file per subcommand group.
 
 pub mod bench;
+pub mod localize;
 pub mod map;
 
 /// Logs go to stderr so that stdout stays machine-readable; `RUST_LOG` filters them.
