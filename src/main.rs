@@ -18,6 +18,8 @@ enum Command {
     Map(sensloc::cli::map::MapCommand),
     /// Serve HTTP and gRPC over every map below --maps.
     Serve(sensloc::cli::serve::ServeArgs),
+    /// Localize one image, or the demo queries against their ground truth.
+    Localize(sensloc::cli::localize::LocalizeArgs),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -26,5 +28,6 @@ fn main() -> anyhow::Result<()> {
         Command::Bench(c) => sensloc::cli::bench::run(c),
         Command::Map(c) => sensloc::cli::map::run(c),
         Command::Serve(a) => sensloc::cli::serve::run(a),
+        Command::Localize(a) => sensloc::cli::localize::run(a),
     }
 }

@@ -44,6 +44,35 @@ impl DenseFeatures {
         [(col * CELL + CELL / 2) as f64 * self.scale_x, (row * CELL + CELL / 2) as f64 * self.scale_y]
     }
 
+    /// The most likely keypoint pixel inside cell (row, col) (argmax of the heatmap over its 8x8
+    /// pixels, parabola-refined to sub-pixel within the cell), in original-image pixels, with its
+    /// probability. This is the fine position of a coarse cell match.
+    pub fn cell_peak(&self, row: usize, col: usize) -> ([f64; 2], f32) {
+        let (w, h) = self.net_size();
+        if row >= self.cells_h || col >= self.cells_w || self.heatmap.len() != w * h {
+            return (self.cell_center(row.min(self.cells_h.saturating_sub(1)), col.min(self.cells_w.saturating_sub(1))), 0.0);
+        }
+        let (y0, x0) = (row * CELL, col * CELL);
+        let mut best = (y0, x0, f32::NEG_INFINITY);
+        for y in y0..y0 + CELL {
+            for x in x0..x0 + CELL {
+                let v = self.heatmap[y * w + x];
+                if v > best.2 {
+                    best = (y, x, v);
+                }
+            }
+        }
+        let (by, bx, p) = best;
+        let at = |y: usize, x: usize| self.heatmap[y * w + x] as f64;
+        let vertex = |m: f64, c: f64, q: f64| {
+            let curv = m - 2.0 * c + q;
+            if curv < -1e-12 { (0.5 * (m - q) / curv).clamp(-0.5, 0.5) } else { 0.0 }
+        };
+        let dx = if bx > x0 && bx + 1 < x0 + CELL { vertex(at(by, bx - 1), p as f64, at(by, bx + 1)) } else { 0.0 };
+        let dy = if by > y0 && by + 1 < y0 + CELL { vertex(at(by - 1, bx), p as f64, at(by + 1, bx)) } else { 0.0 };
+        ([(bx as f64 + 0.5 + dx) * self.scale_x, (by as f64 + 0.5 + dy) * self.scale_y], p)
+    }
+
     /// Original-image point → continuous cell coordinates (u = column, v = row).
     pub fn to_cell(&self, p: [f64; 2]) -> [f64; 2] {
         [p[0] / self.scale_x / CELL as f64 - 0.5, p[1] / self.scale_y / CELL as f64 - 0.5]
@@ -56,9 +85,15 @@ impl DenseFeatures {
         pts.iter().map(|&p| self.sample_descriptor(p)).collect()
     }
 
+    /// Cell grid non-empty and consistent with the buffers (the fields are public).
+    fn consistent(&self) -> bool {
+        let cells = self.cells_w * self.cells_h;
+        cells > 0 && self.descriptors.len() == cells * DESC_DIM && self.reliability.len() == cells
+    }
+
     pub fn sample_descriptor(&self, p: [f64; 2]) -> [f32; DESC_DIM] {
         let mut out = [0f32; DESC_DIM];
-        if !(p[0].is_finite() && p[1].is_finite()) || self.cells_w == 0 || self.cells_h == 0 {
+        if !(p[0].is_finite() && p[1].is_finite() && self.consistent()) {
             return out;
         }
         let [u, v] = self.to_cell(p);
@@ -75,7 +110,7 @@ impl DenseFeatures {
 
     /// Bilinear reliability at a point in original-image pixels (border-clamped; 0 if non-finite).
     pub fn sample_reliability(&self, p: [f64; 2]) -> f32 {
-        if !(p[0].is_finite() && p[1].is_finite()) || self.cells_w == 0 || self.cells_h == 0 {
+        if !(p[0].is_finite() && p[1].is_finite() && self.consistent()) {
             return 0.0;
         }
         let [u, v] = self.to_cell(p);
@@ -144,6 +179,20 @@ mod tests {
     }
 
     #[test]
+    fn cell_peak_finds_the_argmax_pixel() {
+        let mut f = toy();
+        // Cell (1, 2) spans net pixels x 16..24, y 8..16; peak at (x 19, y 12), symmetric.
+        let w = 24;
+        f.heatmap[12 * w + 19] = 0.9;
+        f.heatmap[12 * w + 18] = 0.5;
+        f.heatmap[12 * w + 20] = 0.5;
+        let (xy, p) = f.cell_peak(1, 2);
+        assert_eq!(p, 0.9);
+        assert!((xy[0] - 19.5 * 2.0).abs() < 1e-9 && (xy[1] - 12.5 * 2.0).abs() < 1e-9, "{xy:?}");
+        assert_eq!(f.cell_peak(9, 9).1, 0.0, "out of range is harmless");
+    }
+
+    #[test]
     fn outside_points_clamp_and_nan_gives_zero() {
         let f = toy();
         let s = f.sample_descriptor([-1000.0, 1e9]);
@@ -151,5 +200,8 @@ mod tests {
         let z = f.sample_descriptor([f64::NAN, 3.0]);
         assert!(z.iter().all(|&x| x == 0.0));
         assert_eq!(f.sample_reliability([f64::INFINITY, 0.0]), 0.0);
+        let mut broken = toy();
+        broken.descriptors.truncate(10);
+        assert!(broken.sample_descriptor([1.0, 1.0]).iter().all(|&x| x == 0.0), "inconsistent buffers: zero, no panic");
     }
 }

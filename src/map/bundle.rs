@@ -371,7 +371,7 @@ fn tensor_range(path: &Path, st: &SafeTensors, base: &[u8], name: &'static str, 
     let range = start..start + t.data().len();
     // Zero-copy casts need natural alignment; the mmap base is page-aligned.
     let align = dtype.bitsize().div_ceil(8).max(1);
-    if start % align != 0 {
+    if !start.is_multiple_of(align) {
         return Err(BundleError::Tensor { path: path.to_path_buf(), name, what: format!("data at byte {start} is not {align}-byte aligned") });
     }
     Ok(range)
@@ -655,6 +655,21 @@ impl Map {
         v.sort_unstable();
         v
     }
+    /// Appends the descriptors of `points` as f32, row-major `points.len() × 64` (a sub-map's
+    /// matrix for the 2D-3D correlation). Out-of-range ids are a caller bug and panic.
+    pub fn gather_descriptors(&self, points: &[u32], out: &mut Vec<f32>) {
+        let all = self.point_descriptors();
+        out.reserve(points.len() * DESCRIPTOR_DIM);
+        for &p in points {
+            out.extend(all[p as usize * DESCRIPTOR_DIM..(p as usize + 1) * DESCRIPTOR_DIM].iter().map(|v| v.to_f32()));
+        }
+    }
+    /// Whether a WGS84 position falls inside the camera-centre box grown by `margin_m` metres.
+    pub fn covers(&self, g: &Geodetic, margin_m: f64) -> bool {
+        let p = self.frame.to_enu(g);
+        let [x0, y0, x1, y1] = self.manifest.coverage_xy;
+        p.x >= x0 - margin_m && p.x <= x1 + margin_m && p.y >= y0 - margin_m && p.y <= y1 + margin_m
+    }
     /// Bytes of the memory-mapped arrays (an upper bound on their resident size).
     pub fn mapped_bytes(&self) -> usize {
         self.images_mmap.len() + self.points_mmap.len() + self.global_mmap.len()
@@ -722,6 +737,12 @@ pub(crate) mod tests {
     }
 
     #[test]
+    fn map_is_shareable_across_threads() {
+        fn assert_send_sync<T: Send + Sync>() {}
+        assert_send_sync::<Map>();
+    }
+
+    #[test]
     fn round_trip() {
         let c = tiny_contents();
         let d = tempfile::tempdir().unwrap();
@@ -739,6 +760,12 @@ pub(crate) mod tests {
         assert_eq!(map.images_within([0.0, 5.0], 11.0), vec![0, 1]);
         assert_eq!(map.images_within([100.0, 5.0], 11.0), Vec::<usize>::new());
         assert_eq!(*map.manifest(), read_manifest(d.path()).unwrap());
+        let mut g = Vec::new();
+        map.gather_descriptors(&[3, 1], &mut g);
+        assert_eq!((g.len(), g[3], g[64 + 1]), (128, 1.0, 1.0));
+        let near = map.enu_frame().to_geodetic(&Vector3::new(10.0, 5.0, 0.0));
+        let far = map.enu_frame().to_geodetic(&Vector3::new(5000.0, 5.0, 0.0));
+        assert!(map.covers(&near, 50.0) && !map.covers(&far, 50.0));
     }
 
     fn written() -> tempfile::TempDir {

@@ -46,3 +46,46 @@ pub trait Engine: Send + Sync + 'static {
     }
 }
 
+
+fn geo_point(g: &crate::geodesy::Geodetic) -> GeoPoint {
+    GeoPoint { latitude: g.latitude, longitude: g.longitude, altitude: g.altitude }
+}
+
+impl From<&crate::localizer::MapSummary> for MapInfo {
+    fn from(m: &crate::localizer::MapSummary) -> Self {
+        Self {
+            id: m.id.clone(),
+            name: m.name.clone(),
+            version: m.version.clone(),
+            origin: geo_point(&m.origin),
+            num_images: u32::try_from(m.num_images).unwrap_or(u32::MAX),
+            num_points: u32::try_from(m.num_points).unwrap_or(u32::MAX),
+            coverage_center: geo_point(&m.coverage_center),
+            coverage_radius_m: m.coverage_radius_m,
+        }
+    }
+}
+
+impl Engine for crate::localizer::Localizer {
+    fn localize(&self, image: &[u8], meta: &RequestMetadata) -> Result<LocalizeResult, LocalizeError> {
+        crate::localizer::Localizer::localize(self, image, meta)
+    }
+    fn maps(&self) -> Vec<MapInfo> {
+        crate::localizer::Localizer::maps(self).iter().map(MapInfo::from).collect()
+    }
+    fn coverage(&self, latitude: f64, longitude: f64, radius_m: f64) -> Vec<String> {
+        crate::localizer::Localizer::coverage(self, latitude, longitude, radius_m)
+    }
+    fn warm_up(&self) -> Result<(), LocalizeError> {
+        crate::localizer::Localizer::warm_up(self)
+    }
+    fn queue_depth(&self) -> Option<usize> {
+        Some(self.queue().in_flight())
+    }
+}
+
+/// The production engine: every map bundle at or below `dir`, default configuration.
+pub fn localizer_engine(dir: &std::path::Path) -> anyhow::Result<std::sync::Arc<dyn Engine>> {
+    let l = crate::localizer::Localizer::from_maps_dir(dir, crate::localizer::LocalizerConfig::default())?;
+    Ok(std::sync::Arc::new(l))
+}
