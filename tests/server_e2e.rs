@@ -631,3 +631,50 @@ async fn sigterm_drains_in_flight_requests_and_exits_0() {
     assert!(status.success(), "exit status {status}");
     assert_eq!(wait_line("sensloc stopped"), "sensloc stopped drained=true");
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_full_queue_answers_429_with_retry_after_at_once() {
+    let mut cfg = ServerConfig::ephemeral(maps_dir());
+    cfg.limits.max_in_flight = 1;
+    let srv = start_with(cfg).await;
+    let c = Arc::new(Client::connect(srv.http_addr, srv.grpc_addr).await.unwrap());
+    let q = &queries()[0];
+    let url = format!("{}/v1/localize", c.base);
+    let mut tasks = Vec::new();
+    for i in 0..6 {
+        let (c, url) = (c.clone(), url.clone());
+        tasks.push(tokio::spawn(async move {
+            let t0 = Instant::now();
+            if i % 2 == 0 {
+                let r = c.http.post(&url).header("content-type", MP).body(multipart_body(&q.image, Some(&meta_bytes(q)))).send().await.unwrap();
+                let retry = r.headers().get("retry-after").map(|v| v.to_str().unwrap().to_string());
+                (r.status().as_u16().to_string(), retry, t0.elapsed())
+            } else {
+                match c.grpc(q).await {
+                    Ok(_) => ("200".to_string(), None, t0.elapsed()),
+                    Err(s) => (format!("{:?}", s.code()), s.metadata().get("retry-after").map(|v| v.to_str().unwrap().to_string()), t0.elapsed()),
+                }
+            }
+        }));
+    }
+    let (mut slowest_rejection, mut fastest_success) = (Duration::ZERO, Duration::MAX);
+    let mut rejected = 0;
+    for t in tasks {
+        let (code, retry, took) = t.await.unwrap();
+        match code.as_str() {
+            "200" => fastest_success = fastest_success.min(took),
+            "429" | "ResourceExhausted" => {
+                rejected += 1;
+                assert_eq!(retry.as_deref(), Some("1"), "{code} without Retry-After");
+                slowest_rejection = slowest_rejection.max(took);
+            }
+            other => panic!("unexpected answer {other}"),
+        }
+    }
+    assert!(rejected >= 1, "6 concurrent requests with max_in_flight = 1 and none rejected");
+    // At once: every rejection came back before the quickest localization finished.
+    assert!(slowest_rejection < fastest_success, "rejection took {slowest_rejection:?}, a localization {fastest_success:?}");
+    eprintln!("{rejected} rejected, slowest rejection {slowest_rejection:?}, fastest localization {fastest_success:?}");
+    assert_still_serves(&c).await;
+    srv.shutdown().await;
+}

@@ -328,6 +328,17 @@ async fn bench(args: ServerBenchArgs) -> anyhow::Result<()> {
         println!("| {id} | {status} | {} |", verdict.as_ref().map_or_else(|e| format!("NO: {e}"), |_| "yes".into()));
     }
     println!("\noverhead = client wall time − the localizer's own timing_ms.total; the baseline row is the same gap for a direct library call.");
+    // The server's own view (request arrival → result, no loopback or client), from /metrics.
+    let text = client.http.get(format!("{}/metrics", client.base)).send().await?.text().await?;
+    let series = |name: &str, protocol: &str| -> Option<f64> {
+        let key = format!("sensloc_server_overhead_seconds_{name}{{protocol=\"{protocol}\"}} ");
+        text.lines().find_map(|l| l.strip_prefix(&key)).and_then(|v| v.trim().parse().ok())
+    };
+    for protocol in ["http", "grpc"] {
+        if let (Some(sum), Some(n)) = (series("sum", protocol), series("count", protocol)) {
+            println!("server-side mean overhead ({protocol}, all passes, from sensloc_server_overhead_seconds): {:.2} ms over {n} requests", sum / n * 1e3);
+        }
+    }
     srv.shutdown().await;
     anyhow::ensure!(all, "the routes disagree");
     Ok(())

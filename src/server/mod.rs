@@ -142,6 +142,24 @@ impl Core {
         &self,
         protocol: &'static str,
         image: Bytes,
+        meta: RequestMetadata,
+        route_map: Option<&str>,
+        deadline: Deadline,
+    ) -> Result<LocalizeResult, ApiError> {
+        let r = self.localize_inner(protocol, image, meta, route_map, deadline).await;
+        if let Err(e) = &r {
+            if e.kind == ErrorKind::Internal {
+                // The client gets a generic message; the details go to the log, in the request's span.
+                tracing::error!(error = %e.message, "internal error");
+            }
+        }
+        r
+    }
+
+    async fn localize_inner(
+        &self,
+        protocol: &'static str,
+        image: Bytes,
         mut meta: RequestMetadata,
         route_map: Option<&str>,
         deadline: Deadline,
