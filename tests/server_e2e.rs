@@ -367,7 +367,8 @@ async fn metrics_expose_the_listed_series_after_traffic() {
         "sensloc_server_overhead_seconds_count{protocol=\"grpc\"}",
         "sensloc_localize_results_total{",
         "sensloc_in_flight_localizations 0",
-        "sensloc_queue_depth 0",
+        // The localizer (and its queue) is shared with the other tests' servers: any depth.
+        "sensloc_queue_depth ",
         "sensloc_ready 1",
         "sensloc_maps_loaded 1",
     ] {
