@@ -54,8 +54,30 @@ async fn require_key(State(core): State<Arc<Core>>, req: Request, next: Next) ->
             req.extensions_mut().insert(caller);
             next.run(req).await
         }
-        Err(e) => e.into_response(),
+        Err(e) => {
+            drain(req.into_body(), 2 * core.limits.max_body_bytes).await;
+            e.into_response()
+        }
     }
+}
+
+/// Reads and discards what is left of a rejected request's body (bounded in bytes and time).
+/// Closing a socket with unread data makes the kernel send a reset, which can destroy the
+/// error response before the client reads it; HTTP/1 clients also could not reuse the
+/// connection.
+async fn drain(body: axum::body::Body, bound: usize) {
+    use futures_util::StreamExt as _;
+    let mut stream = body.into_data_stream();
+    let mut seen = 0usize;
+    let _ = tokio::time::timeout(std::time::Duration::from_secs(2), async {
+        while let Some(Ok(chunk)) = stream.next().await {
+            seen += chunk.len();
+            if seen > bound {
+                break;
+            }
+        }
+    })
+    .await;
 }
 
 async fn not_found(req: Request) -> ApiError {
@@ -65,25 +87,26 @@ async fn not_found(req: Request) -> ApiError {
 
 /// The request body as image + metadata, by content type.
 async fn read_body(req: Request, max_body: usize, max_meta: usize) -> Result<(Bytes, RequestMetadata), ApiError> {
-    if let Some(len) = req.headers().get(header::CONTENT_LENGTH).and_then(|v| v.to_str().ok()?.parse::<usize>().ok()) {
+    let (parts, body) = req.into_parts();
+    if let Some(len) = parts.headers.get(header::CONTENT_LENGTH).and_then(|v| v.to_str().ok()?.parse::<usize>().ok()) {
         if len > max_body {
+            drain(body, 2 * max_body).await;
             return Err(ApiError::too_large("body", len, max_body));
         }
     }
-    let ctype = req.headers().get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("").to_ascii_lowercase();
-    if ctype.starts_with("multipart/form-data") {
-        multipart_body(req, max_body, max_meta).await
-    } else if ctype.starts_with("application/json") {
-        let bytes = axum::body::to_bytes(req.into_body(), max_body)
-            .await
-            .map_err(|_| ApiError::too_large("body", max_body + 1, max_body))?;
-        convert::json_body(&bytes, max_meta)
+    let ctype = parts.headers.get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("").to_ascii_lowercase();
+    let multipart = ctype.starts_with("multipart/form-data");
+    if !multipart && !ctype.starts_with("application/json") {
+        drain(body, max_body).await;
+        return Err(ApiError::new(ErrorKind::UnsupportedMediaType, format!("unsupported Content-Type {ctype:?}"))
+            .with_field("content-type", "multipart/form-data (parts `image`, `metadata`) or application/json"));
+    }
+    // The whole body first (bounded), so that a parse error never leaves unread bytes behind.
+    let bytes = axum::body::to_bytes(body, max_body).await.map_err(|_| ApiError::too_large("body", max_body + 1, max_body))?;
+    if multipart {
+        multipart_body(Request::from_parts(parts, axum::body::Body::from(bytes)), max_body, max_meta).await
     } else {
-        Err(ApiError::new(
-            ErrorKind::UnsupportedMediaType,
-            format!("unsupported Content-Type {ctype:?}"),
-        )
-        .with_field("content-type", "multipart/form-data (parts `image`, `metadata`) or application/json"))
+        convert::json_body(&bytes, max_meta)
     }
 }
 
