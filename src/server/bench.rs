@@ -339,9 +339,63 @@ async fn bench(args: ServerBenchArgs) -> anyhow::Result<()> {
             println!("server-side mean overhead ({protocol}, all passes, from sensloc_server_overhead_seconds): {:.2} ms over {n} requests", sum / n * 1e3);
         }
     }
+    let sample = engine.localize(&queries[0].image, &queries[0].request).map_err(|e| anyhow::anyhow!("{e}"))?;
+    println!("\n## server CPU work per request, no I/O (median of 200, query {})\n", queries[0].id);
+    println!("| step | ms |");
+    println!("|---|---|");
+    for (step, ms) in cpu_costs(&queries[0], &sample, 200).await? {
+        println!("| {step} | {ms:.3} |");
+    }
     srv.shutdown().await;
     anyhow::ensure!(all, "the routes disagree");
     Ok(())
+}
+
+/// The server's own per-request CPU steps, timed in-process without sockets or scheduling:
+/// what "decode + routing + serialisation" costs on this machine.
+async fn cpu_costs(q: &DemoQuery, result: &crate::localizer::LocalizeResult, n: usize) -> anyhow::Result<Vec<(&'static str, f64)>> {
+    use axum::extract::FromRequest as _;
+    use prost::Message as _;
+    let limits = super::Limits::default();
+    let meta_json = serde_json::to_vec(&q.request_json)?;
+    let mp = multipart_body(&q.image, Some(&meta_json));
+    let json = json_body(&q.image, &q.request_json);
+    let grpc = convert::metadata_to_proto(q.image.clone(), &q.request)?.encode_to_vec();
+    let median = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let mut out = Vec::new();
+    macro_rules! time {
+        ($name:expr, $body:expr) => {{
+            let mut v = Vec::with_capacity(n);
+            for _ in 0..n {
+                let t = Instant::now();
+                $body;
+                v.push(t.elapsed().as_secs_f64() * 1e3);
+            }
+            out.push(($name, median(v)));
+        }};
+    }
+    time!("image header + structure check", super::image_check::check_image(&q.image, limits.max_pixels).map_err(|e| anyhow::anyhow!("{e}"))?);
+    time!("metadata validation", crate::sensor::validate(&q.request)?);
+    time!("multipart body parse", {
+        let req = http::Request::builder()
+            .header("content-type", format!("multipart/form-data; boundary={MULTIPART_BOUNDARY}"))
+            .body(axum::body::Body::from(mp.clone()))?;
+        let mut m = axum::extract::Multipart::from_request(req, &()).await.map_err(|e| anyhow::anyhow!("{e}"))?;
+        while let Some(f) = m.next_field().await? {
+            std::hint::black_box(f.bytes().await?);
+        }
+    });
+    time!("JSON body parse + base64", std::hint::black_box(convert::json_body(&json, limits.max_metadata_bytes).map_err(|e| anyhow::anyhow!("{e}"))?));
+    time!("protobuf decode + convert", {
+        let req = pb::LocalizeRequest::decode(Bytes::from(grpc.clone()))?;
+        std::hint::black_box(convert::proto_request(req).map_err(|e| anyhow::anyhow!("{e}"))?);
+    });
+    time!("result → JSON", std::hint::black_box(serde_json::to_vec(result)?));
+    time!("result → protobuf", std::hint::black_box(convert::proto_result(result).encode_to_vec()));
+    Ok(out)
 }
 
 #[cfg(test)]
