@@ -410,7 +410,9 @@ async fn bad_input_gets_a_typed_4xx_and_the_server_keeps_serving() {
     let json = |body: &[u8]| ("application/json", body.to_vec());
     let mp = |image: Option<&[u8]>, meta: Option<&[u8]>| (MP, multipart_parts(image, meta));
     let big_meta = with(q, serde_json::json!({"condition": "x".repeat(70 * 1024)}));
-    let cases: Vec<(&str, (&str, Vec<u8>), u16, &str)> = vec![
+    // (case, (content type, body), HTTP status, a phrase the message must contain)
+    type Case<'a> = (&'a str, (&'a str, Vec<u8>), u16, &'a str);
+    let cases: Vec<Case> = vec![
         ("no image part", mp(None, Some(&meta_bytes(q))), 400, "no `image` part"),
         ("empty image", mp(Some(b""), Some(&meta_bytes(q))), 422, "empty"),
         ("non-image", mp(Some(b"GET / HTTP/1.1 definitely not a picture"), None), 422, "not a JPEG or PNG"),

@@ -191,7 +191,7 @@ impl ServeSettings {
         }
         let max_in_flight = positive("max_in_flight", self.max_in_flight.unwrap_or(DEFAULT_MAX_IN_FLIGHT), ">= 1")?;
         let drain = self.drain_timeout_s.unwrap_or(DEFAULT_DRAIN_TIMEOUT_S);
-        if !(drain.is_finite() && drain >= 0.0 && drain <= 3600.0) {
+        if !(drain.is_finite() && (0.0..=3600.0).contains(&drain)) {
             return Err(ConfigError::Invalid { name: "drain_timeout_s", problem: format!("{drain}"), allowed: "[0, 3600] seconds" });
         }
         let parse_addr = |s: &str| s.parse::<SocketAddr>().expect("valid built-in default address");
