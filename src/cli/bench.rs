@@ -7,6 +7,8 @@ use crate::pose::PoseMode;
 
 #[derive(clap::Subcommand)]
 pub enum BenchCommand {
+    /// Calibrate τ, θ and the sub-pixel refinement against the demo queries' ground truth.
+    Calibrate(crate::cli::calibrate::CalibrateArgs),
     /// Absolute pose (PnP) LO-RANSAC on problems written by gen_pnp.py (single-threaded).
     Pnp(PnpArgs),
     /// Map load time and resident memory per point (`sensloc map synth` makes a large map).
@@ -85,6 +87,7 @@ pub struct PnpArgs {
 
 pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
     match cmd {
+        BenchCommand::Calibrate(a) => crate::cli::calibrate::run(a),
         BenchCommand::Pnp(a) => {
             let modes: Vec<PoseMode> = if a.mode == "all" {
                 PoseMode::ALL.to_vec()

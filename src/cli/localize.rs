@@ -45,6 +45,9 @@ pub struct AblationArgs {
     /// Retrieval top-k.
     #[arg(long)]
     pub topk: Option<usize>,
+    /// RANSAC inlier threshold, px at a 1024-pixel long side.
+    #[arg(long)]
+    pub threshold_px: Option<f64>,
 }
 
 impl AblationArgs {
@@ -56,6 +59,7 @@ impl AblationArgs {
             theta: self.theta,
             top_k: self.topk,
             ungated: false,
+            reproj_threshold_px: self.threshold_px,
         })
     }
 }

@@ -1,6 +1,7 @@
 //! Command-line front ends, one file per subcommand group.
 
 pub mod bench;
+pub mod calibrate;
 pub mod localize;
 pub mod map;
 

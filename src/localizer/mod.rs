@@ -43,6 +43,7 @@ pub struct LocalizerConfig {
     pub reproj_threshold_px: f64,
     pub ransac_seed: u64,
     pub decision: DecisionConfig,
+    pub refine: Refinement,
     /// Network input long side.
     pub long_side: u32,
     pub max_pixels: u64,
@@ -72,7 +73,8 @@ impl Default for LocalizerConfig {
             reproj_threshold_px: 12.0,
             ransac_seed: 0,
             decision: DecisionConfig::default(),
-            long_side: features::DEFAULT_LONG_SIDE,
+            refine: Refinement::Descriptor,
+            long_side: QUERY_LONG_SIDE,
             max_pixels: features::preprocess::DEFAULT_MAX_PIXELS,
             queue_capacity: 64,
             max_batch: 8,
@@ -83,6 +85,11 @@ impl Default for LocalizerConfig {
         }
     }
 }
+
+/// Query network long side. The map is built at 640; querying at 800 (800×600 for lund's
+/// 1024×768) halves the worst demo error (0.89 → 0.41 m on query 21, README "Calibration"),
+/// since a coarse cell shrinks from 12.8 to 10.2 original pixels.
+pub const QUERY_LONG_SIDE: u32 = 800;
 
 /// τ and θ for XFeat (see the README's calibration table).
 pub const CALIBRATED_TAU: f32 = 0.05;
@@ -99,6 +106,8 @@ pub struct QueryOptions {
     pub top_k: Option<usize>,
     /// Skip the sensor gate and rank every reference image.
     pub ungated: bool,
+    /// RANSAC threshold (px at a 1024-pixel long side).
+    pub reproj_threshold_px: Option<f64>,
 }
 
 /// A map and what the server says about it.
@@ -113,6 +122,41 @@ pub struct MapSummary {
     /// Centre of the reference cameras' x-y box, and the radius that covers it (m).
     pub coverage_center: crate::geodesy::Geodetic,
     pub coverage_radius_m: f64,
+}
+
+/// How a matched coarse cell becomes a pixel (README, "Calibration").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum Refinement {
+    /// The centre of the 8×8 cell.
+    CellCentre,
+    /// Soft-argmax of XFeat's keypoint heatmap in the cell plus a 1-cell margin.
+    Heatmap,
+    /// Peak of the point descriptor's similarity to the bilinearly sampled dense map, ±1 cell.
+    Descriptor,
+}
+
+/// What stages 1–3 saw of a query.
+pub struct Observation<'a> {
+    pub req: ValidatedRequest,
+    pub camera: pose::Camera,
+    map: &'a LoadedMap,
+    pub prior: SensorPrior,
+    pub features: features::DenseFeatures,
+    pub brightness: Option<f32>,
+    pub timing: BTreeMap<String, f64>,
+}
+
+impl Observation<'_> {
+    pub fn map(&self) -> &Map {
+        &self.map.map
+    }
+}
+
+pub enum Observed<'a> {
+    Ready(Observation<'a>),
+    /// The GPS fix is outside every map (or outside the requested one).
+    NoCoverage(ValidatedRequest, BTreeMap<String, f64>),
 }
 
 struct LoadedMap {
@@ -209,109 +253,60 @@ impl Localizer {
 
     pub fn localize_with(&self, image: &[u8], meta: &RequestMetadata, opts: &QueryOptions) -> Result<LocalizeResult, LocalizeError> {
         let t_start = Instant::now();
-        let mut timing = BTreeMap::new();
-        let lap = |timing: &mut BTreeMap<String, f64>, name: &str, t: Instant| {
-            timing.insert(name.to_string(), t.elapsed().as_secs_f64() * 1e3);
+        // 1–3. Request, map, sensor prior and features.
+        let mut obs = match self.observe(image, meta, opts)? {
+            Observed::Ready(o) => o,
+            Observed::NoCoverage(req, timing) => return Ok(self.not_localized(None, Reason::NoMapCoverage, timing, t_start, &req)),
         };
-
-        // 1. Request: validated metadata and the upright frame.
-        let t = Instant::now();
-        let mut req = sensor::validate(meta).map_err(camera::validation)?;
-        let img = features::decode_image(image, &ImageLimits { max_pixels: self.cfg.max_pixels, ..Default::default() })
-            .map_err(|e| LocalizeError::validation("image", e.to_string(), "a JPEG or PNG image"))?;
-        if req.gps.is_none() && !opts.no_exif_gps {
-            req.gps = exif_gps(&img.exif);
-        }
-        let cam = camera::query_camera(req.camera.as_ref(), &img)?;
-        lap(&mut timing, "decode", t);
-
-        // 2. Map and sensor prior.
-        let lm = match self.select_map(&req)? {
-            Some(m) => m,
-            None => return Ok(self.not_localized(None, Reason::NoMapCoverage, timing, t_start, &req)),
-        };
-        let map = &lm.map;
-        let prior = SensorPrior::from_request(&req, map.enu_frame(), &self.cfg.prior);
-
-        // 3. Features: coarse descriptors and keypoint heatmap through the batching queue.
-        let input = features::preprocess(&img, self.cfg.long_side);
-        let brightness = matching::mean_brightness_chw(&input.chw);
-        let ex = self.queue.extract(input).map_err(feature_error)?;
-        timing.insert("queue".into(), ex.queue_ms);
-        timing.insert("inference".into(), ex.inference_ms);
-        let f = ex.features;
+        let mut result = self.not_localized(Some(obs.map), Reason::NoCandidates, BTreeMap::new(), t_start, &obs.req);
 
         // 4. Sensor-guided retrieval → sub-map.
         let t = Instant::now();
-        let gated = if opts.ungated {
-            retrieval::Gated { candidates: (0..map.num_images()).collect(), num_in_radius: map.num_images(), outcome: GateOutcome::Ungated }
-        } else {
-            retrieval::sensor_gate(&prior, &lm.axes, &|xy, r| map.images_within(xy, r))
-        };
-        let query_global = vlad::encode(map.vlad_centroids(), &f.descriptors);
-        let top_k = opts.top_k.unwrap_or(self.cfg.top_k);
-        let chosen = retrieval::rank_top_k(&query_global, &gated.candidates, |i| map.global_descriptor(i), top_k);
-        let chosen_ids: Vec<usize> = chosen.iter().map(|c| c.0).collect();
-        let submap = retrieval::sub_map(&chosen_ids, |i| map.image_points(i), self.cfg.max_points);
-        lap(&mut timing, "retrieval", t);
-        let retrieval_info = RetrievalInfo {
-            num_in_radius: gated.num_in_radius,
-            num_gated: gated.candidates.len(),
-            gate: gated.outcome.name().into(),
-            fell_back: gated.outcome == GateOutcome::FellBack,
-            reference_ids: chosen_ids.iter().map(|&i| map.images()[i].name.clone()).collect(),
-            num_submap_points: submap.len(),
-        };
-        let mut result = self.not_localized(Some(lm), Reason::NoCandidates, BTreeMap::new(), t_start, &req);
-        result.retrieval = retrieval_info;
+        let (submap, info) = self.retrieve(&obs, opts);
+        lap(&mut obs.timing, "retrieval", t);
+        result.retrieval = info;
         if submap.is_empty() {
-            result.timing_ms = finish(timing, t_start);
+            result.timing_ms = finish(obs.timing, t_start);
             return Ok(result);
         }
 
         // 5. Direct 2D-3D matching: dual-softmax + MNN over the sub-map, then sub-pixel refinement.
         let t = Instant::now();
-        let mut desc = Vec::new();
-        map.gather_descriptors(&submap, &mut desc);
-        let points = PointDescriptors::from_f32(&desc).map_err(internal)?;
-        let heat = KeypointHeatmap::new(&f.heatmap, f.cells_w, f.cells_h).map_err(internal)?;
-        let theta = opts.theta.unwrap_or_else(|| self.cfg.matcher.threshold_for(req.is_night(), brightness));
-        let (corr, _) =
-            matching::match_and_refine(&f.descriptors, &heat, [f.scale_x, f.scale_y], &points, &self.cfg.matcher, theta)
-                .map_err(internal)?;
-        lap(&mut timing, "matching", t);
-        result.inliers.num_matches = corr.len();
+        let theta = opts.theta.unwrap_or_else(|| self.cfg.matcher.threshold_for(obs.req.is_night(), obs.brightness));
+        let (p2, p3) = self.correspond(&obs, &submap, &self.cfg.matcher, theta)?;
+        lap(&mut obs.timing, "matching", t);
+        result.inliers.num_matches = p2.len();
 
         // 6. Gravity-guided LO-RANSAC PnP.
         let t = Instant::now();
-        let gravity = prior.gravity.map(|g| (g.into_inner(), req.gravity.and_then(|g| g.accuracy_deg).unwrap_or(1.0)));
-        let mode = opts.pose_mode.or(self.cfg.pose_mode).unwrap_or(if gravity.is_some() { PoseMode::Up2p } else { PoseMode::P3p });
-        let mode = if gravity.is_none() { PoseMode::P3p } else { mode };
-        if corr.len() < mode.sample_size().max(4) {
+        let gravity = obs.prior.gravity.map(|g| (g.into_inner(), obs.req.gravity.and_then(|g| g.accuracy_deg).unwrap_or(1.0)));
+        let mode = match gravity {
+            None => PoseMode::P3p,
+            Some(_) => opts.pose_mode.or(self.cfg.pose_mode).unwrap_or(PoseMode::Up2p),
+        };
+        if p2.len() < mode.sample_size().max(4) {
             result.reason = Some(Reason::TooFewMatches);
-            result.timing_ms = finish(timing, t_start);
+            result.timing_ms = finish(obs.timing, t_start);
             return Ok(result);
         }
-        let p2: Vec<Vector2<f64>> = corr.iter().map(|c| Vector2::new(c.xy[0], c.xy[1])).collect();
-        let p3: Vec<Vector3<f64>> = corr.iter().map(|c| map.point_position(submap[c.point as usize] as usize)).collect();
-        let scale = img.width.max(img.height) as f64 / 1024.0;
-        let mut popts = AbsolutePoseOptions::with_threshold(mode, self.cfg.reproj_threshold_px * scale);
-        popts.gravity_threshold_deg = prior.gravity_gate_deg.unwrap_or(self.cfg.prior.tau_eps_deg);
+        let scale = obs.camera.width.max(obs.camera.height) as f64 / 1024.0;
+        let mut popts = AbsolutePoseOptions::with_threshold(mode, opts.reproj_threshold_px.unwrap_or(self.cfg.reproj_threshold_px) * scale);
+        popts.gravity_threshold_deg = obs.prior.gravity_gate_deg.unwrap_or(self.cfg.prior.tau_eps_deg);
         popts.ransac.seed = self.cfg.ransac_seed;
-        let est = pose::estimate_absolute_pose(&p2, &p3, &cam, gravity, &popts);
-        lap(&mut timing, "pose", t);
+        let est = pose::estimate_absolute_pose(&p2, &p3, &obs.camera, gravity, &popts);
+        lap(&mut obs.timing, "pose", t);
         let est = match est {
             Ok(e) => e,
             Err(pose::PoseError::NoPoseFound(_)) | Err(pose::PoseError::DegeneratePoints(_)) => {
                 result.reason = Some(Reason::PoseNotFound);
-                result.timing_ms = finish(timing, t_start);
+                result.timing_ms = finish(obs.timing, t_start);
                 return Ok(result);
             }
             Err(e) => return Err(internal(e)),
         };
         let s = &est.stats;
         result.inliers = InlierStats {
-            num_matches: corr.len(),
+            num_matches: p2.len(),
             num_inliers: s.num_inliers,
             inlier_ratio: s.inlier_ratio,
             median_reproj_error_px: s.median_reproj_error_px,
@@ -319,22 +314,96 @@ impl Localizer {
             gravity_rejected: s.gravity_rejected,
         };
 
-        // 7. Decision and response.
+        // 7. Decision and response. A refused pose is never returned as if it were one.
         let accuracy = decision::accuracy(&est);
-        let centre = est.pose.centre();
-        let gps = prior.position_enu.zip(prior.radius_m);
-        let verdict = decision::judge(&self.cfg.decision, s.num_inliers, accuracy.as_ref(), &centre, gps);
-        fill_pose(&mut result, &est.pose, map, accuracy);
-        result.status = if verdict.is_none() { Status::Localized } else { Status::NotLocalized };
+        let gps = obs.prior.position_enu.zip(obs.prior.radius_m);
+        let verdict = decision::judge(&self.cfg.decision, s.num_inliers, accuracy.as_ref(), &est.pose.centre(), gps);
+        result.accuracy = accuracy;
         result.reason = verdict;
-        if verdict.is_some() {
-            // Never a fallback pose: a refused pose is not returned as if it were one.
-            result.cam_from_world = None;
-            result.world_from_cam = None;
-            result.geo = None;
+        if verdict.is_none() {
+            result.status = Status::Localized;
+            fill_pose(&mut result, &est.pose, &obs.map.map);
         }
-        result.timing_ms = finish(timing, t_start);
+        result.timing_ms = finish(obs.timing, t_start);
         Ok(result)
+    }
+
+    /// Stages 1–3: validated request, decoded frame, camera, map, sensor prior and features.
+    pub fn observe(&self, image: &[u8], meta: &RequestMetadata, opts: &QueryOptions) -> Result<Observed<'_>, LocalizeError> {
+        let mut timing = BTreeMap::new();
+        let t = Instant::now();
+        let mut req = sensor::validate(meta).map_err(camera::validation)?;
+        let img = features::decode_image(image, &ImageLimits { max_pixels: self.cfg.max_pixels, ..Default::default() })
+            .map_err(|e| LocalizeError::validation("image", e.to_string(), "a JPEG or PNG image"))?;
+        if req.gps.is_none() && !opts.no_exif_gps {
+            req.gps = exif_gps(&img.exif);
+        }
+        let camera = camera::query_camera(req.camera.as_ref(), &img)?;
+        lap(&mut timing, "decode", t);
+
+        let Some(map) = self.select_map(&req)? else { return Ok(Observed::NoCoverage(req, timing)) };
+        let prior = SensorPrior::from_request(&req, map.map.enu_frame(), &self.cfg.prior);
+
+        let input = features::preprocess(&img, self.cfg.long_side);
+        let brightness = matching::mean_brightness_chw(&input.chw);
+        let ex = self.queue.extract(input).map_err(feature_error)?;
+        timing.insert("queue".into(), ex.queue_ms);
+        timing.insert("inference".into(), ex.inference_ms);
+        Ok(Observed::Ready(Observation { req, camera, map, prior, features: ex.features, brightness, timing }))
+    }
+
+    /// Stage 4: the sensor gate, VLAD ranking, top-k, and the sub-map's point ids.
+    pub fn retrieve(&self, obs: &Observation, opts: &QueryOptions) -> (Vec<u32>, RetrievalInfo) {
+        let map = &obs.map.map;
+        let gated = if opts.ungated {
+            retrieval::Gated { candidates: (0..map.num_images()).collect(), num_in_radius: map.num_images(), outcome: GateOutcome::Ungated }
+        } else {
+            retrieval::sensor_gate(&obs.prior, &obs.map.axes, &|xy, r| map.images_within(xy, r))
+        };
+        let query_global = vlad::encode(map.vlad_centroids(), &obs.features.descriptors);
+        let top_k = opts.top_k.unwrap_or(self.cfg.top_k);
+        let chosen: Vec<usize> =
+            retrieval::rank_top_k(&query_global, &gated.candidates, |i| map.global_descriptor(i), top_k).into_iter().map(|c| c.0).collect();
+        let submap = retrieval::sub_map(&chosen, |i| map.image_points(i), self.cfg.max_points);
+        let info = RetrievalInfo {
+            num_in_radius: gated.num_in_radius,
+            num_gated: gated.candidates.len(),
+            gate: gated.outcome.name().into(),
+            fell_back: gated.outcome == GateOutcome::FellBack,
+            reference_ids: chosen.iter().map(|&i| map.images()[i].name.clone()).collect(),
+            num_submap_points: submap.len(),
+        };
+        (submap, info)
+    }
+
+    /// Stage 5: 2D-3D correspondences (refined pixels in the upright image, world points).
+    pub fn correspond(
+        &self,
+        obs: &Observation,
+        submap: &[u32],
+        matcher: &MatcherConfig,
+        theta: f32,
+    ) -> Result<(Vec<Vector2<f64>>, Vec<Vector3<f64>>), LocalizeError> {
+        let (map, f) = (&obs.map.map, &obs.features);
+        let mut desc = Vec::new();
+        map.gather_descriptors(submap, &mut desc);
+        let points = PointDescriptors::from_f32(&desc).map_err(internal)?;
+        let res = matching::match_descriptors(&f.descriptors, &points, &matcher.dual_softmax, theta).map_err(internal)?;
+        let heat = KeypointHeatmap::new(&f.heatmap, f.cells_w, f.cells_h).map_err(internal)?;
+        let mut p2 = Vec::with_capacity(res.matches.len());
+        for m in &res.matches {
+            let (cell, pt) = (m.cell as usize, m.point as usize);
+            let net = match self.cfg.refine {
+                Refinement::CellCentre => [((cell % f.cells_w) * 8) as f64 + 4.0, ((cell / f.cells_w) * 8) as f64 + 4.0],
+                Refinement::Heatmap => heat.soft_argmax(cell, matcher.refine_temperature).map_err(internal)?,
+                Refinement::Descriptor => {
+                    matching::refine::refine_by_descriptor(&f.descriptors, f.cells_w, f.cells_h, cell, &desc[pt * 64..pt * 64 + 64], 4)
+                }
+            };
+            p2.push(Vector2::new(net[0] * f.scale_x, net[1] * f.scale_y));
+        }
+        let p3 = res.matches.iter().map(|m| map.point_position(submap[m.point as usize] as usize)).collect();
+        Ok((p2, p3))
     }
 
     /// The request's map: by id, else the one whose coverage holds the GPS fix, else the only one.
@@ -392,7 +461,11 @@ impl Localizer {
     }
 }
 
-fn fill_pose(result: &mut LocalizeResult, pose: &CamFromWorld, map: &Map, accuracy: Option<Accuracy>) {
+fn lap(timing: &mut BTreeMap<String, f64>, name: &str, t: Instant) {
+    timing.insert(name.to_string(), t.elapsed().as_secs_f64() * 1e3);
+}
+
+fn fill_pose(result: &mut LocalizeResult, pose: &CamFromWorld, map: &Map) {
     let centre = pose.centre();
     let inv = pose.rotation.inverse();
     result.cam_from_world = Some(Rigid { rotation_wxyz: pose.to_wxyz(), translation: pose.translation.into() });
@@ -407,7 +480,6 @@ fn fill_pose(result: &mut LocalizeResult, pose: &CamFromWorld, map: &Map, accura
         pitch_deg: o.pitch_deg,
         roll_deg: o.roll_deg,
     });
-    result.accuracy = accuracy;
 }
 
 fn finish(mut timing: BTreeMap<String, f64>, t_start: Instant) -> BTreeMap<String, f64> {

@@ -87,3 +87,63 @@ pub fn refine_cells(hm: &KeypointHeatmap, cells: impl IntoIterator<Item = usize>
         .map(|c| hm.soft_argmax(c, temperature).map(|[x, y]| [x * scale_x, y * scale_y]))
         .collect()
 }
+
+/// Descriptor-guided refinement: the map point's descriptor is the average of dense features
+/// sampled bilinearly at its exact observations, so the query's dense map, sampled the same way,
+/// is most similar to it where the point projects. Search ±1 cell around the matched cell's
+/// centre on a grid of `steps` per cell, then refine the best sample with a parabola per axis.
+/// `dense` is [cells_h × cells_w × 64] (unit rows); returns network pixels (pixel centres +0.5).
+pub fn refine_by_descriptor(
+    dense: &[f32],
+    cells_w: usize,
+    cells_h: usize,
+    cell: usize,
+    point: &[f32],
+    steps: usize,
+) -> [f64; 2] {
+    const D: usize = super::DESCRIPTOR_DIM;
+    let (row, col) = ((cell / cells_w) as f64, (cell % cells_w) as f64);
+    let steps = steps.max(1);
+    let n = 2 * steps + 1;
+    // Similarity at cell coordinates (u, v) = (col, row) + offset; bilinear over cell centres.
+    let sim = |u: f64, v: f64| -> f32 {
+        let u = u.clamp(0.0, (cells_w - 1) as f64);
+        let v = v.clamp(0.0, (cells_h - 1) as f64);
+        let (u0, v0) = (u.floor() as usize, v.floor() as usize);
+        let (u1, v1) = ((u0 + 1).min(cells_w - 1), (v0 + 1).min(cells_h - 1));
+        let (fu, fv) = ((u - u0 as f64) as f32, (v - v0 as f64) as f32);
+        let mut acc = [0f32; D];
+        for (r, c, w) in [(v0, u0, (1.0 - fu) * (1.0 - fv)), (v0, u1, fu * (1.0 - fv)), (v1, u0, (1.0 - fu) * fv), (v1, u1, fu * fv)] {
+            let d = &dense[(r * cells_w + c) * D..(r * cells_w + c + 1) * D];
+            for k in 0..D {
+                acc[k] += w * d[k];
+            }
+        }
+        let norm = acc.iter().map(|x| x * x).sum::<f32>().sqrt().max(1e-12);
+        acc.iter().zip(point).map(|(a, p)| a * p).sum::<f32>() / norm
+    };
+    let at = |i: usize, j: usize| (col + (j as f64 - steps as f64) / steps as f64, row + (i as f64 - steps as f64) / steps as f64);
+    let mut grid = vec![f32::MIN; n * n];
+    let mut best = (0usize, 0usize);
+    for i in 0..n {
+        for j in 0..n {
+            let (u, v) = at(i, j);
+            grid[i * n + j] = sim(u, v);
+            if grid[i * n + j] > grid[best.0 * n + best.1] {
+                best = (i, j);
+            }
+        }
+    }
+    // Parabolic vertex along each axis where both neighbours exist.
+    let vertex = |a: f32, b: f32, c: f32| -> f64 {
+        let den = (a - 2.0 * b + c) as f64;
+        if den < -1e-9 { (0.5 * (a - c) as f64 / den).clamp(-0.5, 0.5) } else { 0.0 }
+    };
+    let (bi, bj) = best;
+    let dx = if bj > 0 && bj + 1 < n { vertex(grid[bi * n + bj - 1], grid[bi * n + bj], grid[bi * n + bj + 1]) } else { 0.0 };
+    let dy = if bi > 0 && bi + 1 < n { vertex(grid[(bi - 1) * n + bj], grid[bi * n + bj], grid[(bi + 1) * n + bj]) } else { 0.0 };
+    let (u, v) = at(bi, bj);
+    let (u, v) = (u + dx / steps as f64, v + dy / steps as f64);
+    // Cell coordinate u is the column of cell centres: net x = 8 (u + 0.5).
+    [(u + 0.5) * CELL as f64, (v + 0.5) * CELL as f64]
+}

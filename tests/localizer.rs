@@ -1,0 +1,150 @@
+//! End to end on the real demo map, the real XFeat model and the held-out lund frames.
+
+use std::sync::OnceLock;
+
+use sensloc::cli::localize::{run_queries, AblationArgs, DemoRow};
+use sensloc::eval::read_queries;
+use sensloc::localizer::{LocalizeError, Localizer, LocalizerConfig, Reason, Status};
+use sensloc::sensor::{RequestMetadata, DEFAULT_MAX_METADATA_BYTES};
+
+const MAP: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/maps/lund");
+const QUERIES: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/maps/lund/queries/queries.jsonl");
+
+fn localizer() -> &'static Localizer {
+    static L: OnceLock<Localizer> = OnceLock::new();
+    L.get_or_init(|| Localizer::from_maps_dir(MAP.as_ref(), LocalizerConfig::default()).expect("demo map loads"))
+}
+
+fn run(drop: &[&str]) -> Vec<DemoRow> {
+    let (queries, bad) = read_queries(QUERIES.as_ref()).unwrap();
+    assert!(bad.is_empty(), "{bad:?}");
+    assert_eq!(queries.len(), 5);
+    let ablation = AblationArgs { drop: drop.iter().map(|s| s.to_string()).collect(), ..Default::default() };
+    run_queries(localizer(), &queries, &ablation).unwrap()
+}
+
+fn assert_all_within(rows: &[DemoRow], what: &str) {
+    for r in rows {
+        let (t, rot) = r.errors.unwrap_or((f64::INFINITY, f64::INFINITY));
+        assert!(r.status == Status::Localized && t <= 0.5 && rot <= 2.0, "{what}: {} → {:?} {} t={t:.3} m r={rot:.2}°", r.id, r.status, r.reason);
+    }
+}
+
+#[test]
+fn demo_queries_with_all_sensors() {
+    assert_all_within(&run(&[]), "all sensors");
+}
+
+#[test]
+fn demo_queries_without_gravity() {
+    assert_all_within(&run(&["gravity"]), "no gravity");
+}
+
+#[test]
+fn demo_queries_without_gps() {
+    assert_all_within(&run(&["gps"]), "no GPS");
+}
+
+fn query(i: usize) -> (Vec<u8>, RequestMetadata) {
+    let (queries, _) = read_queries(QUERIES.as_ref()).unwrap();
+    let q = &queries[i];
+    (std::fs::read(&q.image_path).unwrap(), q.record.request.clone())
+}
+
+#[test]
+fn far_gps_is_not_localized() {
+    let (img, mut meta) = query(0);
+    // ~5 km north of the map.
+    meta.gps.as_mut().unwrap().latitude += 5000.0 / 111_320.0;
+    let r = localizer().localize(&img, &meta).unwrap();
+    assert_eq!((r.status, r.reason), (Status::NotLocalized, Some(Reason::NoMapCoverage)));
+    assert!(r.cam_from_world.is_none() && r.geo.is_none());
+}
+
+#[test]
+fn localized_result_carries_geo_accuracy_and_stats() {
+    let (img, meta) = query(1);
+    let r = localizer().localize(&img, &meta).unwrap();
+    assert_eq!(r.status, Status::Localized);
+    let geo = r.geo.unwrap();
+    assert!((geo.latitude - 55.6985).abs() < 0.001 && (geo.longitude - 13.195).abs() < 0.001, "{geo:?}");
+    let acc = r.accuracy.unwrap();
+    assert!(acc.horizontal_m > 0.0 && acc.horizontal_m < 0.5, "{acc:?}");
+    assert!(r.inliers.num_inliers >= 15 && r.inliers.num_inliers <= r.inliers.num_matches);
+    assert!(r.retrieval.num_gated >= 1 && !r.retrieval.reference_ids.is_empty());
+    for stage in ["decode", "inference", "retrieval", "matching", "pose", "total"] {
+        assert!(r.timing_ms.contains_key(stage), "missing stage {stage}");
+    }
+    // world_from_cam is the inverse of cam_from_world.
+    let c = r.world_from_cam.unwrap().translation;
+    let p = sensloc::pose::CamFromWorld::from_wxyz(r.cam_from_world.unwrap().rotation_wxyz, r.cam_from_world.unwrap().translation).unwrap();
+    assert!((p.centre() - nalgebra::Vector3::from(c)).norm() < 1e-9);
+}
+
+/// Patches the first query's metadata JSON, then expects a validation error naming `field`.
+fn expect_invalid(patch: serde_json::Value, field: &str) {
+    let (img, meta) = query(0);
+    let mut json = serde_json::to_value(&meta).unwrap();
+    merge(&mut json, patch);
+    let bytes = serde_json::to_vec(&json).unwrap();
+    let err = match RequestMetadata::from_json_bytes(&bytes, DEFAULT_MAX_METADATA_BYTES) {
+        Err(e) => {
+            let msg = e.to_string();
+            assert!(msg.contains(field), "parse error for {field} should name it: {msg}");
+            return;
+        }
+        Ok(m) => localizer().localize(&img, &m).unwrap_err(),
+    };
+    match &err {
+        LocalizeError::Validation { field: f, allowed, .. } => {
+            assert!(f.contains(field), "expected field {field}, got {err}");
+            assert!(!allowed.is_empty());
+        }
+        other => panic!("expected a validation error for {field}, got {other}"),
+    }
+}
+
+fn merge(a: &mut serde_json::Value, b: serde_json::Value) {
+    match (a, b) {
+        (serde_json::Value::Object(a), serde_json::Value::Object(b)) => {
+            for (k, v) in b {
+                merge(a.entry(k).or_insert(serde_json::Value::Null), v);
+            }
+        }
+        (a, b) => *a = b,
+    }
+}
+
+#[test]
+fn bad_metadata_is_refused_with_the_field_named() {
+    use serde_json::json;
+    expect_invalid(json!({"gps": {"latitude": 91.0}}), "latitude");
+    expect_invalid(json!({"gps": {"longitude": "NaN"}}), "longitude");
+    expect_invalid(json!({"gravity": {"x": 0.0, "y": 0.0, "z": 0.0}}), "gravity");
+    expect_invalid(json!({"gps": {"horizontal_accuracy_m": 0.0}}), "horizontal_accuracy_m");
+    expect_invalid(json!({"heading": {"accuracy_deg": -1.0}}), "accuracy_deg");
+    expect_invalid(json!({"camera": {"params": [740.0, 512.0]}}), "camera");
+    expect_invalid(json!({"camera": {"model": "FISHEYE"}}), "camera");
+    expect_invalid(json!({"camera": {"width": 1000, "height": 700}}), "camera.width");
+}
+
+#[test]
+fn unknown_map_lists_the_loaded_ones() {
+    let (img, mut meta) = query(0);
+    meta.map = Some("atlantis".into());
+    match localizer().localize(&img, &meta) {
+        Err(LocalizeError::UnknownMap { id, available }) => assert_eq!((id.as_str(), available.as_str()), ("atlantis", "lund")),
+        other => panic!("{other:?}"),
+    }
+}
+
+#[test]
+fn bad_images_are_refused() {
+    let (img, meta) = query(0);
+    for (bytes, what) in [(Vec::new(), "empty"), (b"hello world".to_vec(), "not an image"), (img[..img.len() / 2].to_vec(), "truncated")] {
+        match localizer().localize(&bytes, &meta) {
+            Err(LocalizeError::Validation { field, .. }) => assert_eq!(field, "image", "{what}"),
+            other => panic!("{what}: {other:?}"),
+        }
+    }
+}
