@@ -60,6 +60,13 @@ pub trait RansacProblem {
     }
     /// Truncated score, or `None` as soon as it is certain to exceed `bound`.
     fn score(&self, model: &Self::Model, bound: f64) -> Option<f64>;
+    /// The score and a "wide" score (a looser threshold) in one pass; `None` once both exceed
+    /// their bounds. The score ranks models; a new best wide score also triggers local
+    /// optimisation, for problems whose hypotheses are systematically less accurate than the
+    /// threshold (up2p with a noisy gravity prior). By default the wide score is the score.
+    fn score_pair(&self, model: &Self::Model, bound: f64, bound_wide: f64) -> Option<(f64, f64)> {
+        self.score(model, bound.max(bound_wide)).map(|s| (s, s))
+    }
     /// Number of inliers of a model.
     fn count_inliers(&self, model: &Self::Model) -> usize;
     /// Local optimisation of a model (typically LM on its inliers); `None` if it failed.
@@ -102,7 +109,9 @@ pub fn lo_ransac<P: RansacProblem>(problem: &mut P, opts: &RansacOptions) -> Opt
     let mut models: Vec<P::Model> = Vec::with_capacity(8);
     let mut best: Option<P::Model> = None;
     let mut best_score = f64::INFINITY;
+    let mut best_wide = f64::INFINITY;
     let mut dyn_trials = opts.max_trials;
+    let mut lo_from: Vec<P::Model> = Vec::with_capacity(2);
 
     while stats.trials < opts.max_trials && (stats.trials < opts.min_trials || stats.trials < dyn_trials) {
         stats.trials += 1;
@@ -118,38 +127,51 @@ pub fn lo_ransac<P: RansacProblem>(problem: &mut P, opts: &RansacOptions) -> Opt
         }
         problem.minimal_solve(&sample, &mut models);
         let mut improved = false;
+        lo_from.clear();
         for m in models.drain(..) {
             if !problem.accept(&m) {
                 stats.rejected += 1;
                 continue;
             }
             stats.scored += 1;
-            if let Some(sc) = problem.score(&m, best_score) {
-                if sc < best_score {
+            if let Some((sc, scw)) = problem.score_pair(&m, best_score, best_wide) {
+                let new_best = sc < best_score;
+                let new_wide = scw < best_wide;
+                if new_best {
                     best_score = sc;
-                    best = Some(m);
+                    best = Some(m.clone());
                     improved = true;
+                }
+                if new_wide {
+                    best_wide = scw;
+                }
+                if new_best || new_wide {
+                    lo_from.push(m);
                 }
             }
         }
-        if !improved {
+        if lo_from.is_empty() {
             continue;
         }
-        // Local optimisation of the new best, kept only if it scores better.
-        if let Some(b) = best.as_ref() {
+        // Local optimisation of the new best (or new wide best), kept only if it scores better.
+        for m in lo_from.drain(..) {
             stats.local_optimizations += 1;
-            if let Some(lo) = problem.local_optimize(b) {
-                if let Some(sc) = problem.score(&lo, best_score) {
+            if let Some(lo) = problem.local_optimize(&m) {
+                if let Some((sc, scw)) = problem.score_pair(&lo, best_score, best_wide) {
+                    best_wide = best_wide.min(scw);
                     if sc < best_score {
                         best_score = sc;
                         best = Some(lo);
+                        improved = true;
                     }
                 }
             }
         }
-        if let Some(b) = best.as_ref() {
-            let w = problem.count_inliers(b) as f64 / n as f64;
-            dyn_trials = dynamic_trials(w, s, opts.confidence, opts.dyn_trials_mult);
+        if improved {
+            if let Some(b) = best.as_ref() {
+                let w = problem.count_inliers(b) as f64 / n as f64;
+                dyn_trials = dynamic_trials(w, s, opts.confidence, opts.dyn_trials_mult);
+            }
         }
     }
     let best = best?;
