@@ -14,6 +14,7 @@ REPEATS=${REPEATS:-3}
 OUT=bench/out
 DATA=$OUT/pnp_std
 mkdir -p "$OUT/peers"
+LOAD_BEFORE=$(cut -d' ' -f1-3 /proc/loadavg)
 
 if [ ! -f "$DATA/manifest.json" ]; then
   python3 "$SHARED/gen_pnp.py" --out "$DATA"
@@ -26,6 +27,7 @@ fi
 cargo build --release --quiet
 ./target/release/sensloc bench pnp --problems "$DATA" --mode all --repeats "$REPEATS" \
   --json "$OUT/sensloc_pnp.json" > "$OUT/sensloc_pnp.md"
-NOTES="Machine: $(nproc) cores, $(uname -m), $(date -u +%Y-%m-%dT%H:%MZ); sensloc $(git rev-parse --short HEAD); peers from bench_peers.py (poselib $("$PY" -c 'import poselib; print(poselib.__version__)'), opencv $("$PY" -c 'import cv2; print(cv2.__version__)')). Peers run first, then sensloc, one after the other on the same machine; on a shared machine the load can differ between the two runs, so ratios carry that noise. sensloc's dynamic trial count uses the textbook bound (dyn_trials_mult = 1 at confidence 0.9999, no minimum); PoseLib multiplies it by 3."
+LOAD_AFTER=$(cut -d' ' -f1-3 /proc/loadavg)
+NOTES="Machine: $(nproc) cores, $(uname -m), $(date -u +%Y-%m-%dT%H:%MZ), load average before/after: ${LOAD_BEFORE} / ${LOAD_AFTER}; sensloc $(git rev-parse --short HEAD); peers from bench_peers.py (poselib $("$PY" -c 'import poselib; print(poselib.__version__)'), opencv $("$PY" -c 'import cv2; print(cv2.__version__)')). Peers run first, then sensloc, one after the other on the same machine; on a shared machine the load can differ between the two runs, so ratios carry that noise. sensloc's dynamic trial count uses the textbook bound (dyn_trials_mult = 1 at confidence 0.9999, no minimum); PoseLib multiplies it by 3."
 "$PY" bench/pnp_compare.py --peers "$OUT/peers/peers.csv" --ours "$OUT/sensloc_pnp.json" --notes "$NOTES" \
   | tee bench/pnp_results.md

@@ -256,6 +256,68 @@ mod tests {
         assert!(st.trials < 1000, "dynamic stopping: {} trials", st.trials);
     }
 
+    /// A problem whose hypotheses are all slightly off (like up2p with a noisy gravity prior):
+    /// at the tight threshold a correct sample explains only itself, so without the wide
+    /// score its model never becomes best and is never locally optimised.
+    struct OffsetLine {
+        line: Line,
+        bias: f64,
+        wide_thr2: f64,
+    }
+
+    impl RansacProblem for OffsetLine {
+        type Model = (f64, f64);
+        fn sample_size(&self) -> usize {
+            2
+        }
+        fn num_data(&self) -> usize {
+            self.line.num_data()
+        }
+        fn minimal_solve(&mut self, s: &[usize], out: &mut Vec<(f64, f64)>) {
+            self.line.minimal_solve(s, out);
+            for m in out.iter_mut() {
+                m.0 += self.bias; // systematic error of every hypothesis
+            }
+        }
+        fn score(&self, m: &(f64, f64), bound: f64) -> Option<f64> {
+            self.line.score(m, bound)
+        }
+        fn score_pair(&self, m: &(f64, f64), bound: f64, bound_wide: f64) -> Option<(f64, f64)> {
+            let s = self.line.score(m, f64::INFINITY)?;
+            let wide = Line { pts: self.line.pts.clone(), thr2: self.wide_thr2 };
+            let w = wide.score(m, f64::INFINITY)?;
+            (s <= bound || w <= bound_wide).then_some((s, w))
+        }
+        fn count_inliers(&self, m: &(f64, f64)) -> usize {
+            self.line.count_inliers(m)
+        }
+        fn local_optimize(&mut self, m: &(f64, f64)) -> Option<(f64, f64)> {
+            // Least squares on the points within the wide threshold.
+            let pts: Vec<_> =
+                self.line.pts.iter().filter(|&&(x, y)| (y - m.0 * x - m.1).powi(2) < self.wide_thr2).copied().collect();
+            let n = pts.len() as f64;
+            let (sx, sy) = pts.iter().fold((0.0, 0.0), |a, p| (a.0 + p.0, a.1 + p.1));
+            let (mx, my) = (sx / n, sy / n);
+            let sxy: f64 = pts.iter().map(|p| (p.0 - mx) * (p.1 - my)).sum();
+            let sxx: f64 = pts.iter().map(|p| (p.0 - mx).powi(2)).sum();
+            let a = sxy / sxx;
+            Some((a, my - a * mx))
+        }
+    }
+
+    #[test]
+    fn wide_score_triggers_local_optimisation() {
+        let mut pts = Vec::new();
+        for i in 0..100 {
+            let x = i as f64 * 0.1;
+            pts.push(if i % 3 == 0 { (x, 2.0 * x + 1.0) } else { (x, 50.0 + ((i * 7919) % 97) as f64) });
+        }
+        let mut p = OffsetLine { line: Line { pts, thr2: 1e-4 }, bias: 0.1, wide_thr2: 1.0 };
+        let (m, st) = lo_ransac(&mut p, &RansacOptions { max_trials: 300, ..Default::default() }).unwrap();
+        assert!((m.0 - 2.0).abs() < 1e-9 && (m.1 - 1.0).abs() < 1e-9, "{m:?}");
+        assert_eq!(st.num_inliers, 34);
+    }
+
     #[test]
     fn respects_trial_bounds() {
         let mut p = Line { pts: (0..50).map(|i| (i as f64, i as f64)).collect(), thr2: 0.01 };
