@@ -7,7 +7,7 @@
 //! - `Up2p`: 2-point upright solver with the sensor gravity (frames rotated so gravity is +y),
 //!   then the same check. Gravity modes also add the gravity prior to LO and final refinement.
 //!
-//! up2p also keeps a wide score (threshold τ_s from the gravity accuracy) that triggers local
+//! up2p also keeps a wide score (threshold from the gravity accuracy) that triggers local
 //! optimisation; see `AbsolutePoseOptions::up2p_gravity_sigmas`.
 //!
 //! Scoring: truncated MSAC on the undistorted normalized image plane scaled by (fx, fy), in
@@ -82,9 +82,9 @@ pub struct AbsolutePoseOptions {
     /// up2p hypotheses inherit the gravity sensor's error δ, which moves the points away from
     /// the two sampled ones by about f·tan δ pixels, so a correct sample can explain few points
     /// at τ and never reach local optimisation. up2p therefore also computes a wide score at
-    /// τ_s = max(2τ, τ + f·tan(k·σ_g)) for this k (k = 3 covers 3σ of gravity error): a new best
-    /// wide score triggers local optimisation, which shrinks the threshold from τ_s to τ.
-    /// Models are still ranked by the score at τ, and inliers and the result use τ.
+    /// τ_s = max(2τ, τ + f·tan(k·σ_g)) with this k (3 covers 3σ of gravity error): a new best
+    /// wide score triggers local optimisation (LO+ from 3τ down to τ). Models are ranked by the
+    /// score at τ; inliers and the result use τ.
     pub up2p_gravity_sigmas: f64,
     /// Final refinement on the inliers (the loss scale is in pixels).
     pub refine: RefineOptions,
@@ -259,54 +259,6 @@ impl AbsolutePoseProblem<'_> {
         (fx2 * ex * ex + fy2 * ey * ey, pz > Z_EPS)
     }
 
-    /// Truncated MSAC at τ (and, if `WIDE`, at τ_s) with the early exit: `None` once the
-    /// partial sum exceeds `bound` (and the wide one exceeds `bound_wide`).
-    fn score_impl<const WIDE: bool>(&self, m: &RtPose, bound: f64, bound_wide: f64) -> Option<(f64, f64)> {
-        let (r, t) = self.model_f32(m);
-        let (fx2, fy2) = ((self.fx * self.fx) as f32, (self.fy * self.fy) as f32);
-        let (thr2, wthr2) = (self.thr2 as f32, self.score_thr2 as f32);
-        const BLOCK: usize = 128;
-        let n = self.sx.len();
-        let (mut total, mut total_w) = (0.0f64, 0.0f64);
-        let mut start = 0;
-        while start < n {
-            let end = (start + BLOCK).min(n);
-            let (xs, _) = self.sx[start..end].as_chunks::<8>();
-            let (ys, _) = self.sy[start..end].as_chunks::<8>();
-            let (zs, _) = self.sz[start..end].as_chunks::<8>();
-            let (us, _) = self.su[start..end].as_chunks::<8>();
-            let (vs, _) = self.sv[start..end].as_chunks::<8>();
-            let mut acc = [0.0f32; 8];
-            let mut acc_w = [0.0f32; 8];
-            for c in 0..xs.len() {
-                let (x, y, z, u, v) = (&xs[c], &ys[c], &zs[c], &us[c], &vs[c]);
-                for k in 0..8 {
-                    let (e2, ok) = Self::err2(&r, &t, fx2, fy2, x[k], y[k], z[k], u[k], v[k]);
-                    acc[k] += if ok { e2.min(thr2) } else { thr2 };
-                    if WIDE {
-                        acc_w[k] += if ok { e2.min(wthr2) } else { wthr2 };
-                    }
-                }
-            }
-            let mut block: f32 = acc.iter().sum();
-            let mut block_w: f32 = acc_w.iter().sum();
-            for i in start + xs.len() * 8..end {
-                let (e2, ok) = Self::err2(&r, &t, fx2, fy2, self.sx[i], self.sy[i], self.sz[i], self.su[i], self.sv[i]);
-                block += if ok { e2.min(thr2) } else { thr2 };
-                if WIDE {
-                    block_w += if ok { e2.min(wthr2) } else { wthr2 };
-                }
-            }
-            total += block as f64;
-            total_w += block_w as f64;
-            if total > bound && (!WIDE || total_w > bound_wide) {
-                return None;
-            }
-            start = end;
-        }
-        Some((total, total_w))
-    }
-
     fn inlier_indices(&self, m: &RtPose, out: &mut Vec<usize>) {
         self.inlier_indices_at(m, self.thr2, out)
     }
@@ -371,15 +323,86 @@ impl RansacProblem for AbsolutePoseProblem<'_> {
     }
 
     fn score(&self, m: &RtPose, bound: f64) -> Option<f64> {
-        self.score_impl::<false>(m, bound, f64::INFINITY).map(|s| s.0)
+        let (r, t) = self.model_f32(m);
+        let (fx2, fy2, thr2) = ((self.fx * self.fx) as f32, (self.fy * self.fy) as f32, self.thr2 as f32);
+        const BLOCK: usize = 128;
+        let n = self.sx.len();
+        let mut total = 0.0f64;
+        let mut start = 0;
+        while start < n {
+            let end = (start + BLOCK).min(n);
+            let (xs, _) = self.sx[start..end].as_chunks::<8>();
+            let (ys, _) = self.sy[start..end].as_chunks::<8>();
+            let (zs, _) = self.sz[start..end].as_chunks::<8>();
+            let (us, _) = self.su[start..end].as_chunks::<8>();
+            let (vs, _) = self.sv[start..end].as_chunks::<8>();
+            let mut acc = [0.0f32; 8];
+            for c in 0..xs.len() {
+                let (x, y, z, u, v) = (&xs[c], &ys[c], &zs[c], &us[c], &vs[c]);
+                for k in 0..8 {
+                    let (e2, ok) = Self::err2(&r, &t, fx2, fy2, x[k], y[k], z[k], u[k], v[k]);
+                    acc[k] += if ok { e2.min(thr2) } else { thr2 };
+                }
+            }
+            let mut block: f32 = acc.iter().sum();
+            for i in start + xs.len() * 8..end {
+                let (e2, ok) = Self::err2(&r, &t, fx2, fy2, self.sx[i], self.sy[i], self.sz[i], self.su[i], self.sv[i]);
+                block += if ok { e2.min(thr2) } else { thr2 };
+            }
+            total += block as f64;
+            if total > bound {
+                return None;
+            }
+            start = end;
+        }
+        Some(total)
     }
 
     fn score_pair(&self, m: &RtPose, bound: f64, bound_wide: f64) -> Option<(f64, f64)> {
-        if self.score_thr2 > self.thr2 {
-            self.score_impl::<true>(m, bound, bound_wide)
-        } else {
-            self.score_impl::<false>(m, bound, f64::INFINITY).map(|s| (s.0, s.0))
+        if self.score_thr2 <= self.thr2 {
+            return self.score(m, bound).map(|s| (s, s));
         }
+        let (r, t) = self.model_f32(m);
+        let (fx2, fy2, thr2) = ((self.fx * self.fx) as f32, (self.fy * self.fy) as f32, self.thr2 as f32);
+        let wthr2 = self.score_thr2 as f32;
+        const BLOCK: usize = 128;
+        let n = self.sx.len();
+        let (mut total, mut total_w) = (0.0f64, 0.0f64);
+        let mut start = 0;
+        while start < n {
+            let end = (start + BLOCK).min(n);
+            let (xs, _) = self.sx[start..end].as_chunks::<8>();
+            let (ys, _) = self.sy[start..end].as_chunks::<8>();
+            let (zs, _) = self.sz[start..end].as_chunks::<8>();
+            let (us, _) = self.su[start..end].as_chunks::<8>();
+            let (vs, _) = self.sv[start..end].as_chunks::<8>();
+            let mut acc = [0.0f32; 8];
+            let mut acc_w = [0.0f32; 8];
+            for c in 0..xs.len() {
+                let (x, y, z, u, v) = (&xs[c], &ys[c], &zs[c], &us[c], &vs[c]);
+                for k in 0..8 {
+                    let (e2, ok) = Self::err2(&r, &t, fx2, fy2, x[k], y[k], z[k], u[k], v[k]);
+                    let e2 = if ok { e2 } else { f32::MAX };
+                    acc[k] += e2.min(thr2);
+                    acc_w[k] += e2.min(wthr2);
+                }
+            }
+            let mut block: f32 = acc.iter().sum();
+            let mut block_w: f32 = acc_w.iter().sum();
+            for i in start + xs.len() * 8..end {
+                let (e2, ok) = Self::err2(&r, &t, fx2, fy2, self.sx[i], self.sy[i], self.sz[i], self.su[i], self.sv[i]);
+                let e2 = if ok { e2 } else { f32::MAX };
+                block += e2.min(thr2);
+                block_w += e2.min(wthr2);
+            }
+            total += block as f64;
+            total_w += block_w as f64;
+            if total > bound && total_w > bound_wide {
+                return None;
+            }
+            start = end;
+        }
+        Some((total, total_w))
     }
 
     fn count_inliers(&self, m: &RtPose) -> usize {
@@ -389,8 +412,7 @@ impl RansacProblem for AbsolutePoseProblem<'_> {
     }
 
     fn local_optimize(&mut self, m: &RtPose) -> Option<RtPose> {
-        // LO+ (Lebeda et al., BMVC 2012): collect inliers at a threshold shrinking from 3τ (or
-        // τ_s for up2p) to τ,
+        // LO+ (Lebeda et al., BMVC 2012): collect inliers at a threshold shrinking from 3τ to τ,
         // refine on them, re-collect. A hypothesis from a noisy sample (or a noisy gravity
         // prior for up2p) may explain only a few inliers at τ but most of them at 3τ. The
         // result is kept by the loop only if its truncated score at τ is better.
@@ -398,11 +420,10 @@ impl RansacProblem for AbsolutePoseProblem<'_> {
         let data = PoseData { xn: self.xn, xw: self.xw, fx: self.fx, fy: self.fy };
         let g = if self.mode.uses_gravity() { self.gravity.as_ref() } else { None };
         let thr = self.thr2.sqrt();
-        let k0 = (self.score_thr2 / self.thr2).sqrt().max(3.0);
         let mut cur = *m;
         let mut prev = 0;
         let mut refined = false;
-        for &k in &[k0, (k0 / 2.0).max(1.0), (k0 / 4.0).max(1.0), 1.0, 1.0, 1.0] {
+        for &k in LO_THRESHOLD_FACTORS.iter() {
             self.inlier_indices_at(&cur, k * k * self.thr2, &mut idx);
             if idx.len() <= self.mode.sample_size() || (k == 1.0 && idx.len() <= prev && refined) {
                 break;
@@ -416,6 +437,9 @@ impl RansacProblem for AbsolutePoseProblem<'_> {
         refined.then_some(cur)
     }
 }
+
+/// Inlier-threshold factors of the LO rounds (the final ones repeat while the set grows).
+const LO_THRESHOLD_FACTORS: [f64; 5] = [3.0, 2.0, 1.0, 1.0, 1.0];
 
 fn validate(
     points2d: &[Vector2<f64>],
@@ -527,13 +551,6 @@ pub fn estimate_absolute_pose(
         }
         _ => (Matrix3::identity(), Matrix3::identity(), Vec::new(), Vec::new()),
     };
-    let score_thr = match (opts.mode, &gravity) {
-        (PoseMode::Up2p, Some(g)) => {
-            let spread = (opts.up2p_gravity_sigmas * g.sigma_rad).min(0.5).tan() * fx.max(fy);
-            (thr + spread).max(2.0 * thr)
-        }
-        _ => thr,
-    };
     let mut problem = AbsolutePoseProblem {
         mode: opts.mode,
         bearings: &bearings,
@@ -552,7 +569,14 @@ pub fn estimate_absolute_pose(
         fx,
         fy,
         thr2: thr * thr,
-        score_thr2: score_thr.powi(2),
+        score_thr2: match (opts.mode, &gravity) {
+            (PoseMode::Up2p, Some(g)) => {
+                // τ_s = max(2τ, τ + f·tan(k·σ_g)): covers k σ of gravity error (see the options).
+                let spread = (opts.up2p_gravity_sigmas * g.sigma_rad).min(0.5).tan() * fx.max(fy);
+                (thr + spread).max(2.0 * thr).powi(2)
+            }
+            _ => thr * thr,
+        },
         gravity,
         cos_gravity_thr: opts.gravity_threshold_deg.to_radians().cos(),
         lo_opts: RefineOptions {
