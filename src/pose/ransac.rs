@@ -60,6 +60,13 @@ pub trait RansacProblem {
     }
     /// Truncated score, or `None` as soon as it is certain to exceed `bound`.
     fn score(&self, model: &Self::Model, bound: f64) -> Option<f64>;
+    /// The score and a "wide" score (a looser threshold) in one pass; `None` once both exceed
+    /// their bounds. The score ranks models; a new best wide score also triggers local
+    /// optimisation, for problems whose hypotheses are systematically less accurate than the
+    /// threshold (up2p with a noisy gravity prior). By default the wide score is the score.
+    fn score_pair(&self, model: &Self::Model, bound: f64, bound_wide: f64) -> Option<(f64, f64)> {
+        self.score(model, bound.max(bound_wide)).map(|s| (s, s))
+    }
     /// Number of inliers of a model.
     fn count_inliers(&self, model: &Self::Model) -> usize;
     /// Local optimisation of a model (typically LM on its inliers); `None` if it failed.
@@ -102,7 +109,9 @@ pub fn lo_ransac<P: RansacProblem>(problem: &mut P, opts: &RansacOptions) -> Opt
     let mut models: Vec<P::Model> = Vec::with_capacity(8);
     let mut best: Option<P::Model> = None;
     let mut best_score = f64::INFINITY;
+    let mut best_wide = f64::INFINITY;
     let mut dyn_trials = opts.max_trials;
+    let mut lo_from: Vec<P::Model> = Vec::with_capacity(2);
 
     while stats.trials < opts.max_trials && (stats.trials < opts.min_trials || stats.trials < dyn_trials) {
         stats.trials += 1;
@@ -118,38 +127,51 @@ pub fn lo_ransac<P: RansacProblem>(problem: &mut P, opts: &RansacOptions) -> Opt
         }
         problem.minimal_solve(&sample, &mut models);
         let mut improved = false;
+        lo_from.clear();
         for m in models.drain(..) {
             if !problem.accept(&m) {
                 stats.rejected += 1;
                 continue;
             }
             stats.scored += 1;
-            if let Some(sc) = problem.score(&m, best_score) {
-                if sc < best_score {
+            if let Some((sc, scw)) = problem.score_pair(&m, best_score, best_wide) {
+                let new_best = sc < best_score;
+                let new_wide = scw < best_wide;
+                if new_best {
                     best_score = sc;
-                    best = Some(m);
+                    best = Some(m.clone());
                     improved = true;
+                }
+                if new_wide {
+                    best_wide = scw;
+                }
+                if new_best || new_wide {
+                    lo_from.push(m);
                 }
             }
         }
-        if !improved {
+        if lo_from.is_empty() {
             continue;
         }
-        // Local optimisation of the new best, kept only if it scores better.
-        if let Some(b) = best.as_ref() {
+        // Local optimisation of the new best (or new wide best), kept only if it scores better.
+        for m in lo_from.drain(..) {
             stats.local_optimizations += 1;
-            if let Some(lo) = problem.local_optimize(b) {
-                if let Some(sc) = problem.score(&lo, best_score) {
+            if let Some(lo) = problem.local_optimize(&m) {
+                if let Some((sc, scw)) = problem.score_pair(&lo, best_score, best_wide) {
+                    best_wide = best_wide.min(scw);
                     if sc < best_score {
                         best_score = sc;
                         best = Some(lo);
+                        improved = true;
                     }
                 }
             }
         }
-        if let Some(b) = best.as_ref() {
-            let w = problem.count_inliers(b) as f64 / n as f64;
-            dyn_trials = dynamic_trials(w, s, opts.confidence, opts.dyn_trials_mult);
+        if improved {
+            if let Some(b) = best.as_ref() {
+                let w = problem.count_inliers(b) as f64 / n as f64;
+                dyn_trials = dynamic_trials(w, s, opts.confidence, opts.dyn_trials_mult);
+            }
         }
     }
     let best = best?;
@@ -232,6 +254,68 @@ mod tests {
         let (m2, st2) = lo_ransac(&mut p, &opts).unwrap();
         assert_eq!((m, st.trials), (m2, st2.trials));
         assert!(st.trials < 1000, "dynamic stopping: {} trials", st.trials);
+    }
+
+    /// A problem whose hypotheses are all slightly off (like up2p with a noisy gravity prior):
+    /// at the tight threshold a correct sample explains only itself, so without the wide
+    /// score its model never becomes best and is never locally optimised.
+    struct OffsetLine {
+        line: Line,
+        bias: f64,
+        wide_thr2: f64,
+    }
+
+    impl RansacProblem for OffsetLine {
+        type Model = (f64, f64);
+        fn sample_size(&self) -> usize {
+            2
+        }
+        fn num_data(&self) -> usize {
+            self.line.num_data()
+        }
+        fn minimal_solve(&mut self, s: &[usize], out: &mut Vec<(f64, f64)>) {
+            self.line.minimal_solve(s, out);
+            for m in out.iter_mut() {
+                m.0 += self.bias; // systematic error of every hypothesis
+            }
+        }
+        fn score(&self, m: &(f64, f64), bound: f64) -> Option<f64> {
+            self.line.score(m, bound)
+        }
+        fn score_pair(&self, m: &(f64, f64), bound: f64, bound_wide: f64) -> Option<(f64, f64)> {
+            let s = self.line.score(m, f64::INFINITY)?;
+            let wide = Line { pts: self.line.pts.clone(), thr2: self.wide_thr2 };
+            let w = wide.score(m, f64::INFINITY)?;
+            (s <= bound || w <= bound_wide).then_some((s, w))
+        }
+        fn count_inliers(&self, m: &(f64, f64)) -> usize {
+            self.line.count_inliers(m)
+        }
+        fn local_optimize(&mut self, m: &(f64, f64)) -> Option<(f64, f64)> {
+            // Least squares on the points within the wide threshold.
+            let pts: Vec<_> =
+                self.line.pts.iter().filter(|&&(x, y)| (y - m.0 * x - m.1).powi(2) < self.wide_thr2).copied().collect();
+            let n = pts.len() as f64;
+            let (sx, sy) = pts.iter().fold((0.0, 0.0), |a, p| (a.0 + p.0, a.1 + p.1));
+            let (mx, my) = (sx / n, sy / n);
+            let sxy: f64 = pts.iter().map(|p| (p.0 - mx) * (p.1 - my)).sum();
+            let sxx: f64 = pts.iter().map(|p| (p.0 - mx).powi(2)).sum();
+            let a = sxy / sxx;
+            Some((a, my - a * mx))
+        }
+    }
+
+    #[test]
+    fn wide_score_triggers_local_optimisation() {
+        let mut pts = Vec::new();
+        for i in 0..100 {
+            let x = i as f64 * 0.1;
+            pts.push(if i % 3 == 0 { (x, 2.0 * x + 1.0) } else { (x, 50.0 + ((i * 7919) % 97) as f64) });
+        }
+        let mut p = OffsetLine { line: Line { pts, thr2: 1e-4 }, bias: 0.1, wide_thr2: 1.0 };
+        let (m, st) = lo_ransac(&mut p, &RansacOptions { max_trials: 300, ..Default::default() }).unwrap();
+        assert!((m.0 - 2.0).abs() < 1e-9 && (m.1 - 1.0).abs() < 1e-9, "{m:?}");
+        assert_eq!(st.num_inliers, 34);
     }
 
     #[test]
