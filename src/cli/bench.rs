@@ -7,6 +7,8 @@ use crate::pose::PoseMode;
 
 #[derive(clap::Subcommand)]
 pub enum BenchCommand {
+    /// Warm end-to-end localization latency per stage (p50/p90/p99) over repeated runs.
+    Localize(crate::cli::localize::BenchLocalizeArgs),
     /// Calibrate τ, θ and the sub-pixel refinement against the demo queries' ground truth.
     Calibrate(crate::cli::calibrate::CalibrateArgs),
     /// Absolute pose (PnP) LO-RANSAC on problems written by gen_pnp.py (single-threaded).
@@ -87,6 +89,7 @@ pub struct PnpArgs {
 
 pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
     match cmd {
+        BenchCommand::Localize(a) => crate::cli::localize::bench(a),
         BenchCommand::Calibrate(a) => crate::cli::calibrate::run(a),
         BenchCommand::Pnp(a) => {
             let modes: Vec<PoseMode> = if a.mode == "all" {

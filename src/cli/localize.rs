@@ -135,3 +135,57 @@ fn demo(loc: &Localizer, path: &std::path::Path, ablation: &AblationArgs) -> any
     println!("\n{ok}/{} localized within 0.5 m and 2°", rows.len());
     Ok(())
 }
+
+#[derive(clap::Args)]
+pub struct BenchLocalizeArgs {
+    #[arg(long, default_value = "maps/lund")]
+    pub map: PathBuf,
+    /// Default <map>/queries/queries.jsonl.
+    #[arg(long)]
+    pub queries: Option<PathBuf>,
+    /// Timed passes over the queries (after one warm-up pass).
+    #[arg(long, default_value_t = 10)]
+    pub repeats: usize,
+    #[command(flatten)]
+    pub ablation: AblationArgs,
+}
+
+/// Per-stage p50/p90/p99 of warm end-to-end localization, sequential requests.
+pub fn bench(a: BenchLocalizeArgs) -> anyhow::Result<()> {
+    let loc = Localizer::from_maps_dir(&a.map, LocalizerConfig::default())?;
+    let path = a.queries.clone().unwrap_or_else(|| a.map.join("queries/queries.jsonl"));
+    let (queries, _) = read_queries(&path)?;
+    let inputs: Vec<(Vec<u8>, RequestMetadata, crate::localizer::QueryOptions)> = queries
+        .iter()
+        .map(|q| {
+            let mut m = q.record.request.clone();
+            let o = a.ablation.apply(&mut m)?;
+            Ok((std::fs::read(&q.image_path)?, m, o))
+        })
+        .collect::<anyhow::Result<_>>()?;
+    for (img, m, o) in &inputs {
+        loc.localize_with(img, m, o)?;
+    }
+    let mut stages: std::collections::BTreeMap<String, Vec<f64>> = Default::default();
+    let bar = indicatif::ProgressBar::new((a.repeats * inputs.len()) as u64);
+    for _ in 0..a.repeats {
+        for (img, m, o) in &inputs {
+            let r = loc.localize_with(img, m, o)?;
+            for (k, v) in r.timing_ms {
+                stages.entry(k).or_default().push(v);
+            }
+            bar.inc(1);
+        }
+    }
+    bar.finish_and_clear();
+    let n = stages.get("total").map_or(0, Vec::len);
+    println!("{n} warm runs over {} queries, sequential, {} intra-op threads\n", inputs.len(), loc.config().intra_threads);
+    println!("| stage | p50 ms | p90 ms | p99 ms |");
+    println!("|---|---|---|---|");
+    for (k, mut v) in stages {
+        v.sort_by(f64::total_cmp);
+        let q = |p: f64| v[((v.len() - 1) as f64 * p).round() as usize];
+        println!("| {k} | {:.1} | {:.1} | {:.1} |", q(0.5), q(0.9), q(0.99));
+    }
+    Ok(())
+}
