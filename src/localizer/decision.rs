@@ -10,8 +10,12 @@ use crate::pose::AbsolutePoseResult;
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct DecisionConfig {
-    /// Minimum RANSAC inliers.
+    /// Minimum RANSAC inliers, and inliers / matches.
     pub min_inliers: usize,
+    pub min_inlier_ratio: f64,
+    /// Factor on the covariance's standard deviations: its residuals are not independent (map
+    /// points and matched cells carry correlated errors), so JᵀJ alone is over-confident.
+    pub accuracy_inflation: f64,
     /// Largest predicted 1-σ horizontal / vertical error (m) and heading error (deg).
     pub max_horizontal_m: f64,
     pub max_vertical_m: f64,
@@ -22,14 +26,23 @@ pub struct DecisionConfig {
 
 impl Default for DecisionConfig {
     fn default() -> Self {
-        Self { min_inliers: 15, max_horizontal_m: 0.5, max_vertical_m: 0.5, max_heading_deg: 2.0, max_gps_offset_radii: 2.0 }
+        Self {
+            min_inliers: 40,
+            min_inlier_ratio: 0.3,
+            accuracy_inflation: 5.0,
+            max_horizontal_m: 1.0,
+            max_vertical_m: 1.0,
+            max_heading_deg: 5.0,
+            max_gps_offset_radii: 2.0,
+        }
     }
 }
 
-/// 68 % accuracies from the pose covariance ([ω world-frame rad, C m]). Horizontal: the radius
-/// of the 68 % circle of an isotropic 2-D Gaussian with the same mean variance (1.515 σ).
-pub fn accuracy(pose: &AbsolutePoseResult) -> Option<Accuracy> {
-    let c = pose.covariance?;
+/// 68 % accuracies from the pose covariance ([ω world-frame rad, C m]), inflated by
+/// `inflation`. Horizontal: the radius of the 68 % circle of an isotropic 2-D Gaussian with the
+/// same mean variance (1.515 σ).
+pub fn accuracy(pose: &AbsolutePoseResult, inflation: f64) -> Option<Accuracy> {
+    let c = pose.covariance? * (inflation * inflation);
     let (vx, vy, vz) = (c[(3, 3)], c[(4, 4)], c[(5, 5)]);
     let horizontal_m = 1.515 * ((vx + vy) / 2.0).sqrt();
     let acc = Accuracy { horizontal_m, vertical_m: vz.sqrt(), heading_deg: c[(2, 2)].sqrt().to_degrees() };
@@ -40,11 +53,12 @@ pub fn accuracy(pose: &AbsolutePoseResult) -> Option<Accuracy> {
 pub fn judge(
     cfg: &DecisionConfig,
     num_inliers: usize,
+    num_matches: usize,
     accuracy: Option<&Accuracy>,
     centre: &Vector3<f64>,
     gps: Option<(Vector3<f64>, f64)>,
 ) -> Option<Reason> {
-    if num_inliers < cfg.min_inliers {
+    if num_inliers < cfg.min_inliers || (num_inliers as f64) < cfg.min_inlier_ratio * num_matches as f64 {
         return Some(Reason::PoseNotFound);
     }
     let Some(a) = accuracy else { return Some(Reason::LowConfidence) };
@@ -71,12 +85,15 @@ mod tests {
     fn each_test_can_refuse() {
         let cfg = DecisionConfig::default();
         let c = Vector3::new(0.0, 0.0, 1.5);
-        assert_eq!(judge(&cfg, 50, Some(&acc(0.1)), &c, None), None);
-        assert_eq!(judge(&cfg, 14, Some(&acc(0.1)), &c, None), Some(Reason::PoseNotFound));
-        assert_eq!(judge(&cfg, 50, Some(&acc(0.9)), &c, None), Some(Reason::LowConfidence));
-        assert_eq!(judge(&cfg, 50, None, &c, None), Some(Reason::LowConfidence));
+        assert_eq!(judge(&cfg, 50, 100, Some(&acc(0.1)), &c, None), None);
+        assert_eq!(judge(&cfg, 39, 100, Some(&acc(0.1)), &c, None), Some(Reason::PoseNotFound));
+        // 50 inliers of 200 matches is under the 30 % ratio.
+        assert_eq!(judge(&cfg, 50, 200, Some(&acc(0.1)), &c, None), Some(Reason::PoseNotFound));
+        assert_eq!(judge(&cfg, 50, 100, Some(&acc(1.1)), &c, None), Some(Reason::LowConfidence));
+        assert_eq!(judge(&cfg, 50, 100, None, &c, None), Some(Reason::LowConfidence));
         // 45 m from a GPS fix with a 20 m gate: more than two radii away.
-        assert_eq!(judge(&cfg, 50, Some(&acc(0.1)), &c, Some((Vector3::new(45.0, 0.0, 0.0), 20.0))), Some(Reason::LowConfidence));
-        assert_eq!(judge(&cfg, 50, Some(&acc(0.1)), &c, Some((Vector3::new(30.0, 0.0, 0.0), 20.0))), None);
+        let far = Some((Vector3::new(45.0, 0.0, 0.0), 20.0));
+        assert_eq!(judge(&cfg, 50, 100, Some(&acc(0.1)), &c, far), Some(Reason::LowConfidence));
+        assert_eq!(judge(&cfg, 50, 100, Some(&acc(0.1)), &c, Some((Vector3::new(30.0, 0.0, 0.0), 20.0))), None);
     }
 }

@@ -315,9 +315,9 @@ impl Localizer {
         };
 
         // 7. Decision and response. A refused pose is never returned as if it were one.
-        let accuracy = decision::accuracy(&est);
+        let accuracy = decision::accuracy(&est, self.cfg.decision.accuracy_inflation);
         let gps = obs.prior.position_enu.zip(obs.prior.radius_m);
-        let verdict = decision::judge(&self.cfg.decision, s.num_inliers, accuracy.as_ref(), &est.pose.centre(), gps);
+        let verdict = decision::judge(&self.cfg.decision, s.num_inliers, p2.len(), accuracy.as_ref(), &est.pose.centre(), gps);
         result.accuracy = accuracy;
         result.reason = verdict;
         if verdict.is_none() {
@@ -344,8 +344,10 @@ impl Localizer {
         let Some(map) = self.select_map(&req)? else { return Ok(Observed::NoCoverage(req, timing)) };
         let prior = SensorPrior::from_request(&req, map.map.enu_frame(), &self.cfg.prior);
 
+        let t_pre = Instant::now();
         let input = features::preprocess(&img, self.cfg.long_side);
         let brightness = matching::mean_brightness_chw(&input.chw);
+        lap(&mut timing, "preprocess", t_pre);
         let ex = self.queue.extract(input).map_err(feature_error)?;
         timing.insert("queue".into(), ex.queue_ms);
         timing.insert("inference".into(), ex.inference_ms);
