@@ -62,8 +62,9 @@ struct Loaded {
 
 static RUNTIME: OnceLock<Result<Loaded, String>> = OnceLock::new();
 
-/// Candidate library paths in lookup order (`ORT_DYLIB_PATH` excluded).
-pub fn library_candidates() -> Vec<PathBuf> {
+/// Folders where the project's files (the runtime, the model) are looked for, in order: the
+/// executable's ancestors, the current directory's ancestors, the source tree it was built from.
+pub fn search_roots() -> Vec<PathBuf> {
     let mut roots: Vec<PathBuf> = Vec::new();
     if let Ok(exe) = std::env::current_exe() {
         roots.extend(exe.ancestors().skip(1).take(5).map(Path::to_path_buf));
@@ -72,8 +73,13 @@ pub fn library_candidates() -> Vec<PathBuf> {
         roots.extend(cwd.ancestors().take(4).map(Path::to_path_buf));
     }
     roots.push(PathBuf::from(env!("CARGO_MANIFEST_DIR")));
+    roots
+}
+
+/// Candidate library paths in lookup order (`ORT_DYLIB_PATH` excluded).
+pub fn library_candidates() -> Vec<PathBuf> {
     let mut out: Vec<PathBuf> = Vec::new();
-    for r in roots {
+    for r in search_roots() {
         let p = r.join(LIB_DIR).join(LIB_NAME);
         if !out.contains(&p) {
             out.push(p);

@@ -199,15 +199,8 @@ fn heatmap_from_logits(logits: &[f32], cw: usize, ch: usize) -> Vec<f32> {
 /// Finds `models/xfeat/xfeat_dynamic.onnx` next to the executable (or its ancestors), in the
 /// current directory (or its ancestors), or in the crate root this binary was built from.
 pub fn default_model_path() -> Result<PathBuf, FeatureError> {
-    let mut roots: Vec<PathBuf> = Vec::new();
-    if let Ok(exe) = std::env::current_exe() {
-        roots.extend(exe.ancestors().skip(1).take(5).map(Path::to_path_buf));
-    }
-    if let Ok(cwd) = std::env::current_dir() {
-        roots.extend(cwd.ancestors().take(4).map(Path::to_path_buf));
-    }
-    roots.push(PathBuf::from(env!("CARGO_MANIFEST_DIR")));
-    roots.iter().map(|r| r.join(MODEL_REL_PATH)).find(|p| p.is_file()).ok_or_else(|| FeatureError::ModelFile {
+    super::runtime::search_roots()
+        .iter().map(|r| r.join(MODEL_REL_PATH)).find(|p| p.is_file()).ok_or_else(|| FeatureError::ModelFile {
         path: PathBuf::from(MODEL_REL_PATH),
         message: "not found next to the executable, in the current directory or the source tree".into(),
     })
