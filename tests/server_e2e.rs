@@ -160,24 +160,45 @@ async fn get(c: &Client, path: &str) -> (u16, serde_json::Value) {
     (s, serde_json::from_str(&text).unwrap_or(serde_json::Value::String(text)))
 }
 
+/// The same pixels re-encoded as a JPEG without any metadata segment.
+fn without_exif(jpeg: &[u8]) -> Vec<u8> {
+    let img = image::load_from_memory(jpeg).unwrap().to_rgb8();
+    let mut out = std::io::Cursor::new(Vec::new());
+    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, 95).encode_image(&img).unwrap();
+    let out = out.into_inner();
+    assert!(!out.windows(6).any(|w| w == b"Exif\0\0"), "re-encoded JPEG still has EXIF");
+    out
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn streaming_five_frames_in_order_reusing_the_pose_prior() {
     let (srv, c) = start().await;
     let qs = queries();
+    // A phone at query 0, then at query 1: frames 0 and 2 carry their own GPS, frames 1, 3 and 4
+    // carry none, and their JPEGs have no EXIF, so the only position prior they can get is the
+    // stream's last localized pose.
+    let (q0, q1) = (&qs[0], &qs[1]);
+    let plan = [(q0, true), (q0, false), (q1, true), (q1, false), (q1, false)];
     let mut frames = Vec::new();
-    for i in 0..5 {
-        let q = &qs[i % qs.len()];
+    for (i, (q, with_gps)) in plan.iter().enumerate() {
         let mut req = convert::metadata_to_proto(q.image.clone(), &q.request).unwrap();
-        if i > 0 {
-            // Later frames: no GPS (the server reuses the last pose), no first-frame fields.
+        if !with_gps {
+            req.image = without_exif(&q.image).into();
             req.gps = None;
+        }
+        if i > 0 {
+            // Map, camera and condition only on the first frame (the demo queries share one camera).
             req.camera = None;
             req.map = None;
             req.condition = None;
         }
         frames.push(req);
     }
-    let first_localized = c.grpc(&qs[0]).await.unwrap().status == pb::Status::Localized as i32;
+    // Control: a frame of that kind alone (no GPS, no EXIF) has every reference in its "radius".
+    let mut control = frames[1].clone();
+    control.camera = convert::metadata_to_proto(q0.image.clone(), &q0.request).unwrap().camera;
+    let alone = c.grpc.clone().localize(control).await.unwrap().into_inner();
+    let all_refs = alone.retrieval.as_ref().unwrap().num_in_radius;
     let mut g = c.grpc.clone();
     let results: Vec<pb::StreamResult> = {
         use futures_util::StreamExt;
@@ -187,21 +208,16 @@ async fn streaming_five_frames_in_order_reusing_the_pose_prior() {
     assert_eq!(results.len(), 5);
     for (i, r) in results.iter().enumerate() {
         assert_eq!(r.frame as usize, i, "results out of order");
-        match r.outcome.as_ref().unwrap() {
-            pb::stream_result::Outcome::Result(res) => {
-                // With a localized previous frame, the prior is gated on its position.
-                if i > 0 && first_localized {
-                    let prev = &results[i - 1];
-                    if let Some(pb::stream_result::Outcome::Result(p)) = &prev.outcome {
-                        if p.status == pb::Status::Localized as i32 {
-                            let gate = &res.retrieval.as_ref().unwrap().gate;
-                            assert_ne!(gate, "UNGATED", "frame {i} did not get the last pose as its GPS prior");
-                        }
-                    }
-                }
-            }
+        let res = match r.outcome.as_ref().unwrap() {
+            pb::stream_result::Outcome::Result(res) => res,
             pb::stream_result::Outcome::Error(e) => panic!("frame {i}: {e:?}"),
+        };
+        assert_eq!(res.status, pb::Status::Localized as i32, "frame {i}: {res:?}");
+        let in_radius = res.retrieval.as_ref().unwrap().num_in_radius;
+        if !plan[i].1 {
+            assert!(in_radius < all_refs, "frame {i} has no position prior: {in_radius} of {all_refs} references in radius");
         }
+        eprintln!("frame {i}: gps {} → {in_radius} of {all_refs} references in radius", plan[i].1);
     }
     // A later frame that tries to change the camera gets a per-frame error; the stream goes on.
     let q = &qs[0];
