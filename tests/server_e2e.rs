@@ -137,8 +137,16 @@ async fn coverage_and_list_maps_over_http_and_grpc() {
     let (s, _) = get(&c, "/v1/maps/nope").await;
     assert_eq!(s, 404);
 
+    // Request ids: the client's is echoed, else one is made; on both listeners.
+    let r = c.http.get(format!("{}/v1/maps", c.base)).header("x-request-id", "client-id.42").send().await.unwrap();
+    assert_eq!(r.headers()["x-request-id"], "client-id.42");
+    let r = c.http.get(format!("{}/v1/maps", c.base)).header("x-request-id", "bad id with spaces").send().await.unwrap();
+    let made = r.headers()["x-request-id"].to_str().unwrap().to_string();
+    assert!(!made.is_empty() && !made.contains(' '), "{made}");
     let mut g = c.grpc.clone();
-    let maps = g.list_maps(pb::ListMapsRequest {}).await.unwrap().into_inner();
+    let resp = g.list_maps(pb::ListMapsRequest {}).await.unwrap();
+    assert!(resp.metadata().get("x-request-id").is_some(), "gRPC response without x-request-id");
+    let maps = resp.into_inner();
     assert!(maps.maps.iter().any(|m| m.id == "lund"));
     let cov = g.check_coverage(pb::CheckCoverageRequest { latitude: lat, longitude: lon, radius_m: 10.0 }).await.unwrap().into_inner();
     assert!(cov.covered && cov.map_ids.contains(&"lund".to_string()));
