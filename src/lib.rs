@@ -4,6 +4,7 @@
 //! request → `sensor` prior → `retrieval` → `matching` → `pose` → response.
 
 pub mod cli;
+pub mod draw;
 pub mod eval;
 pub mod features;
 pub mod geodesy;

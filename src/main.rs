@@ -18,6 +18,8 @@ enum Command {
     Map(sensloc::cli::map::MapCommand),
     /// Localize one image, or the demo queries against their ground truth.
     Localize(sensloc::cli::localize::LocalizeArgs),
+    /// Recall and timing tables on a queries.jsonl, with ablations, plots and comparisons.
+    Eval(sensloc::cli::eval::EvalArgs),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -26,5 +28,6 @@ fn main() -> anyhow::Result<()> {
         Command::Bench(c) => sensloc::cli::bench::run(c),
         Command::Map(c) => sensloc::cli::map::run(c),
         Command::Localize(a) => sensloc::cli::localize::run(a),
+        Command::Eval(a) => sensloc::cli::eval::run(a),
     }
 }

@@ -48,6 +48,9 @@ pub struct AblationArgs {
     /// RANSAC inlier threshold, px at a 1024-pixel long side.
     #[arg(long)]
     pub threshold_px: Option<f64>,
+    /// Retrieval gate: none, axis, gps, axis+gps (default) or gt (ground-truth covisibility).
+    #[arg(long)]
+    pub retrieval: Option<String>,
 }
 
 impl AblationArgs {
@@ -60,6 +63,8 @@ impl AblationArgs {
             top_k: self.topk,
             ungated: false,
             reproj_threshold_px: self.threshold_px,
+            retrieval: self.retrieval.as_deref().map(str::parse).transpose().map_err(|e: String| anyhow::anyhow!(e))?,
+            gt_cam_from_world: None,
         })
     }
 }
@@ -102,7 +107,8 @@ pub fn run_queries(loc: &Localizer, queries: &[Query], ablation: &AblationArgs) 
     for q in queries {
         let bytes = std::fs::read(&q.image_path)?;
         let mut meta = q.record.request.clone();
-        let opts = ablation.apply(&mut meta)?;
+        let mut opts = ablation.apply(&mut meta)?;
+        opts.gt_cam_from_world = q.gt;
         let res = loc.localize_with(&bytes, &meta, &opts).map_err(|e| anyhow::anyhow!("{}: {e}", q.record.id))?;
         let est = res.cam_from_world.and_then(|p| CamFromWorld::from_wxyz(p.rotation_wxyz, p.translation));
         rows.push(DemoRow {

@@ -1,5 +1,15 @@
-//! Evaluation on `queries.jsonl` files: parsing, pose errors, recall.
+//! Evaluation on `queries.jsonl` files: parsing, the harness, recall and the paper's tables,
+//! retrieval R@k/P@k, the ablation grid, CDF plots and a low-light degradation.
 
+pub mod ablate;
+pub mod degrade;
+pub mod metrics;
+pub mod plot;
 pub mod queries;
+pub mod report;
+pub mod retrieval;
+pub mod run;
 
+pub use metrics::{ConditionSummary, EvalReport, LineError, QueryOutcome, THRESHOLDS};
 pub use queries::{drop_sensors, pose_error, read_queries, Query, QueryRecord};
+pub use run::{evaluate, EvalOptions, EvalRun};

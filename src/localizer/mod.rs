@@ -108,6 +108,55 @@ pub struct QueryOptions {
     pub ungated: bool,
     /// RANSAC threshold (px at a 1024-pixel long side).
     pub reproj_threshold_px: Option<f64>,
+    /// Which prior gates retrieval (None: the sensor gate, or none at all when `ungated`).
+    pub retrieval: Option<RetrievalMode>,
+    /// The query's true pose; only [`RetrievalMode::Gt`] reads it.
+    pub gt_cam_from_world: Option<CamFromWorld>,
+}
+
+/// Retrieval ablations (the paper's Tables 2 and 4): which sensor prior gates the references
+/// before VLAD ranking, or the ground-truth covisibility upper bound.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum RetrievalMode {
+    /// Rank every reference image by VLAD alone.
+    #[serde(rename = "none")]
+    None,
+    /// Principal-axis gate only (heading), no radius.
+    #[serde(rename = "axis")]
+    Axis,
+    /// GPS radius only, no axis gate.
+    #[serde(rename = "gps")]
+    Gps,
+    /// Both: the system's default.
+    #[serde(rename = "axis+gps")]
+    AxisGps,
+    /// The references that see the most map points inside the query's ground-truth view.
+    #[serde(rename = "gt")]
+    Gt,
+}
+
+impl RetrievalMode {
+    pub const ALL: [RetrievalMode; 5] = [Self::None, Self::Axis, Self::Gps, Self::AxisGps, Self::Gt];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::None => "none",
+            Self::Axis => "axis",
+            Self::Gps => "gps",
+            Self::AxisGps => "axis+gps",
+            Self::Gt => "gt",
+        }
+    }
+}
+
+impl std::str::FromStr for RetrievalMode {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        Self::ALL
+            .into_iter()
+            .find(|m| m.name() == s)
+            .ok_or_else(|| format!("unknown retrieval mode '{s}'; allowed: none, axis, gps, axis+gps, gt"))
+    }
 }
 
 /// A map and what the server says about it.
@@ -357,20 +406,30 @@ impl Localizer {
     /// Stage 4: the sensor gate, VLAD ranking, top-k, and the sub-map's point ids.
     pub fn retrieve(&self, obs: &Observation, opts: &QueryOptions) -> (Vec<u32>, RetrievalInfo) {
         let map = &obs.map.map;
-        let gated = if opts.ungated {
-            retrieval::Gated { candidates: (0..map.num_images()).collect(), num_in_radius: map.num_images(), outcome: GateOutcome::Ungated }
-        } else {
-            retrieval::sensor_gate(&obs.prior, &obs.map.axes, &|xy, r| map.images_within(xy, r))
-        };
-        let query_global = vlad::encode(map.vlad_centroids(), &obs.features.descriptors);
         let top_k = opts.top_k.unwrap_or(self.cfg.top_k);
-        let chosen: Vec<usize> =
-            retrieval::rank_top_k(&query_global, &gated.candidates, |i| map.global_descriptor(i), top_k).into_iter().map(|c| c.0).collect();
+        let mode = opts.retrieval.unwrap_or(if opts.ungated { RetrievalMode::None } else { RetrievalMode::AxisGps });
+        let everything = || retrieval::Gated { candidates: (0..map.num_images()).collect(), num_in_radius: map.num_images(), outcome: GateOutcome::Ungated };
+        let gate = |prior: &SensorPrior| retrieval::sensor_gate(prior, &obs.map.axes, &|xy, r| map.images_within(xy, r));
+        let gated = match mode {
+            RetrievalMode::None | RetrievalMode::Gt => everything(),
+            RetrievalMode::AxisGps => gate(&obs.prior),
+            RetrievalMode::Gps => gate(&SensorPrior { heading_deg: None, axis_gate_deg: None, ..obs.prior.clone() }),
+            RetrievalMode::Axis => gate(&SensorPrior { position_enu: None, radius_m: None, ..obs.prior.clone() }),
+        };
+        let (chosen, gate_name): (Vec<usize>, String) = if mode == RetrievalMode::Gt {
+            let chosen = opts.gt_cam_from_world.map(|gt| gt_covisible(map, &obs.camera, &gt, top_k)).unwrap_or_default();
+            (chosen, if opts.gt_cam_from_world.is_some() { "GT_COVISIBILITY" } else { "NO_GT" }.into())
+        } else {
+            let query_global = vlad::encode(map.vlad_centroids(), &obs.features.descriptors);
+            let chosen =
+                retrieval::rank_top_k(&query_global, &gated.candidates, |i| map.global_descriptor(i), top_k).into_iter().map(|c| c.0).collect();
+            (chosen, gated.outcome.name().into())
+        };
         let submap = retrieval::sub_map(&chosen, |i| map.image_points(i), self.cfg.max_points);
         let info = RetrievalInfo {
             num_in_radius: gated.num_in_radius,
             num_gated: gated.candidates.len(),
-            gate: gated.outcome.name().into(),
+            gate: gate_name,
             fell_back: gated.outcome == GateOutcome::FellBack,
             reference_ids: chosen.iter().map(|&i| map.images()[i].name.clone()).collect(),
             num_submap_points: submap.len(),
@@ -461,6 +520,19 @@ impl Localizer {
             capture_time: req.capture_time.clone(),
         }
     }
+}
+
+/// The `k` references that see the most map points inside the query's ground-truth view
+/// (projected with the query camera), most first; references that see none are left out.
+fn gt_covisible(map: &Map, camera: &pose::Camera, gt: &CamFromWorld, k: usize) -> Vec<usize> {
+    let (w, h) = (camera.width as f64, camera.height as f64);
+    let visible = |p: u32| {
+        camera.project(&gt.transform(&map.point_position(p as usize))).is_some_and(|px| px.x >= 0.0 && px.y >= 0.0 && px.x < w && px.y < h)
+    };
+    let mut counts: Vec<(usize, usize)> =
+        (0..map.num_images()).map(|i| (i, map.image_points(i).iter().filter(|&&p| visible(p)).count())).filter(|c| c.1 > 0).collect();
+    counts.sort_by(|a, b| b.1.cmp(&a.1).then(a.0.cmp(&b.0)));
+    counts.into_iter().take(k).map(|c| c.0).collect()
 }
 
 fn lap(timing: &mut BTreeMap<String, f64>, name: &str, t: Instant) {

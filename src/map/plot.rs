@@ -1,71 +1,11 @@
 //! `map plot`: a top-down PNG of a map (x east → right, y north → up): points coloured by their
-//! RGB, camera centres with viewing directions, and a metric scale bar. Text uses a built-in 3×5
-//! pixel font, so no system fonts are needed.
+//! RGB, camera centres with viewing directions, and a metric scale bar. Text uses the built-in 3×5
+//! pixel font of `crate::draw`.
 
 use image::{Rgb, RgbImage};
 
 use super::bundle::Map;
-
-/// 3×5 glyphs, rows top to bottom, 3 bits each (MSB = left).
-fn glyph(c: char) -> Option<[u8; 5]> {
-    Some(match c {
-        '0' => [7, 5, 5, 5, 7],
-        '1' => [2, 6, 2, 2, 7],
-        '2' => [7, 1, 7, 4, 7],
-        '3' => [7, 1, 7, 1, 7],
-        '4' => [5, 5, 7, 1, 1],
-        '5' => [7, 4, 7, 1, 7],
-        '6' => [7, 4, 7, 5, 7],
-        '7' => [7, 1, 1, 1, 1],
-        '8' => [7, 5, 7, 5, 7],
-        '9' => [7, 5, 7, 1, 7],
-        'm' => [0, 0, 7, 7, 5],
-        'k' => [4, 5, 6, 5, 5],
-        'N' => [5, 7, 7, 7, 5],
-        ' ' => [0; 5],
-        '.' => [0, 0, 0, 0, 2],
-        _ => return None,
-    })
-}
-
-fn text(img: &mut RgbImage, x: i64, y: i64, s: &str, scale: i64, c: Rgb<u8>) {
-    let mut cx = x;
-    for ch in s.chars() {
-        if let Some(g) = glyph(ch) {
-            for (r, bits) in g.iter().enumerate() {
-                for b in 0..3 {
-                    if bits & (4 >> b) != 0 {
-                        rect(img, cx + b * scale, y + r as i64 * scale, scale, scale, c);
-                    }
-                }
-            }
-        }
-        cx += 4 * scale;
-    }
-}
-
-fn put(img: &mut RgbImage, x: i64, y: i64, c: Rgb<u8>) {
-    if x >= 0 && y >= 0 && (x as u32) < img.width() && (y as u32) < img.height() {
-        img.put_pixel(x as u32, y as u32, c);
-    }
-}
-
-fn rect(img: &mut RgbImage, x: i64, y: i64, w: i64, h: i64, c: Rgb<u8>) {
-    for yy in y..y + h {
-        for xx in x..x + w {
-            put(img, xx, yy, c);
-        }
-    }
-}
-
-fn line(img: &mut RgbImage, (x0, y0): (f64, f64), (x1, y1): (f64, f64), w: i64, c: Rgb<u8>) {
-    let steps = ((x1 - x0).abs().max((y1 - y0).abs()).ceil() as usize).clamp(1, 100_000);
-    for s in 0..=steps {
-        let t = s as f64 / steps as f64;
-        let (x, y) = (x0 + t * (x1 - x0), y0 + t * (y1 - y0));
-        rect(img, x.round() as i64 - w / 2, y.round() as i64 - w / 2, w, w, c);
-    }
-}
+use crate::draw::{line, rect, text};
 
 /// A "nice" scale-bar length (1, 2 or 5 × 10^k metres) near a fifth of the extent.
 fn nice_length(extent_m: f64) -> f64 {

@@ -1,0 +1,136 @@
+//! `sensloc eval`: the paper's tables on any `queries.jsonl` (recall at the pose thresholds per
+//! condition, stage timings), with ablation flags, retrieval R@k/P@k, the ablation grid, CDF
+//! plots, a low-light degradation and a side-by-side comparison with another report.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use crate::cli::localize::AblationArgs;
+use crate::eval::degrade::Degradation;
+use crate::eval::{ablate, metrics::percentile, plot, read_queries, report, retrieval, run, EvalOptions, EvalReport};
+use crate::localizer::{Localizer, LocalizerConfig};
+
+#[derive(clap::Args)]
+pub struct EvalArgs {
+    /// Map bundle folder (or a folder of bundles).
+    #[arg(long, default_value = "maps/lund")]
+    pub map: PathBuf,
+    /// The queries file (default <map>/queries/queries.jsonl).
+    #[arg(long)]
+    pub queries: Option<PathBuf>,
+    /// Write the report as JSON (schema in docs/eval.md).
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+    /// Write the CDFs of translation and rotation error per condition as PNG.
+    #[arg(long)]
+    pub plot: Option<PathBuf>,
+    #[command(flatten)]
+    pub ablation: AblationArgs,
+    /// Only retrieval: R@1/5/10/20 and P@5/10/20 (a reference within 10 m and 30° is a match).
+    #[arg(long)]
+    pub retrieval_only: bool,
+    /// Run the standard ablation grid and print one combined table.
+    #[arg(long)]
+    pub ablate: bool,
+    /// Query degradations, each a run of its own: none, dark (e.g. `none,dark` for both).
+    #[arg(long, value_delimiter = ',')]
+    pub degrade: Vec<Degradation>,
+    /// Seed of the degradation noise.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Stop at the first bad line instead of skipping it.
+    #[arg(long)]
+    pub strict: bool,
+    /// Another report (e.g. bench/colmap_baseline.py's) to print side by side, with ratios.
+    #[arg(long)]
+    pub compare: Option<PathBuf>,
+    /// Read this report instead of running the queries (for --compare / --plot).
+    #[arg(long)]
+    pub from: Option<PathBuf>,
+    /// Measure the harness against a bare loop of localizer calls, this many times each.
+    #[arg(long)]
+    pub overhead: Option<usize>,
+}
+
+pub fn run(a: EvalArgs) -> anyhow::Result<()> {
+    let queries = a.queries.clone().unwrap_or_else(|| a.map.join("queries/queries.jsonl"));
+    let o = EvalOptions { ablation: a.ablation.clone(), degrade: a.degrade.clone(), seed: a.seed, strict: a.strict, progress: true };
+    let report = match &a.from {
+        Some(p) => EvalReport::read(p)?,
+        None => {
+            let loc = Localizer::from_maps_dir(&a.map, LocalizerConfig::default())?;
+            loc.warm_up()?;
+            if a.ablate {
+                let rows = ablate::run_grid(&loc, &queries, &o)?;
+                println!("{}", report::grid_table(&rows));
+                return Ok(());
+            }
+            if a.retrieval_only {
+                let (qs, bad) = read_queries(&queries)?;
+                for b in &bad {
+                    if a.strict {
+                        anyhow::bail!("{}: {b}", queries.display());
+                    }
+                    eprintln!("{}: {b} (skipped)", queries.display());
+                }
+                let scores = retrieval::evaluate_retrieval(&loc, &qs, &o)?;
+                println!("{}", retrieval::table(&scores));
+                return Ok(());
+            }
+            let r = run::evaluate(&loc, &queries, &o)?.report;
+            if let Some(n) = a.overhead {
+                overhead(&loc, &queries, &o, n.max(1))?;
+            }
+            r
+        }
+    };
+    println!("{}", report::condition_tables(&report));
+    if let Some(p) = &a.json {
+        std::fs::write(p, serde_json::to_string_pretty(&report)?).map_err(|e| anyhow::anyhow!("writing {}: {e}", p.display()))?;
+        eprintln!("wrote {}", p.display());
+    }
+    if let Some(p) = &a.plot {
+        plot::write(&report, p)?;
+        eprintln!("wrote {}", p.display());
+    }
+    if let Some(p) = &a.compare {
+        let other = EvalReport::read(p)?;
+        let name = p.file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_else(|| "other".into());
+        println!("{}", report::compare_tables(&report, &other, "sensloc", &name));
+    }
+    Ok(())
+}
+
+/// Wall time of the whole harness (parse, read, degrade, localize, score, summarize) against a
+/// bare loop of `localize_with` over pre-loaded inputs, alternating, `n` times each.
+fn overhead(loc: &Localizer, queries: &std::path::Path, o: &EvalOptions, n: usize) -> anyhow::Result<()> {
+    let (qs, _) = read_queries(queries)?;
+    let mut inputs = Vec::new();
+    for q in &qs {
+        for d in o.degradations() {
+            if let Ok(p) = run::prepare(q, d, o) {
+                inputs.push(p);
+            }
+        }
+    }
+    let quiet = EvalOptions { progress: false, ..o.clone() };
+    let (mut harness, mut bare) = (Vec::new(), Vec::new());
+    for _ in 0..n {
+        let t = Instant::now();
+        run::evaluate(loc, queries, &quiet)?;
+        harness.push(t.elapsed().as_secs_f64() * 1e3);
+        let t = Instant::now();
+        for p in &inputs {
+            loc.localize_with(&p.image, &p.meta, &p.opts)?;
+        }
+        bare.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    let (h, b) = (percentile(&harness, 0.5), percentile(&bare, 0.5));
+    let (hmin, bmin) = (harness.iter().copied().fold(f64::INFINITY, f64::min), bare.iter().copied().fold(f64::INFINITY, f64::min));
+    println!("harness overhead over {n} alternating passes of {} queries:\n", inputs.len());
+    println!("| | harness ms | bare loop ms | overhead |");
+    println!("|---|---|---|---|");
+    println!("| median | {h:.1} | {b:.1} | {:+.2} % |", 100.0 * (h - b) / b);
+    println!("| min | {hmin:.1} | {bmin:.1} | {:+.2} % |\n", 100.0 * (hmin - bmin) / bmin);
+    Ok(())
+}

@@ -1,0 +1,123 @@
+//! `--degrade dark`: a low-light simulation of a query image, so that the demo can show day vs
+//! low light without real night images. The model, in order:
+//!
+//! 1. **Under-exposure**: linear-light intensity × 0.12 (about 3 stops), in linear sRGB.
+//! 2. **Colour cast** of sodium-vapour street light: linear R, G, B × 1.0, 0.72, 0.42.
+//! 3. **Blur** from a long exposure / wide aperture: Gaussian, σ = 1.2 px (in the original image).
+//! 4. **Sensor noise**: Gaussian shot + read noise in 8-bit sRGB, σ = √(2² + 0.6·v) levels for
+//!    value v, drawn from a PCG stream seeded with `seed` and the query id (reproducible).
+//!
+//! The result is re-encoded as PNG (lossless, no EXIF: the request must carry the camera).
+
+use image::{ImageEncoder, RgbImage};
+use rand::{Rng, SeedableRng};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub enum Degradation {
+    /// The image as it is.
+    #[serde(rename = "none")]
+    None,
+    #[serde(rename = "dark")]
+    Dark,
+}
+
+impl Degradation {
+    pub fn name(self) -> &'static str {
+        match self {
+            Degradation::None => "none",
+            Degradation::Dark => "dark",
+        }
+    }
+
+    /// The condition label of a degraded query: `day` → `day-dark`.
+    pub fn label(self, condition: &str) -> String {
+        match self {
+            Degradation::None => condition.to_string(),
+            Degradation::Dark => format!("{condition}-dark"),
+        }
+    }
+}
+
+impl std::str::FromStr for Degradation {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "none" => Ok(Self::None),
+            "dark" => Ok(Self::Dark),
+            other => Err(format!("unknown degradation '{other}'; allowed: none, dark")),
+        }
+    }
+}
+
+pub const EXPOSURE: f32 = 0.12;
+pub const CAST_RGB: [f32; 3] = [1.0, 0.72, 0.42];
+pub const BLUR_SIGMA_PX: f32 = 1.2;
+pub const READ_NOISE: f32 = 2.0;
+pub const SHOT_NOISE: f32 = 0.6;
+
+fn to_linear(v: f32) -> f32 {
+    if v <= 0.04045 {
+        v / 12.92
+    } else {
+        ((v + 0.055) / 1.055).powf(2.4)
+    }
+}
+
+fn to_srgb(v: f32) -> f32 {
+    if v <= 0.003_130_8 {
+        v * 12.92
+    } else {
+        1.055 * v.powf(1.0 / 2.4) - 0.055
+    }
+}
+
+/// 64-bit FNV-1a, so that each query gets its own noise stream.
+fn fnv1a(s: &str) -> u64 {
+    s.bytes().fold(0xcbf2_9ce4_8422_2325, |h, b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3))
+}
+
+/// Applies the low-light model to an RGB image.
+pub fn darken(img: &RgbImage, seed: u64, id: &str) -> RgbImage {
+    let lut: Vec<[f32; 3]> = (0..256)
+        .map(|v| {
+            let l = to_linear(v as f32 / 255.0) * EXPOSURE;
+            [0, 1, 2].map(|c| to_srgb(l * CAST_RGB[c]) * 255.0)
+        })
+        .collect();
+    let mut dark = image::ImageBuffer::<image::Rgb<f32>, Vec<f32>>::new(img.width(), img.height());
+    for (d, s) in dark.pixels_mut().zip(img.pixels()) {
+        *d = image::Rgb([lut[s[0] as usize][0], lut[s[1] as usize][1], lut[s[2] as usize][2]]);
+    }
+    let blurred = image::imageops::blur(&dark, BLUR_SIGMA_PX);
+    let mut rng = rand_pcg::Pcg64::seed_from_u64(seed ^ fnv1a(id));
+    let mut out = RgbImage::new(img.width(), img.height());
+    for (o, b) in out.pixels_mut().zip(blurred.pixels()) {
+        for c in 0..3 {
+            let v = b[c];
+            let sigma = (READ_NOISE * READ_NOISE + SHOT_NOISE * v.max(0.0)).sqrt();
+            o[c] = (v + sigma * gaussian(&mut rng)).round().clamp(0.0, 255.0) as u8;
+        }
+    }
+    out
+}
+
+/// A standard normal sample (Box–Muller).
+fn gaussian(rng: &mut impl Rng) -> f32 {
+    let u1: f32 = rng.random::<f32>().max(1e-7);
+    let u2: f32 = rng.random::<f32>();
+    (-2.0 * u1.ln()).sqrt() * (std::f32::consts::TAU * u2).cos()
+}
+
+/// Decodes an encoded image, degrades it, and re-encodes it as PNG.
+pub fn degrade_bytes(bytes: &[u8], how: Degradation, seed: u64, id: &str) -> Result<Vec<u8>, String> {
+    if how == Degradation::None {
+        return Ok(bytes.to_vec());
+    }
+    let img = image::load_from_memory(bytes).map_err(|e| format!("cannot decode the image to degrade it: {e}"))?.to_rgb8();
+    let out = darken(&img, seed, id);
+    let mut png = Vec::new();
+    image::codecs::png::PngEncoder::new_with_quality(&mut png, image::codecs::png::CompressionType::Fast, Default::default())
+        .write_image(out.as_raw(), out.width(), out.height(), image::ExtendedColorType::Rgb8)
+        .map_err(|e| format!("encoding the degraded image: {e}"))?;
+    Ok(png)
+}
