@@ -114,11 +114,12 @@ fn overhead(loc: &Localizer, queries: &std::path::Path, o: &EvalOptions, n: usiz
         }
     }
     let quiet = EvalOptions { progress: false, ..o.clone() };
-    let (mut harness, mut bare) = (Vec::new(), Vec::new());
+    let (mut harness, mut bare, mut inside) = (Vec::new(), Vec::new(), Vec::new());
     for _ in 0..n {
         let t = Instant::now();
-        run::evaluate(loc, queries, &quiet)?;
+        let r = run::evaluate(loc, queries, &quiet)?;
         harness.push(t.elapsed().as_secs_f64() * 1e3);
+        inside.push(100.0 * (r.wall_ms - r.localize_ms) / r.localize_ms);
         let t = Instant::now();
         for p in &inputs {
             loc.localize_with(&p.image, &p.meta, &p.opts)?;
@@ -132,5 +133,12 @@ fn overhead(loc: &Localizer, queries: &std::path::Path, o: &EvalOptions, n: usiz
     println!("|---|---|---|---|");
     println!("| median | {h:.1} | {b:.1} | {:+.2} % |", 100.0 * (h - b) / b);
     println!("| min | {hmin:.1} | {bmin:.1} | {:+.2} % |\n", 100.0 * (hmin - bmin) / bmin);
+    // The pass-to-pass comparison above carries the machine's noise; this one does not: the
+    // harness's own time (parsing, reading, scoring, summarizing) inside the same pass.
+    println!(
+        "harness's own time within a pass, relative to its localizer calls: median {:+.2} %, max {:+.2} %\n",
+        percentile(&inside, 0.5),
+        inside.iter().copied().fold(f64::NEG_INFINITY, f64::max)
+    );
     Ok(())
 }

@@ -39,6 +39,10 @@ impl EvalOptions {
 pub struct EvalRun {
     pub report: EvalReport,
     pub results: Vec<LocalizeResult>,
+    /// Wall time of the whole run, and the part spent inside `Localizer::localize_with` (ms):
+    /// their difference is the harness's own cost.
+    pub wall_ms: f64,
+    pub localize_ms: f64,
 }
 
 /// One query's input to the localizer, ready to send.
@@ -81,6 +85,8 @@ pub fn score(p: &Prepared, res: &LocalizeResult) -> QueryOutcome {
 
 /// Runs every query (× every degradation) and summarizes per condition.
 pub fn evaluate(loc: &Localizer, queries_path: &Path, o: &EvalOptions) -> anyhow::Result<EvalRun> {
+    let t_run = std::time::Instant::now();
+    let mut localize_ms = 0.0;
     let (queries, bad) = read_queries(queries_path)?;
     let mut errors: Vec<LineError> = bad.into_iter().map(|b| LineError { line: b.line, problem: b.problem }).collect();
     let fail = |e: &LineError| anyhow::anyhow!("{}: line {}: {}", queries_path.display(), e.line, e.problem);
@@ -97,7 +103,12 @@ pub fn evaluate(loc: &Localizer, queries_path: &Path, o: &EvalOptions) -> anyhow
     let (mut outcomes, mut results) = (Vec::new(), Vec::new());
     for q in &queries {
         for &d in &how {
-            let run = prepare(q, d, o).and_then(|p| loc.localize_with(&p.image, &p.meta, &p.opts).map(|r| (p, r)).map_err(|e| e.to_string()));
+            let run = prepare(q, d, o).and_then(|p| {
+                let t = std::time::Instant::now();
+                let r = loc.localize_with(&p.image, &p.meta, &p.opts);
+                localize_ms += t.elapsed().as_secs_f64() * 1e3;
+                r.map(|r| (p, r)).map_err(|e| e.to_string())
+            });
             match run {
                 Ok((p, r)) => {
                     outcomes.push(score(&p, &r));
@@ -117,5 +128,6 @@ pub fn evaluate(loc: &Localizer, queries_path: &Path, o: &EvalOptions) -> anyhow
     }
     bar.finish_and_clear();
     errors.sort_by_key(|e| e.line);
-    Ok(EvalRun { report: EvalReport::from_outcomes(outcomes, errors), results })
+    let report = EvalReport::from_outcomes(outcomes, errors);
+    Ok(EvalRun { report, results, wall_ms: t_run.elapsed().as_secs_f64() * 1e3, localize_ms })
 }
