@@ -1,10 +1,10 @@
 //! `--degrade dark`: a low-light simulation of a query image, so that the demo can show day vs
 //! low light without real night images. The model, in order:
 //!
-//! 1. **Under-exposure**: linear-light intensity × 0.12 (about 3 stops), in linear sRGB.
+//! 1. **Under-exposure**: linear-light intensity × 0.04 (about 4.6 stops), in linear sRGB.
 //! 2. **Colour cast** of sodium-vapour street light: linear R, G, B × 1.0, 0.72, 0.42.
-//! 3. **Blur** from a long exposure / wide aperture: Gaussian, σ = 1.2 px (in the original image).
-//! 4. **Sensor noise**: Gaussian shot + read noise in 8-bit sRGB, σ = √(2² + 0.6·v) levels for
+//! 3. **Blur** from a long exposure / wide aperture: Gaussian, σ = 1.5 px (in the original image).
+//! 4. **Sensor noise**: Gaussian shot + read noise in 8-bit sRGB, σ = √(3² + 0.8·v) levels for
 //!    value v, drawn from a PCG stream seeded with `seed` and the query id (reproducible).
 //!
 //! The result is re-encoded as PNG (lossless, no EXIF: the request must carry the camera).
@@ -49,11 +49,11 @@ impl std::str::FromStr for Degradation {
     }
 }
 
-pub const EXPOSURE: f32 = 0.12;
+pub const EXPOSURE: f32 = 0.04;
 pub const CAST_RGB: [f32; 3] = [1.0, 0.72, 0.42];
-pub const BLUR_SIGMA_PX: f32 = 1.2;
-pub const READ_NOISE: f32 = 2.0;
-pub const SHOT_NOISE: f32 = 0.6;
+pub const BLUR_SIGMA_PX: f32 = 1.5;
+pub const READ_NOISE: f32 = 3.0;
+pub const SHOT_NOISE: f32 = 0.8;
 
 fn to_linear(v: f32) -> f32 {
     if v <= 0.04045 {

@@ -1,6 +1,7 @@
 //! `--plot OUT.png`: cumulative distributions of the translation and rotation errors, one curve
 //! per condition, in % of the condition's queries with ground truth (a query that was not
-//! localized never enters the curve, so a curve tops out at the localized share).
+//! localized never enters the curve, so a curve tops out at the localized share). Axes: 0–1 m
+//! and 0–5°, with grey lines at the recall thresholds.
 
 use std::collections::BTreeMap;
 
@@ -14,7 +15,7 @@ const W: i64 = 560;
 const H: i64 = 420;
 const MARGIN_L: i64 = 60;
 const MARGIN_B: i64 = 50;
-const MARGIN_T: i64 = 40;
+const MARGIN_T: i64 = 56;
 const MARGIN_R: i64 = 20;
 
 /// Per condition: the scored count and the sorted (t, r) errors of the localized queries.
@@ -59,7 +60,7 @@ fn panel(img: &mut RgbImage, x0: i64, title: &str, x_max: f64, ticks: &[f64], ma
     line(img, px(0.0, 0.0), px(x_max, 0.0), 2, black);
     line(img, px(0.0, 0.0), px(0.0, 1.0), 2, black);
     text(img, x0 + (W - text_width(title, 3)) / 2, 8, title, 3, black);
-    text(img, x0 + 6, MARGIN_T - 14, "%", 2, black);
+    text(img, x0 + 10, MARGIN_T - 22, "% OF QUERIES", 2, black);
     for (c, n, errs) in series {
         let n = (*n).max(1) as f64;
         // Step function: 0 until the first error, then +1/n at each error.
@@ -86,11 +87,11 @@ pub fn render(r: &EvalReport) -> RgbImage {
     let t_marks: Vec<f64> = THRESHOLDS.iter().map(|x| x.0).collect();
     let r_marks: Vec<f64> = THRESHOLDS.iter().map(|x| x.1).collect();
     panel(&mut img, 0, "TRANSLATION ERROR (m)", 1.0, &[0.0, 0.25, 0.5, 0.75, 1.0], &t_marks, &t);
-    panel(&mut img, W, "ROTATION ERROR (DEG)", 10.0, &[0.0, 2.0, 4.0, 5.0, 6.0, 8.0, 10.0], &r_marks, &rr);
+    panel(&mut img, W, "ROTATION ERROR (DEG)", 5.0, &[0.0, 1.0, 2.0, 3.0, 4.0, 5.0], &r_marks, &rr);
     for (i, ((name, e), c)) in cs.iter().zip(&colours).enumerate() {
         let y = H + 6 + 24 * i as i64;
         rect(&mut img, MARGIN_L, y + 2, 30, 8, *c);
-        let label = format!("{name}  N={}  LOCALIZED {}", e.0, e.1.len());
+        let label = format!("{name}: {} OF {} LOCALIZED", e.1.len(), e.0);
         text(&mut img, MARGIN_L + 40, y, &label, 3, Rgb([0, 0, 0]));
     }
     img
