@@ -80,7 +80,7 @@ fn parse_line(line: &str, dir: &Path) -> Result<(QueryRecord, PathBuf, Option<Ca
         Some(g) => {
             let q = g.cam_from_world.rotation_wxyz;
             let norm = q.iter().map(|v| v * v).sum::<f64>().sqrt();
-            if !((norm - 1.0).abs() <= 1e-3) {
+            if norm.is_nan() || (norm - 1.0).abs() > 1e-3 {
                 return Err(format!("gt rotation_wxyz has norm {norm}; a unit quaternion is required"));
             }
             Some(CamFromWorld::from_wxyz(q, g.cam_from_world.translation).ok_or("gt pose is not finite")?)

@@ -34,9 +34,12 @@ pub struct RetrievalScores {
     pub ranked: BTreeMap<String, Vec<Vec<bool>>>,
 }
 
+/// (k, %) pairs.
+pub type AtK = Vec<(usize, f64)>;
+
 /// R@k: % of queries with a positive in the top k. P@k: mean % of positives in the top k
 /// (a list shorter than k counts its missing ranks as negatives).
-pub fn recall_precision(lists: &[Vec<bool>]) -> (Vec<(usize, f64)>, Vec<(usize, f64)>) {
+pub fn recall_precision(lists: &[Vec<bool>]) -> (AtK, AtK) {
     let n = lists.len().max(1) as f64;
     let r = RECALL_KS.iter().map(|&k| (k, 100.0 * lists.iter().filter(|l| l.iter().take(k).any(|&p| p)).count() as f64 / n)).collect();
     let p = PRECISION_KS
