@@ -301,3 +301,23 @@ fn plot_draws_one_curve_per_condition() {
     let [c0, c1] = [sensloc::eval::plot::PALETTE[0], sensloc::eval::plot::PALETTE[1]];
     assert!(count(c0) > 500 && count(c1) > 500, "{} {}", count(c0), count(c1));
 }
+
+#[test]
+fn the_eval_command_writes_the_report_and_the_plot() {
+    let d = tempfile::tempdir().unwrap();
+    let (json, png) = (d.path().join("r.json"), d.path().join("r.png"));
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_sensloc"))
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .args(["eval", "--map", MAP, "--queries", QUERIES, "--json"])
+        .arg(&json)
+        .arg("--plot")
+        .arg(&png)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(stdout.contains("**day**") && stdout.contains("| p90 |"), "{stdout}");
+    let r = EvalReport::read(&json).unwrap();
+    assert!(r.conditions["day"].recall["0.5m_5deg"].unwrap() >= 80.0);
+    assert!(image::open(&png).unwrap().width() > 500);
+}
