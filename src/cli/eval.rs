@@ -47,6 +47,10 @@ pub struct EvalArgs {
     /// Read this report instead of running the queries (for --compare / --plot).
     #[arg(long)]
     pub from: Option<PathBuf>,
+    /// Write the degraded queries (each --degrade) as PNGs plus a queries.jsonl into this
+    /// folder, and stop (for other tools, e.g. the COLMAP baseline).
+    #[arg(long)]
+    pub export_degraded: Option<PathBuf>,
     /// Measure the harness against a bare loop of localizer calls, this many times each.
     #[arg(long)]
     pub overhead: Option<usize>,
@@ -55,6 +59,18 @@ pub struct EvalArgs {
 pub fn run(a: EvalArgs) -> anyhow::Result<()> {
     let queries = a.queries.clone().unwrap_or_else(|| a.map.join("queries/queries.jsonl"));
     let o = EvalOptions { ablation: a.ablation.clone(), degrade: a.degrade.clone(), seed: a.seed, strict: a.strict, progress: true };
+    if let Some(dir) = &a.export_degraded {
+        let (qs, bad) = read_queries(&queries)?;
+        for b in &bad {
+            eprintln!("{}: {b} (skipped)", queries.display());
+        }
+        for d in o.degradations() {
+            let sub = if o.degradations().len() > 1 { dir.join(d.name()) } else { dir.clone() };
+            let n = crate::eval::degrade::export(&qs, d, a.seed, &sub)?;
+            eprintln!("wrote {n} {} queries to {}", d.name(), sub.join("queries.jsonl").display());
+        }
+        return Ok(());
+    }
     let report = match &a.from {
         Some(p) => EvalReport::read(p)?,
         None => {

@@ -121,3 +121,24 @@ pub fn degrade_bytes(bytes: &[u8], how: Degradation, seed: u64, id: &str) -> Res
         .map_err(|e| format!("encoding the degraded image: {e}"))?;
     Ok(png)
 }
+
+/// Writes degraded copies of every query as `DIR/<n>.png` with a `DIR/queries.jsonl` that
+/// points at them (condition relabelled, request and gt unchanged), so that other tools (e.g.
+/// `bench/colmap_baseline.py`) see exactly the same images. Returns the number written.
+pub fn export(queries: &[super::Query], how: Degradation, seed: u64, dir: &std::path::Path) -> anyhow::Result<usize> {
+    std::fs::create_dir_all(dir).map_err(|e| anyhow::anyhow!("creating {}: {e}", dir.display()))?;
+    let mut lines = String::new();
+    for (i, q) in queries.iter().enumerate() {
+        let raw = std::fs::read(&q.image_path).map_err(|e| anyhow::anyhow!("line {}: reading {}: {e}", q.line, q.image_path.display()))?;
+        let png = degrade_bytes(&raw, how, seed, &q.record.id).map_err(|e| anyhow::anyhow!("line {}: {e}", q.line))?;
+        let name = format!("{:04}.png", i + 1);
+        std::fs::write(dir.join(&name), png).map_err(|e| anyhow::anyhow!("writing {}: {e}", dir.join(&name).display()))?;
+        let mut rec = q.record.clone();
+        rec.image = name;
+        rec.condition = how.label(&q.record.condition);
+        lines.push_str(&serde_json::to_string(&rec)?);
+        lines.push('\n');
+    }
+    std::fs::write(dir.join("queries.jsonl"), lines)?;
+    Ok(queries.len())
+}
