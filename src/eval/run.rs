@@ -98,7 +98,7 @@ pub fn evaluate(loc: &Localizer, queries_path: &Path, o: &EvalOptions) -> anyhow
     let how = o.degradations();
     let bar = if o.progress { indicatif::ProgressBar::new((queries.len() * how.len()) as u64) } else { indicatif::ProgressBar::hidden() };
     for e in &errors {
-        bar.println(format!("{}: line {}: {} (skipped)", queries_path.display(), e.line, e.problem));
+        bar.suspend(|| eprintln!("{}: line {}: {} (skipped)", queries_path.display(), e.line, e.problem));
     }
     let (mut outcomes, mut results) = (Vec::new(), Vec::new());
     for q in &queries {
@@ -119,7 +119,8 @@ pub fn evaluate(loc: &Localizer, queries_path: &Path, o: &EvalOptions) -> anyhow
                     if o.strict {
                         return Err(fail(&e));
                     }
-                    bar.println(format!("{}: line {}: {} (skipped)", queries_path.display(), e.line, e.problem));
+                    // suspend, not println: println is silent when stderr is not a terminal.
+                    bar.suspend(|| eprintln!("{}: line {}: {} (skipped)", queries_path.display(), e.line, e.problem));
                     errors.push(e);
                 }
             }
