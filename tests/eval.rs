@@ -321,3 +321,20 @@ fn the_eval_command_writes_the_report_and_the_plot() {
     assert!(r.conditions["day"].recall["0.5m_5deg"].unwrap() >= 80.0);
     assert!(image::open(&png).unwrap().width() > 500);
 }
+
+#[test]
+fn compare_prints_both_sides_and_ratios() {
+    let a = EvalReport::from_outcomes(vec![outcome("day", "LOCALIZED", Some(0.2), Some(1.0), true)], vec![]);
+    let b = EvalReport::from_outcomes(
+        vec![outcome("day", "LOCALIZED", Some(0.1), Some(1.0), true), outcome("day", "NOT_LOCALIZED", None, None, true)],
+        vec![],
+    );
+    let t = sensloc::eval::report::compare_tables(&a, &b, "sensloc", "colmap");
+    assert!(t.contains("| metric | sensloc | colmap | ratio |"), "{t}");
+    assert!(t.contains("| recall 0.25 m, 2° (%) | 100.0 | 50.0 | 2.00 |"), "{t}");
+    assert!(t.contains("| median t (m) | 0.200 | 0.100 | 2.00 |"), "{t}");
+    // A condition only one side has shows dashes, not a division by zero.
+    let c = EvalReport::from_outcomes(vec![outcome("night", "LOCALIZED", Some(0.2), Some(1.0), true)], vec![]);
+    let t = sensloc::eval::report::compare_tables(&a, &c, "a", "c");
+    assert!(t.contains("**night**") && t.contains("| n | - | 1 | - |"), "{t}");
+}
