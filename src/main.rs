@@ -20,6 +20,8 @@ enum Command {
     Serve(sensloc::cli::serve::ServeArgs),
     /// Localize one image, or the demo queries against their ground truth.
     Localize(sensloc::cli::localize::LocalizeArgs),
+    /// Recall and timing tables on a queries.jsonl, with ablations, plots and comparisons.
+    Eval(sensloc::cli::eval::EvalArgs),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -29,5 +31,6 @@ fn main() -> anyhow::Result<()> {
         Command::Map(c) => sensloc::cli::map::run(c),
         Command::Serve(a) => sensloc::cli::serve::run(a),
         Command::Localize(a) => sensloc::cli::localize::run(a),
+        Command::Eval(a) => sensloc::cli::eval::run(a),
     }
 }
