@@ -25,7 +25,7 @@ if [ "${1:-}" = "--gpu" ]; then
   echo "onnxruntime-gpu ${ORT_VERSION}: export ORT_DYLIB_PATH=$PWD/third_party/onnxruntime-gpu/libonnxruntime.so"
 fi
 if [ "${1:-}" = "--dev" ]; then
-  .venv/bin/pip install -q --disable-pip-version-check "onnx==1.20.1" \
+  .venv/bin/pip install -q --disable-pip-version-check "onnx==1.20.1" "pillow==12.0.0" \
     -r ../shared/bench/pnp/requirements.txt 2>/dev/null \
   || .venv/bin/pip install -q --disable-pip-version-check "onnx==1.20.1"
 fi
