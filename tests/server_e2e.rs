@@ -398,11 +398,14 @@ async fn metrics_expose_the_listed_series_after_traffic() {
     ] {
         assert!(text.contains(series), "missing {series} in\n{text}");
     }
-    // The batch-size histogram needs the localizer to report its feature-queue batches; today's
-    // `Localizer` starts its queue without an observer, so say so instead of inventing a value.
-    if !text.contains("sensloc_batch_size_bucket") {
-        eprintln!("note: sensloc_batch_size has no samples: the Localizer does not report feature-queue batches yet");
-    }
+    // Every localization above ran the network in some batch of ≥ 1 frame.
+    let batches: f64 = text
+        .lines()
+        .find(|l| l.starts_with("sensloc_batch_size_count{stage=\"features\"}"))
+        .and_then(|l| l.rsplit(' ').next())
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(0.0);
+    assert!(batches >= 1.0, "no feature-network batches in\n{text}");
     srv.shutdown().await;
 }
 

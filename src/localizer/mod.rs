@@ -12,6 +12,8 @@ pub mod result;
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
 use std::time::Instant;
 
 use nalgebra::{Rotation3, Vector2, Vector3};
@@ -219,6 +221,27 @@ pub struct Localizer {
     maps: Vec<LoadedMap>,
     queue: FeatureQueue,
     cfg: LocalizerConfig,
+    batches: Arc<BatchSizes>,
+}
+
+/// Counts of feature-network runs by batch size (index = frames per run), for metrics.
+pub struct BatchSizes {
+    counts: [AtomicU64; MAX_COUNTED_BATCH + 1],
+}
+
+impl Default for BatchSizes {
+    fn default() -> Self {
+        Self { counts: std::array::from_fn(|_| AtomicU64::new(0)) }
+    }
+}
+
+/// Larger batches are counted in the last slot.
+pub const MAX_COUNTED_BATCH: usize = 32;
+
+impl features::QueueObserver for BatchSizes {
+    fn batch(&self, info: &features::BatchInfo) {
+        self.counts[info.request_ids.len().min(MAX_COUNTED_BATCH)].fetch_add(1, Ordering::Relaxed);
+    }
 }
 
 impl Localizer {
@@ -251,15 +274,17 @@ impl Localizer {
                 anyhow::bail!("map '{}' was built with feature model {built}, but {} is {served}; rebuild the map", m.map.id(), model.display());
             }
         }
-        let queue = FeatureQueue::start(
+        let batches = Arc::new(BatchSizes::default());
+        let queue = FeatureQueue::start_with_observer(
             xfeat,
             QueueConfig {
                 max_batch: cfg.max_batch,
                 max_wait: std::time::Duration::from_secs_f64(cfg.max_wait_ms / 1000.0),
                 capacity: cfg.queue_capacity,
             },
+            batches.clone(),
         )?;
-        Ok(Self { maps, queue, cfg })
+        Ok(Self { maps, queue, cfg, batches })
     }
 
     /// Loads every bundle (a folder with `manifest.json`) at or below `dir`.
@@ -277,6 +302,11 @@ impl Localizer {
 
     pub fn queue(&self) -> &FeatureQueue {
         &self.queue
+    }
+
+    /// Session runs so far by batch size: element i counts runs of i frames.
+    pub fn batch_size_counts(&self) -> Vec<u64> {
+        self.batches.counts.iter().map(|c| c.load(Ordering::Relaxed)).collect()
     }
 
     pub fn maps(&self) -> Vec<MapSummary> {

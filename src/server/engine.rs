@@ -44,6 +44,10 @@ pub trait Engine: Send + Sync + 'static {
     fn queue_depth(&self) -> Option<usize> {
         None
     }
+    /// Feature-network runs so far by batch size (element i: runs of i frames), when batched.
+    fn batch_size_counts(&self) -> Option<Vec<u64>> {
+        None
+    }
 }
 
 
@@ -81,6 +85,9 @@ impl Engine for crate::localizer::Localizer {
     }
     fn queue_depth(&self) -> Option<usize> {
         Some(self.queue().in_flight())
+    }
+    fn batch_size_counts(&self) -> Option<Vec<u64>> {
+        Some(crate::localizer::Localizer::batch_size_counts(self))
     }
 }
 

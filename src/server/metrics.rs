@@ -23,6 +23,8 @@ pub struct Metrics {
     /// The localizer's own feature-queue depth, when it reports one.
     pub queue_depth: IntGauge,
     pub batch_size: HistogramVec,
+    /// Cumulative batch counts already observed (see `observe_batch_counts`).
+    batch_counts_seen: std::sync::Mutex<Vec<u64>>,
     pub ready: IntGauge,
     pub maps_loaded: IntGauge,
 }
@@ -89,6 +91,7 @@ impl Metrics {
             in_flight,
             queue_depth,
             batch_size,
+            batch_counts_seen: Default::default(),
             ready,
             maps_loaded,
         })
@@ -97,6 +100,21 @@ impl Metrics {
     pub fn observe_request(&self, protocol: &str, route: &str, code: &str, seconds: f64) {
         self.requests.with_label_values(&[protocol, route, code]).inc();
         self.request_seconds.with_label_values(&[protocol, route]).observe(seconds);
+    }
+
+    /// Feeds the batch-size histogram from cumulative counts (element i: runs of i frames),
+    /// observing only what is new since the previous call.
+    pub fn observe_batch_counts(&self, stage: &str, counts: &[u64]) {
+        let mut seen = self.batch_counts_seen.lock().unwrap_or_else(|p| p.into_inner());
+        let len = counts.len().max(seen.len());
+        seen.resize(len, 0);
+        let h = self.batch_size.with_label_values(&[stage]);
+        for (size, (&now, before)) in counts.iter().zip(seen.iter_mut()).enumerate() {
+            for _ in *before..now {
+                h.observe(size as f64);
+            }
+            *before = now.max(*before);
+        }
     }
 
     /// Records one finished localization; `wall_s` is the server-side wall time of the request.

@@ -244,6 +244,9 @@ impl Core {
             if let Some(d) = e.queue_depth() {
                 self.metrics.queue_depth.set(d as i64);
             }
+            if let Some(counts) = e.batch_size_counts() {
+                self.metrics.observe_batch_counts("features", &counts);
+            }
         }
     }
 }
