@@ -48,16 +48,12 @@ pub fn run(a: CalibrateArgs) -> anyhow::Result<()> {
         for (ti, &tau) in a.tau.iter().enumerate() {
             let mut mc = base.matcher;
             mc.dual_softmax.temperature = tau;
-            // The loosest θ holds every pair the others keep; count per θ from its confidences.
-            let mut desc = Vec::new();
-            obs.map().gather_descriptors(&submap, &mut desc);
-            let pts = crate::matching::PointDescriptors::from_f32(&desc)?;
-            let res = crate::matching::match_descriptors(&obs.features.descriptors, &pts, &mc.dual_softmax, 0.0)?;
-            let (p2, p3) = locs[2].correspond(&obs, &submap, &mc, 0.0)?;
-            for (m, (p, x)) in res.matches.iter().zip(p2.iter().zip(&p3)) {
-                peak[ti].push(m.confidence);
+            // θ = 0 keeps every mutual pair; count each θ from the confidences.
+            let (p2, p3, conf) = locs[2].correspond(&obs, &submap, &mc, 0.0)?;
+            for (&c, (p, x)) in conf.iter().zip(p2.iter().zip(&p3)) {
+                peak[ti].push(c);
                 for (hi, &th) in a.theta.iter().enumerate() {
-                    if m.confidence >= th {
+                    if c >= th {
                         grid[ti][hi].0 += 1;
                         grid[ti][hi].1 += close(p, x) as usize;
                     }
@@ -66,7 +62,7 @@ pub fn run(a: CalibrateArgs) -> anyhow::Result<()> {
         }
         let theta = base.matcher.threshold;
         for (mi, loc) in locs.iter().enumerate() {
-            let (p2, p3) = loc.correspond(&obs, &submap, &base.matcher, theta)?;
+            let (p2, p3, _) = loc.correspond(&obs, &submap, &base.matcher, theta)?;
             for (p, x) in p2.iter().zip(&p3) {
                 if let Some(t) = truth(x) {
                     if (t - p).norm() < 24.0 {

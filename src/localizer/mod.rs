@@ -352,7 +352,7 @@ impl Localizer {
         // 5. Direct 2D-3D matching: dual-softmax + MNN over the sub-map, then sub-pixel refinement.
         let t = Instant::now();
         let theta = opts.theta.unwrap_or_else(|| self.cfg.matcher.threshold_for(obs.req.is_night(), obs.brightness));
-        let (p2, p3) = self.correspond(&obs, &submap, &self.cfg.matcher, theta)?;
+        let (p2, p3, _) = self.correspond(&obs, &submap, &self.cfg.matcher, theta)?;
         lap(&mut obs.timing, "matching", t);
         result.inliers.num_matches = p2.len();
 
@@ -467,14 +467,15 @@ impl Localizer {
         (submap, info)
     }
 
-    /// Stage 5: 2D-3D correspondences (refined pixels in the upright image, world points).
+    /// Stage 5: 2D-3D correspondences (refined pixels in the upright image, world points, and
+    /// each match's dual-softmax confidence).
     pub fn correspond(
         &self,
         obs: &Observation,
         submap: &[u32],
         matcher: &MatcherConfig,
         theta: f32,
-    ) -> Result<(Vec<Vector2<f64>>, Vec<Vector3<f64>>), LocalizeError> {
+    ) -> Result<(Vec<Vector2<f64>>, Vec<Vector3<f64>>, Vec<f32>), LocalizeError> {
         let (map, f) = (&obs.map.map, &obs.features);
         let mut desc = Vec::new();
         map.gather_descriptors(submap, &mut desc);
@@ -494,7 +495,7 @@ impl Localizer {
             p2.push(Vector2::new(net[0] * f.scale_x, net[1] * f.scale_y));
         }
         let p3 = res.matches.iter().map(|m| map.point_position(submap[m.point as usize] as usize)).collect();
-        Ok((p2, p3))
+        Ok((p2, p3, res.matches.iter().map(|m| m.confidence).collect()))
     }
 
     /// The request's map: by id, else the one whose coverage holds the GPS fix, else the only one.
