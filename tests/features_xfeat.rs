@@ -50,15 +50,20 @@ fn max_abs(a: &[f32], b: &[f32]) -> f32 {
 #[test]
 fn batch_of_four_equals_four_single_runs() {
     let mut net = model();
+    // Default config: 2 intra-op threads, so a CPU batch runs as 2 single-thread shards.
+    assert_eq!(net.shard_sessions(), 2);
     let xs: Vec<NetInput> = (2..6).map(|i| preprocess(&lund(i), 640)).collect();
-    let refs: Vec<&NetInput> = xs.iter().collect();
-    let batched = net.run(&refs).unwrap();
-    assert_eq!(batched.len(), 4);
-    for (x, b) in xs.iter().zip(&batched) {
-        let s = net.run(&[x]).unwrap().remove(0);
-        assert!(max_abs(&s.descriptors, &b.descriptors) <= 1e-4);
-        assert!(max_abs(&s.heatmap, &b.heatmap) <= 1e-4);
-        assert!(max_abs(&s.reliability, &b.reliability) <= 1e-4);
+    // 4 splits evenly over the shards, 3 does not (2 + 1): both must keep the order.
+    for n in [4, 3] {
+        let refs: Vec<&NetInput> = xs[..n].iter().collect();
+        let batched = net.run(&refs).unwrap();
+        assert_eq!(batched.len(), n);
+        for (x, b) in xs.iter().zip(&batched) {
+            let s = net.run(&[x]).unwrap().remove(0);
+            assert!(max_abs(&s.descriptors, &b.descriptors) <= 1e-4);
+            assert!(max_abs(&s.heatmap, &b.heatmap) <= 1e-4);
+            assert!(max_abs(&s.reliability, &b.reliability) <= 1e-4);
+        }
     }
 }
 

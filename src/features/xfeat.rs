@@ -19,15 +19,27 @@ const KPT_CHANNELS: usize = CELL * CELL + 1;
 /// Path of the project-owned model, relative to the repository root.
 pub const MODEL_REL_PATH: &str = "models/xfeat/xfeat_dynamic.onnx";
 
-/// Owns one ONNX Runtime session of XFeat.
+/// Owns the ONNX Runtime sessions of XFeat.
+///
+/// On CPU, one image is run by the `intra_threads`-thread session (lowest latency), but a batch
+/// is split across `intra_threads` single-thread sessions run side by side (data parallelism):
+/// XFeat's small convolutions scale poorly inside one run (640x480: 1 thread ≈ 1.3-1.7x the
+/// 2-thread time, not 2x), and one big batched run only adds cache traffic, so the shards are
+/// what makes batch throughput exceed batch-1 throughput on a CPU. On CUDA a batch is one run.
 pub struct XFeat {
-    session: Session,
+    main: Worker,
+    /// Single-thread CPU sessions for the shards of a batch; empty on CUDA or with 1 thread.
+    shards: Vec<Worker>,
     path: PathBuf,
     cfg: RuntimeConfig,
-    /// Reused batch buffer (batches > 1 must be contiguous NCHW).
-    staging: Vec<f32>,
     last: RunTiming,
     target: ExecutionTarget,
+}
+
+/// One session and its reused batch buffer (batches > 1 must be contiguous NCHW).
+struct Worker {
+    session: Session,
+    staging: Vec<f32>,
 }
 
 /// Where the time of the last `run` went.
@@ -46,15 +58,21 @@ impl XFeat {
         let bytes = std::fs::read(&path).map_err(|e| FeatureError::ModelFile { path: path.clone(), message: e.to_string() })?;
         let (mut builder, target) = session_builder(cfg)?;
         let session = builder.commit_from_memory(&bytes)?;
-        let has_in = session.inputs().iter().any(|o| o.name() == IN_IMAGE);
-        let outs: Vec<&str> = session.outputs().iter().map(|o| o.name()).collect();
-        if !has_in || ![OUT_DESC, OUT_KPTS, OUT_REL].iter().all(|n| outs.contains(n)) {
-            return Err(FeatureError::ModelShape {
-                path,
-                message: format!("expected input `{IN_IMAGE}` and outputs `{OUT_DESC}`, `{OUT_KPTS}`, `{OUT_REL}`; found outputs {outs:?}"),
-            });
+        check_signature(&session, &path)?;
+        let threads = match cfg.intra_threads {
+            0 => std::thread::available_parallelism().map_or(1, |n| n.get()),
+            t => t,
+        };
+        let mut shards = Vec::new();
+        if target == ExecutionTarget::Cpu && threads > 1 {
+            let one = RuntimeConfig { intra_threads: 1, ..cfg.clone() };
+            for _ in 0..threads {
+                let session = session_builder(&one)?.0.commit_from_memory(&bytes)?;
+                shards.push(Worker { session, staging: Vec::new() });
+            }
         }
-        Ok(XFeat { session, path, cfg: cfg.clone(), staging: Vec::new(), last: RunTiming::default(), target })
+        let main = Worker { session, staging: Vec::new() };
+        Ok(XFeat { main, shards, path, cfg: cfg.clone(), last: RunTiming::default(), target })
     }
 
     /// Loads the project model found by [`default_model_path`].
@@ -75,24 +93,64 @@ impl XFeat {
         self.target
     }
 
+    /// How many single-thread sessions a CPU batch is split over (0: batches run in one session).
+    pub fn shard_sessions(&self) -> usize {
+        self.shards.len()
+    }
+
     /// Timing of the last successful `run`.
     pub fn last_timing(&self) -> RunTiming {
         self.last
     }
 
-    /// Runs a batch of same-size inputs in ONE session run. An empty batch returns no features.
+    /// Runs a batch of same-size inputs: one session run, or on CPU one run per shard with the
+    /// shards side by side. An empty batch returns no features.
     pub fn run(&mut self, batch: &[&NetInput]) -> Result<Vec<DenseFeatures>, FeatureError> {
         let Some(first) = batch.first() else { return Ok(Vec::new()) };
-        let (w, h) = (first.width as usize, first.height as usize);
         for (k, x) in batch.iter().enumerate() {
             x.validate()?;
-            if (x.width as usize, x.height as usize) != (w, h) {
+            if (x.width, x.height) != (first.width, first.height) {
                 return Err(FeatureError::BadInput(format!(
-                    "batch item {k} is {}x{} but item 0 is {w}x{h}; a batch must share one size",
-                    x.width, x.height
+                    "batch item {k} is {}x{} but item 0 is {}x{}; a batch must share one size",
+                    x.width, x.height, first.width, first.height
                 )));
             }
         }
+        if batch.len() == 1 || self.shards.is_empty() {
+            let (feats, timing) = self.main.run(batch)?;
+            self.last = timing;
+            return Ok(feats);
+        }
+        let per = batch.len().div_ceil(self.shards.len());
+        let results: Vec<_> = std::thread::scope(|scope| {
+            let jobs: Vec<_> = self
+                .shards
+                .iter_mut()
+                .zip(batch.chunks(per))
+                .map(|(worker, part)| scope.spawn(move || worker.run(part)))
+                .collect();
+            jobs.into_iter()
+                .map(|j| j.join().unwrap_or_else(|_| Err(FeatureError::Ort("a shard's inference thread panicked".into()))))
+                .collect()
+        });
+        let mut feats = Vec::with_capacity(batch.len());
+        let mut timing = RunTiming::default();
+        for r in results {
+            let (f, t) = r?;
+            feats.extend(f);
+            timing.session_ms = timing.session_ms.max(t.session_ms);
+            timing.decode_ms = timing.decode_ms.max(t.decode_ms);
+        }
+        self.last = timing;
+        Ok(feats)
+    }
+}
+
+impl Worker {
+    /// Runs a validated batch of same-size inputs in ONE session run.
+    fn run(&mut self, batch: &[&NetInput]) -> Result<(Vec<DenseFeatures>, RunTiming), FeatureError> {
+        let Some(first) = batch.first() else { return Ok((Vec::new(), RunTiming::default())) };
+        let (w, h) = (first.width as usize, first.height as usize);
         let n = batch.len();
         let shape = [n as i64, 3, h as i64, w as i64];
         let input = if n == 1 {
@@ -134,8 +192,8 @@ impl XFeat {
                 scale_y: x.scale_y,
             })
             .collect();
-        self.last = RunTiming { session_ms: (t1 - t0).as_secs_f64() * 1e3, decode_ms: t1.elapsed().as_secs_f64() * 1e3 };
-        Ok(feats)
+        let timing = RunTiming { session_ms: (t1 - t0).as_secs_f64() * 1e3, decode_ms: t1.elapsed().as_secs_f64() * 1e3 };
+        Ok((feats, timing))
     }
 }
 
@@ -194,6 +252,19 @@ fn heatmap_from_logits(logits: &[f32], cw: usize, ch: usize) -> Vec<f32> {
         }
     }
     heat
+}
+
+/// Checks the session has XFeat's input and outputs.
+fn check_signature(session: &Session, path: &Path) -> Result<(), FeatureError> {
+    let has_in = session.inputs().iter().any(|o| o.name() == IN_IMAGE);
+    let outs: Vec<&str> = session.outputs().iter().map(|o| o.name()).collect();
+    if !has_in || ![OUT_DESC, OUT_KPTS, OUT_REL].iter().all(|n| outs.contains(n)) {
+        return Err(FeatureError::ModelShape {
+            path: path.to_path_buf(),
+            message: format!("expected input `{IN_IMAGE}` and outputs `{OUT_DESC}`, `{OUT_KPTS}`, `{OUT_REL}`; found outputs {outs:?}"),
+        });
+    }
+    Ok(())
 }
 
 /// Finds `models/xfeat/xfeat_dynamic.onnx` next to the executable (or its ancestors), in the
