@@ -22,6 +22,8 @@ enum Command {
     Localize(sensloc::cli::localize::LocalizeArgs),
     /// Recall and timing tables on a queries.jsonl, with ablations, plots and comparisons.
     Eval(sensloc::cli::eval::EvalArgs),
+    /// GET a health URL (default http://127.0.0.1:8080/healthz); exit 0 on 2xx. For container HEALTHCHECKs.
+    Healthcheck(sensloc::cli::healthcheck::HealthcheckArgs),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -32,5 +34,6 @@ fn main() -> anyhow::Result<()> {
         Command::Serve(a) => sensloc::cli::serve::run(a),
         Command::Localize(a) => sensloc::cli::localize::run(a),
         Command::Eval(a) => sensloc::cli::eval::run(a),
+        Command::Healthcheck(a) => sensloc::cli::healthcheck::run(a),
     }
 }

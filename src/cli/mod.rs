@@ -3,6 +3,7 @@
 pub mod bench;
 pub mod calibrate;
 pub mod eval;
+pub mod healthcheck;
 pub mod localize;
 pub mod map;
 pub mod serve;
