@@ -57,6 +57,8 @@ spec:
               done
               [ "$n" -gt 0 ] || { echo "no map bundle (manifest.json) below /maps after sync" >&2; exit 1; }
               echo "verified $n map bundle(s)"
+          # `map inspect` holds one bundle at a time: measured max RSS 104 MiB for a 94 MiB bundle,
+          # 9 MiB for the demo map, so the limit must be ≥ 1.2 × the largest bundle + 20 MiB.
           resources:
             requests:
               cpu: 250m

@@ -18,3 +18,10 @@ spec:
         - name: maps
           emptyDir:
             sizeLimit: 4Gi
+      initContainers:
+        - name: maps-verify
+          # ≥ 1.2 × the largest bundle (1 GiB) + 20 MiB; init containers do not add to the pod's
+          # request beyond the server's own.
+          resources:
+            limits:
+              memory: 1536Mi
