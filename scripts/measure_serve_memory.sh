@@ -3,7 +3,8 @@
 # after ROUNDS rounds of the demo queries sent CONCURRENCY at a time over HTTP multipart.
 # The figures size the Kubernetes requests/limits (deploy/README.md, "Memory").
 #   bash scripts/measure_serve_memory.sh [MAPS_DIR] [ROUNDS] [CONCURRENCY]
-# Env: SENSLOC_BIN (default target/release/sensloc), PORT (default 18080), QUERIES (queries.jsonl).
+# Env: SENSLOC_BIN (default target/release/sensloc), PORT (default 18080), QUERIES (queries.jsonl),
+#      SERVE_ARGS (extra `sensloc serve` flags, e.g. "--max-in-flight 8").
 set -euo pipefail
 cd "$(dirname "$0")/.."
 MAPS=${1:-maps/lund}
@@ -16,7 +17,8 @@ command -v curl >/dev/null && command -v jq >/dev/null || { echo "needs curl and
 [ -x "$BIN" ] || { echo "no executable $BIN (cargo build --release --locked)" >&2; exit 2; }
 
 log=$(mktemp); tmp=$(mktemp -d)
-"$BIN" serve --maps "$MAPS" --http-addr "127.0.0.1:$PORT" --grpc-addr "127.0.0.1:$((PORT + 1))" >"$log" 2>&1 &
+# shellcheck disable=SC2086
+"$BIN" serve --maps "$MAPS" ${SERVE_ARGS:-} --http-addr "127.0.0.1:$PORT" --grpc-addr "127.0.0.1:$((PORT + 1))" >"$log" 2>&1 &
 pid=$!
 trap 'kill "$pid" 2>/dev/null || true; wait "$pid" 2>/dev/null || true; rm -rf "$log" "$tmp"' EXIT
 status_kib() { awk -v k="$1:" '$1 == k {print $2}' "/proc/$pid/status"; }
@@ -47,6 +49,6 @@ done
 while [ "$(jobs -rp | wc -l)" -gt 1 ]; do sleep 0.05; done
 after_rss=$(status_kib VmRSS); after_hwm=$(status_kib VmHWM)
 maps_kib=$(du -sk "$MAPS" | awk '{print $1}')
-echo "maps=$MAPS (on disk ${maps_kib} KiB) rounds=$ROUNDS concurrency=$CONC requests=$(wc -l <"$codes") codes: $(sort "$codes" | uniq -c | awk '{printf "%s×%s ", $2, $1}')"
+echo "maps=$MAPS (on disk ${maps_kib} KiB) serve_args=[${SERVE_ARGS:-}] rounds=$ROUNDS concurrency=$CONC requests=$(wc -l <"$codes") codes: $(sort "$codes" | uniq -c | awk '{printf "%s×%s ", $2, $1}')"
 echo "after warm-up:   VmRSS=${ready_rss} KiB VmHWM=${ready_hwm} KiB"
 echo "after queries:   VmRSS=${after_rss} KiB VmHWM=${after_hwm} KiB"

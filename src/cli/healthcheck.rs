@@ -29,9 +29,18 @@ pub struct HealthcheckArgs {
 }
 
 pub fn run(args: HealthcheckArgs) -> anyhow::Result<()> {
-    let status = check(&args.url, args.timeout_s)?;
-    println!("healthy: HTTP {status}");
-    Ok(())
+    match check(&args.url, args.timeout_s) {
+        Ok(status) => {
+            println!("healthy: HTTP {status}");
+            Ok(())
+        }
+        Err(e) => {
+            // One line and exit 1, without anyhow's backtrace: Docker keeps the check's output
+            // in `docker inspect`, where a stack trace would only bury the reason.
+            eprintln!("unhealthy: {e}");
+            std::process::exit(1)
+        }
+    }
 }
 
 /// GETs `url`; Ok(status) on a 2xx answer within `timeout_s`.
