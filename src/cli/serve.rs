@@ -1,5 +1,7 @@
 //! `sensloc serve`: load every map bundle below `--maps`, warm up, serve HTTP and gRPC until
 //! SIGTERM/SIGINT, then drain in-flight requests (bounded by `--drain-timeout-s`) and exit 0.
+//! SIGHUP reloads the maps (as `POST /v1/admin/maps/reload` does): the new set is loaded and
+//! checked beside the serving one and swapped in only if every bundle passes.
 
 use std::time::Duration;
 
@@ -35,6 +37,13 @@ async fn serve(cfg: ServerConfig) -> anyhow::Result<()> {
     } else {
         tracing::warn!("no --api-keys-file: authentication is off");
     }
+    if cfg.admin_keys.is_enabled() {
+        tracing::info!(keys = ?cfg.admin_keys.names(), "admin API on /v1/admin (admin keys)");
+    } else {
+        tracing::info!("no --admin-keys-file: the admin API is disabled (reload maps with SIGHUP)");
+    }
+    // Before loading, so that a SIGHUP during start-up does not kill the process (its default).
+    let mut hangup = reload_signal();
     let loader = localizer_loader(&cfg);
     let srv = server::start(cfg, loader).await?;
     // One machine-readable line per milestone on stdout, for scripts and tests.
@@ -55,7 +64,20 @@ async fn serve(cfg: ServerConfig) -> anyhow::Result<()> {
             return Ok(());
         }
     }
-    let s = signal.await;
+    let s = loop {
+        tokio::select! {
+            s = &mut signal => break s,
+            Some(()) = hangup.recv() => {
+                match srv.core.reload_maps().await {
+                    Ok(r) => println!("sensloc reloaded generation={}", r.generation),
+                    Err(e) => {
+                        tracing::error!(error = %e.message, "SIGHUP reload failed");
+                        println!("sensloc reload failed");
+                    }
+                }
+            }
+        }
+    };
     tracing::info!(signal = s, "draining");
     let report = srv.shutdown().await;
     if report.drained {
@@ -66,6 +88,29 @@ async fn serve(cfg: ServerConfig) -> anyhow::Result<()> {
         println!("sensloc stopped drained=false");
         anyhow::bail!("drain timeout: some requests were cut off after {:.1} s", report.seconds)
     }
+}
+
+/// One item per SIGHUP; never yields where there is no SIGHUP.
+fn reload_signal() -> tokio::sync::mpsc::Receiver<()> {
+    let (tx, rx) = tokio::sync::mpsc::channel(1);
+    #[cfg(unix)]
+    {
+        use tokio::signal::unix::{signal, SignalKind};
+        match signal(SignalKind::hangup()) {
+            Ok(mut hup) => {
+                tokio::spawn(async move {
+                    while hup.recv().await.is_some() {
+                        // A reload already queued covers this signal too.
+                        let _ = tx.try_send(());
+                    }
+                });
+            }
+            Err(e) => tracing::warn!(error = %e, "cannot listen for SIGHUP; use POST /v1/admin/maps/reload"),
+        }
+    }
+    #[cfg(not(unix))]
+    drop(tx);
+    rx
 }
 
 /// SIGTERM (orchestrators) or SIGINT (Ctrl-C); its name.

@@ -222,6 +222,60 @@ pub struct Localizer {
     queue: FeatureQueue,
     cfg: LocalizerConfig,
     batches: Arc<BatchSizes>,
+    /// sha256 of the feature model the queue runs; every map must have been built with it.
+    served_model_sha256: String,
+    /// Where the maps came from (`from_maps_dir*`), so that a reload can read it again.
+    maps_dir: Option<PathBuf>,
+    /// Bundles found but refused by the tolerant loaders (empty for the strict ones).
+    failures: Vec<MapLoadFailure>,
+}
+
+/// A bundle the tolerant loader refused, and why (for logs, `/readyz` and metrics).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MapLoadFailure {
+    /// The bundle folder.
+    pub dir: PathBuf,
+    /// The manifest's map id, when the manifest itself could be read.
+    pub map_id: Option<String>,
+    pub error: String,
+}
+
+/// One bundle, loaded and checked (checksums when enabled, schema, shapes); the version is the
+/// manifest's sha256 prefix, and the manifest lists every file's sha256, so the version changes
+/// whenever any byte of the bundle does.
+fn load_map(dir: &Path, opts: &LoadOptions) -> anyhow::Result<LoadedMap> {
+    let map = Map::load(dir, opts).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let manifest_sha = crate::map::build::file_sha256(&dir.join("manifest.json"))?;
+    let version = manifest_sha[..12.min(manifest_sha.len())].to_string();
+    let axes = map.images().iter().map(|i| i.axis).collect();
+    Ok(LoadedMap { map, version, axes })
+}
+
+/// Loads every bundle it can; a bundle that fails (I/O, checksum, schema, a duplicate id, a
+/// different feature model) is reported in the second list instead of failing the others.
+fn load_maps_tolerant(dirs: &[PathBuf], opts: &LoadOptions, served_model_sha256: &str) -> (Vec<LoadedMap>, Vec<MapLoadFailure>) {
+    let mut maps: Vec<LoadedMap> = Vec::new();
+    let mut failures = Vec::new();
+    for dir in dirs {
+        let map_id = crate::map::bundle::read_manifest(dir).ok().map(|m| m.map_id);
+        let fail = |error: String| MapLoadFailure { dir: dir.clone(), map_id: map_id.clone(), error };
+        match load_map(dir, opts) {
+            Err(e) => failures.push(fail(format!("{e:#}"))),
+            Ok(m) if maps.iter().any(|o| o.map.id() == m.map.id()) => {
+                failures.push(fail(format!("another bundle already has the map id '{}'", m.map.id())))
+            }
+            Ok(m) if m.map.manifest().feature_model_sha256 != served_model_sha256 => failures.push(fail(format!(
+                "built with feature model {}, but the served model is {served_model_sha256}; rebuild the map",
+                m.map.manifest().feature_model_sha256
+            ))),
+            Ok(m) => maps.push(m),
+        }
+    }
+    (maps, failures)
+}
+
+fn describe_failures(failures: &[MapLoadFailure]) -> String {
+    failures.iter().map(|f| format!("{}: {}", f.dir.display(), f.error)).collect::<Vec<_>>().join("; ")
 }
 
 /// Counts of feature-network runs by batch size (index = frames per run), for metrics.
@@ -250,13 +304,11 @@ impl Localizer {
         let opts = LoadOptions { verify_checksums: cfg.verify_map_checksums };
         let mut maps = Vec::new();
         for dir in map_dirs {
-            let map = Map::load(dir, &opts).map_err(|e| anyhow::anyhow!("map {}: {e}", dir.display()))?;
-            if maps.iter().any(|m: &LoadedMap| m.map.id() == map.id()) {
-                anyhow::bail!("two bundles have the map id '{}' ({})", map.id(), dir.display());
+            let map = load_map(dir, &opts).map_err(|e| anyhow::anyhow!("map {}: {e}", dir.display()))?;
+            if maps.iter().any(|m: &LoadedMap| m.map.id() == map.map.id()) {
+                anyhow::bail!("two bundles have the map id '{}' ({})", map.map.id(), dir.display());
             }
-            let version = map.manifest().files.values().next().map(|h| h[..12.min(h.len())].to_string()).unwrap_or_default();
-            let axes = map.images().iter().map(|i| i.axis).collect();
-            maps.push(LoadedMap { map, version, axes });
+            maps.push(map);
         }
         if maps.is_empty() {
             anyhow::bail!("no map bundles given");
@@ -284,7 +336,7 @@ impl Localizer {
             },
             batches.clone(),
         )?;
-        Ok(Self { maps, queue, cfg, batches })
+        Ok(Self { maps, queue, cfg, batches, served_model_sha256: served, maps_dir: None, failures: Vec::new() })
     }
 
     /// Loads every bundle (a folder with `manifest.json`) at or below `dir`.
@@ -293,7 +345,78 @@ impl Localizer {
         if dirs.is_empty() {
             anyhow::bail!("no map bundle (a folder with manifest.json) under {}", dir.display());
         }
-        Self::new(&dirs, cfg)
+        let mut l = Self::new(&dirs, cfg)?;
+        l.maps_dir = Some(dir.to_path_buf());
+        Ok(l)
+    }
+
+    /// Like `from_maps_dir`, but a bundle that fails to load (corrupt, truncated, checksum
+    /// mismatch, duplicate id, other feature model) is skipped and reported by `map_failures`;
+    /// an error only when no bundle at all loads. Each refusal is logged with its folder.
+    pub fn from_maps_dir_tolerant(dir: &Path, cfg: LocalizerConfig) -> anyhow::Result<Self> {
+        let dirs = find_bundles(dir)?;
+        if dirs.is_empty() {
+            anyhow::bail!("no map bundle (a folder with manifest.json) under {}", dir.display());
+        }
+        let model = match &cfg.model {
+            Some(p) => p.clone(),
+            None => features::xfeat::default_model_path()?,
+        };
+        let served = crate::map::build::file_sha256(&model)?;
+        let opts = LoadOptions { verify_checksums: cfg.verify_map_checksums };
+        let (maps, failures) = load_maps_tolerant(&dirs, &opts, &served);
+        log_failures(&failures);
+        if maps.is_empty() {
+            anyhow::bail!("no map bundle under {} could be loaded: {}", dir.display(), describe_failures(&failures));
+        }
+        let xfeat = features::XFeat::load(&model, &RuntimeConfig { intra_threads: cfg.intra_threads, ..Default::default() })?;
+        let batches = Arc::new(BatchSizes::default());
+        let queue = FeatureQueue::start_with_observer(
+            xfeat,
+            QueueConfig {
+                max_batch: cfg.max_batch,
+                max_wait: std::time::Duration::from_secs_f64(cfg.max_wait_ms / 1000.0),
+                capacity: cfg.queue_capacity,
+            },
+            batches.clone(),
+        )?;
+        Ok(Self { maps, queue, cfg, batches, served_model_sha256: served, maps_dir: Some(dir.to_path_buf()), failures })
+    }
+
+    /// A new localizer over the bundles now at or below `dir`, sharing this one's feature
+    /// network, queue and configuration (so a reload costs only the map loading). Strict: if any
+    /// bundle fails, the error lists every failure and nothing is returned, so that a bad new
+    /// bundle can never silently drop a map that is being served.
+    pub fn reload_maps_dir(&self, dir: &Path) -> anyhow::Result<Self> {
+        let dirs = find_bundles(dir)?;
+        if dirs.is_empty() {
+            anyhow::bail!("no map bundle (a folder with manifest.json) under {}", dir.display());
+        }
+        let opts = LoadOptions { verify_checksums: self.cfg.verify_map_checksums };
+        let (maps, failures) = load_maps_tolerant(&dirs, &opts, &self.served_model_sha256);
+        log_failures(&failures);
+        if !failures.is_empty() {
+            anyhow::bail!("{} of {} bundles failed: {}", failures.len(), dirs.len(), describe_failures(&failures));
+        }
+        Ok(Self {
+            maps,
+            queue: self.queue.clone(),
+            cfg: self.cfg.clone(),
+            batches: self.batches.clone(),
+            served_model_sha256: self.served_model_sha256.clone(),
+            maps_dir: Some(dir.to_path_buf()),
+            failures: Vec::new(),
+        })
+    }
+
+    /// The maps folder this localizer was loaded from, if it was loaded from one.
+    pub fn maps_dir(&self) -> Option<&Path> {
+        self.maps_dir.as_deref()
+    }
+
+    /// Bundles refused by `from_maps_dir_tolerant`.
+    pub fn map_failures(&self) -> &[MapLoadFailure] {
+        &self.failures
     }
 
     pub fn config(&self) -> &LocalizerConfig {
@@ -541,6 +664,7 @@ impl Localizer {
             reason: Some(reason),
             map: map.map(|m| m.map.id().to_string()).unwrap_or_default(),
             map_version: map.map(|m| m.version.clone()).unwrap_or_default(),
+            map_generation: 0,
             cam_from_world: None,
             world_from_cam: None,
             geo: None,
@@ -628,6 +752,12 @@ fn internal(e: impl std::fmt::Display) -> LocalizeError {
 }
 
 /// Bundles (folders holding `manifest.json`) at or below `dir`, sorted.
+fn log_failures(failures: &[MapLoadFailure]) {
+    for f in failures {
+        tracing::error!(bundle = %f.dir.display(), map = f.map_id.as_deref().unwrap_or("?"), error = %f.error, "map bundle refused");
+    }
+}
+
 pub fn find_bundles(dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
     let mut out = Vec::new();
     if dir.join("manifest.json").is_file() {

@@ -87,6 +87,10 @@ pub struct LocalizeResult {
     /// The map used, with its content version (the bundle's checksum prefix).
     pub map: String,
     pub map_version: String,
+    /// The server's map-set generation that answered (1 at start-up, +1 per hot reload);
+    /// 0, and left out, outside the server.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub map_generation: u64,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub cam_from_world: Option<Rigid>,
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -102,4 +106,8 @@ pub struct LocalizeResult {
     /// The capture time echoed from the request, so the pose is tied to its frame.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub capture_time: Option<String>,
+}
+
+fn is_zero(v: &u64) -> bool {
+    *v == 0
 }

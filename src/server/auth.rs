@@ -100,6 +100,11 @@ impl ApiKeys {
         Ok(keys)
     }
 
+    /// True if some key is in both sets (admin keys must not double as user keys).
+    pub fn shares_a_key_with(&self, other: &ApiKeys) -> bool {
+        self.keys.iter().any(|a| other.keys.iter().any(|b| bool::from(a.digest.ct_eq(&b.digest))))
+    }
+
     pub fn names(&self) -> Vec<String> {
         self.keys.iter().map(|k| k.name.clone()).collect()
     }

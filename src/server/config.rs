@@ -41,6 +41,10 @@ pub struct ServeSettings {
     /// File of API keys (`KEY` or `NAME KEY` per line); without it authentication is off.
     #[arg(long, env = "SENSLOC_API_KEYS_FILE")]
     pub api_keys_file: Option<PathBuf>,
+    /// File of admin keys (same format), for `/v1/admin/*` (map reload); distinct from the API
+    /// keys. Without it the admin API is disabled (403).
+    #[arg(long, visible_alias = "admin-keys", env = "SENSLOC_ADMIN_KEYS_FILE")]
+    pub admin_keys_file: Option<PathBuf>,
     /// Largest request body in bytes [default: 20 MiB]
     #[arg(long, env = "SENSLOC_MAX_BODY_BYTES")]
     pub max_body_bytes: Option<usize>,
@@ -107,6 +111,8 @@ pub struct ServerConfig {
     pub http_addr: SocketAddr,
     pub grpc_addr: SocketAddr,
     pub api_keys: ApiKeys,
+    /// Keys for `/v1/admin/*`; disabled (the admin API answers 403) when empty.
+    pub admin_keys: ApiKeys,
     pub limits: Limits,
     pub drain_timeout: Duration,
 }
@@ -120,6 +126,7 @@ impl ServerConfig {
             http_addr: any,
             grpc_addr: any,
             api_keys: ApiKeys::disabled(),
+            admin_keys: ApiKeys::disabled(),
             limits: Limits::default(),
             drain_timeout: Duration::from_secs_f64(DEFAULT_DRAIN_TIMEOUT_S),
         }
@@ -142,6 +149,7 @@ impl ServeSettings {
             http_addr: self.http_addr.or(lower.http_addr),
             grpc_addr: self.grpc_addr.or(lower.grpc_addr),
             api_keys_file: self.api_keys_file.or(lower.api_keys_file),
+            admin_keys_file: self.admin_keys_file.or(lower.admin_keys_file),
             max_body_bytes: self.max_body_bytes.or(lower.max_body_bytes),
             max_metadata_bytes: self.max_metadata_bytes.or(lower.max_metadata_bytes),
             max_pixels: self.max_pixels.or(lower.max_pixels),
@@ -199,11 +207,23 @@ impl ServeSettings {
             Some(p) => ApiKeys::from_file(p)?,
             None => ApiKeys::disabled(),
         };
+        let admin_keys = match &self.admin_keys_file {
+            Some(p) => ApiKeys::from_file(p)?,
+            None => ApiKeys::disabled(),
+        };
+        if admin_keys.shares_a_key_with(&api_keys) {
+            return Err(ConfigError::Invalid {
+                name: "admin_keys_file",
+                problem: "a key is both an API key and an admin key".into(),
+                allowed: "admin keys distinct from the API keys",
+            });
+        }
         Ok(ServerConfig {
             maps_dir: self.maps.unwrap_or_else(|| PathBuf::from(DEFAULT_MAPS_DIR)),
             http_addr: self.http_addr.unwrap_or_else(|| parse_addr(DEFAULT_HTTP_ADDR)),
             grpc_addr: self.grpc_addr.unwrap_or_else(|| parse_addr(DEFAULT_GRPC_ADDR)),
             api_keys,
+            admin_keys,
             limits: Limits {
                 max_body_bytes,
                 max_metadata_bytes,

@@ -176,6 +176,7 @@ pub fn proto_result(r: &LocalizeResult) -> pb::LocalizeResult {
         reason: r.reason.map(|x| reason(x) as i32),
         map: r.map.clone(),
         map_version: r.map_version.clone(),
+        map_generation: r.map_generation,
         cam_from_world: r.cam_from_world.as_ref().map(rigid),
         world_from_cam: r.world_from_cam.as_ref().map(rigid),
         geo: r.geo.map(|g| pb::GeoPose {
@@ -383,6 +384,7 @@ mod tests {
             reason: None,
             map: "lund".into(),
             map_version: "v".into(),
+            map_generation: 0,
             cam_from_world: None,
             world_from_cam: None,
             geo: Some(GeoPose { latitude: lat, longitude: lon, altitude: 40.0, heading_deg: 0.0, pitch_deg: 0.0, roll_deg: 0.0 }),

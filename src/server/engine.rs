@@ -4,6 +4,7 @@
 
 use serde::{Deserialize, Serialize};
 
+pub use crate::localizer::MapLoadFailure;
 use crate::localizer::{LocalizeError, LocalizeResult};
 use crate::sensor::RequestMetadata;
 
@@ -48,6 +49,15 @@ pub trait Engine: Send + Sync + 'static {
     fn batch_size_counts(&self) -> Option<Vec<u64>> {
         None
     }
+    /// Bundles that were found but refused when this engine was loaded.
+    fn map_failures(&self) -> Vec<MapLoadFailure> {
+        Vec::new()
+    }
+    /// Blocking: a new engine over the map bundles as they are on disk now, loaded and
+    /// validated beside this one (which keeps serving). None when this engine cannot reload.
+    fn reload(&self) -> Option<anyhow::Result<std::sync::Arc<dyn Engine>>> {
+        None
+    }
 }
 
 
@@ -89,10 +99,19 @@ impl Engine for crate::localizer::Localizer {
     fn batch_size_counts(&self) -> Option<Vec<u64>> {
         Some(crate::localizer::Localizer::batch_size_counts(self))
     }
+    fn map_failures(&self) -> Vec<MapLoadFailure> {
+        crate::localizer::Localizer::map_failures(self).to_vec()
+    }
+    fn reload(&self) -> Option<anyhow::Result<std::sync::Arc<dyn Engine>>> {
+        let dir = self.maps_dir()?;
+        Some(self.reload_maps_dir(dir).map(|l| std::sync::Arc::new(l) as std::sync::Arc<dyn Engine>))
+    }
 }
 
-/// The production engine: every map bundle at or below `dir`, default configuration.
+/// The production engine: every map bundle at or below `dir`, default configuration. A bundle
+/// that fails its checks is refused (logged, and reported by `map_failures`); an error only
+/// when no bundle loads.
 pub fn localizer_engine(dir: &std::path::Path) -> anyhow::Result<std::sync::Arc<dyn Engine>> {
-    let l = crate::localizer::Localizer::from_maps_dir(dir, crate::localizer::LocalizerConfig::default())?;
+    let l = crate::localizer::Localizer::from_maps_dir_tolerant(dir, crate::localizer::LocalizerConfig::default())?;
     Ok(std::sync::Arc::new(l))
 }

@@ -23,6 +23,8 @@ pub enum ErrorKind {
     /// Neither `multipart/form-data` nor `application/json`.
     UnsupportedMediaType,
     Unauthenticated,
+    /// A valid key without the right: a user key on an admin route, or the admin API disabled.
+    Forbidden,
     UnknownMap,
     /// No such route.
     NotFound,
@@ -41,6 +43,7 @@ pub const TABLE: &[(ErrorKind, &str, u16, tonic::Code)] = &[
     (ErrorKind::PayloadTooLarge, "payload_too_large", 413, tonic::Code::InvalidArgument),
     (ErrorKind::UnsupportedMediaType, "unsupported_media_type", 415, tonic::Code::InvalidArgument),
     (ErrorKind::Unauthenticated, "unauthenticated", 401, tonic::Code::Unauthenticated),
+    (ErrorKind::Forbidden, "forbidden", 403, tonic::Code::PermissionDenied),
     (ErrorKind::UnknownMap, "unknown_map", 404, tonic::Code::NotFound),
     (ErrorKind::NotFound, "not_found", 404, tonic::Code::NotFound),
     (ErrorKind::Overloaded, "overloaded", 429, tonic::Code::ResourceExhausted),
@@ -254,12 +257,13 @@ impl IntoResponse for ApiError {
 mod tests {
     use super::*;
 
-    const ALL: [ErrorKind; 11] = [
+    const ALL: [ErrorKind; 12] = [
         ErrorKind::Malformed,
         ErrorKind::Validation,
         ErrorKind::PayloadTooLarge,
         ErrorKind::UnsupportedMediaType,
         ErrorKind::Unauthenticated,
+        ErrorKind::Forbidden,
         ErrorKind::UnknownMap,
         ErrorKind::NotFound,
         ErrorKind::Overloaded,

@@ -40,7 +40,8 @@ pub fn router(core: Arc<Core>) -> Router {
         .route("/metrics", get(metrics))
         .route("/openapi.json", get(openapi_json))
         .route("/docs", get(docs));
-    api.merge(open)
+    api.merge(super::reload::admin_router(core.clone()))
+        .merge(open)
         .fallback(not_found)
         .layer(DefaultBodyLimit::max(body_limit))
         .layer(middleware::from_fn_with_state(core.clone(), request_id::http_layer))
@@ -245,6 +246,11 @@ async fn readyz(State(core): State<Arc<Core>>) -> Response {
             body["maps"] = maps.iter().map(|m| serde_json::json!({"id": m.id, "version": m.version})).collect();
         }
     }
+    // Which bundles were refused (corrupt, truncated, checksum mismatch), in every phase.
+    if let Some(s) = core.served_now() {
+        body["map_generation"] = s.generation.into();
+    }
+    body["map_failures"] = super::reload::failures_json(&core.refused_maps());
     let code = if phase == Phase::Ready { StatusCode::OK } else { StatusCode::SERVICE_UNAVAILABLE };
     (code, Json(body)).into_response()
 }

@@ -145,6 +145,11 @@ impl Metrics {
     }
 
     /// The Prometheus text exposition.
+    /// The registry, for collectors defined next to their feature (map status, panics).
+    pub fn registry(&self) -> &Registry {
+        &self.registry
+    }
+
     pub fn render(&self) -> String {
         let mut buf = Vec::new();
         // Encoding into a Vec cannot fail for well-formed metric families.
@@ -164,6 +169,7 @@ mod tests {
             reason,
             map: "lund".into(),
             map_version: "abc".into(),
+            map_generation: 0,
             cam_from_world: None,
             world_from_cam: None,
             geo: None,

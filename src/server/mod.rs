@@ -18,14 +18,17 @@ pub mod http;
 pub mod image_check;
 pub mod metrics;
 pub mod openapi;
+pub mod panic;
 pub mod proto;
+pub mod reload;
 pub mod request_id;
 
 use std::net::SocketAddr;
-use std::sync::{Arc, RwLock};
+use std::sync::{Arc, Mutex, RwLock};
 use std::time::{Duration, Instant};
 
 use anyhow::Context as _;
+use arc_swap::ArcSwapOption;
 use axum::body::Bytes;
 use tokio::net::TcpListener;
 use tokio::sync::{watch, Semaphore};
@@ -33,7 +36,7 @@ use tonic_health::server::HealthReporter;
 use tonic_health::ServingStatus;
 
 pub use config::{Limits, ServeSettings, ServerConfig};
-pub use engine::{Engine, GeoPoint, MapInfo};
+pub use engine::{Engine, GeoPoint, MapInfo, MapLoadFailure};
 pub use error::{ApiError, ErrorKind};
 
 use crate::localizer::LocalizeResult;
@@ -64,11 +67,19 @@ impl Phase {
 
 /// The shared state behind both transports.
 pub struct Core {
-    engine: RwLock<Option<Arc<dyn Engine>>>,
+    /// The serving map set; swapped whole by a hot reload (see `reload`).
+    served: ArcSwapOption<reload::Served>,
+    /// Bundles refused when the serving set was loaded.
+    refused: Mutex<Vec<MapLoadFailure>>,
+    reload_lock: tokio::sync::Mutex<()>,
     phase: RwLock<Phase>,
     pub limits: Limits,
     pub keys: auth::ApiKeys,
+    pub admin_keys: auth::ApiKeys,
     pub metrics: metrics::Metrics,
+    pub map_metrics: reload::MapMetrics,
+    /// `sensloc_panics_total`.
+    pub panics: prometheus::IntCounter,
     admission: Arc<Semaphore>,
     health: HealthReporter,
     shutdown: watch::Receiver<bool>,
@@ -84,12 +95,20 @@ impl Drop for InFlight {
 
 impl Core {
     fn new(cfg: &ServerConfig, health: HealthReporter, shutdown: watch::Receiver<bool>) -> anyhow::Result<Self> {
+        let metrics = metrics::Metrics::new().context("creating the metrics registry")?;
+        let map_metrics = reload::MapMetrics::new(metrics.registry()).context("registering the map metrics")?;
+        let panics = panic::panics_counter(metrics.registry()).context("registering the panic counter")?;
         Ok(Self {
-            engine: RwLock::new(None),
+            served: ArcSwapOption::empty(),
+            refused: Mutex::new(Vec::new()),
+            reload_lock: tokio::sync::Mutex::new(()),
             phase: RwLock::new(Phase::LoadingMaps),
             limits: cfg.limits.clone(),
             keys: cfg.api_keys.clone(),
-            metrics: metrics::Metrics::new().context("creating the metrics registry")?,
+            admin_keys: cfg.admin_keys.clone(),
+            metrics,
+            map_metrics,
+            panics,
             admission: Arc::new(Semaphore::new(cfg.limits.max_in_flight)),
             health,
             shutdown,
@@ -112,22 +131,18 @@ impl Core {
         self.health.set_service_status(proto::SERVICE_NAME, status).await;
     }
 
-    fn set_engine(&self, engine: Arc<dyn Engine>) {
-        self.metrics.maps_loaded.set(engine.maps().len() as i64);
-        match self.engine.write() {
-            Ok(mut e) => *e = Some(engine),
-            Err(e) => *e.into_inner() = Some(engine),
-        }
-    }
-
-    /// The engine, once maps are loaded and warm-up is done.
-    pub fn engine(&self) -> Result<Arc<dyn Engine>, ApiError> {
+    /// The serving map set, once maps are loaded and warm-up is done.
+    pub fn served(&self) -> Result<Arc<reload::Served>, ApiError> {
         match self.phase() {
             Phase::Ready | Phase::Draining => {}
             p => return Err(ApiError::unavailable(format!("not ready ({}); retry when /readyz is 200", p.name()))),
         }
-        let guard = self.engine.read().map_err(|_| ApiError::internal("engine lock poisoned"))?;
-        guard.clone().ok_or_else(|| ApiError::unavailable("not ready: no maps loaded"))
+        self.served_now().ok_or_else(|| ApiError::unavailable("not ready: no maps loaded"))
+    }
+
+    /// The engine of the serving map set, once maps are loaded and warm-up is done.
+    pub fn engine(&self) -> Result<Arc<dyn Engine>, ApiError> {
+        self.served().map(|s| s.engine.clone())
     }
 
     /// True once shutdown has begun; long-lived streams end after their current frame.
@@ -164,7 +179,10 @@ impl Core {
         route_map: Option<&str>,
         deadline: Deadline,
     ) -> Result<LocalizeResult, ApiError> {
-        let engine = self.engine()?;
+        // One snapshot for the whole request: a reload meanwhile does not change its maps.
+        let served = self.served()?;
+        let (engine, generation) = (served.engine.clone(), served.generation);
+        drop(served);
         if let Some(id) = route_map {
             match meta.map.as_deref() {
                 Some(m) if m != id => {
@@ -195,11 +213,19 @@ impl Core {
         let result = match tokio::time::timeout_at(deadline.at, job).await {
             Err(_) => return Err(ApiError::deadline(deadline.elapsed_ms())),
             Ok(Err(join)) => {
-                let what = if join.is_panic() { "the localizer panicked" } else { "the localizer task was cancelled" };
-                return Err(ApiError::internal(format!("{what}: {join}")));
+                // A panic ends this request's task only; the server keeps serving.
+                let what = if join.is_panic() {
+                    self.panics.inc();
+                    "the localizer panicked"
+                } else {
+                    "the localizer task was cancelled"
+                };
+                return Err(ApiError::internal(format!("{what}: {}", panic_message(join))));
             }
             Ok(Ok(r)) => r.map_err(ApiError::from)?,
         };
+        let mut result = result;
+        result.map_generation = generation;
         self.metrics.observe_result(protocol, &result, deadline.start.elapsed().as_secs_f64());
         Ok(result)
     }
@@ -235,12 +261,18 @@ impl Core {
             engine.warm_up()
         })
         .await
-        .map_err(|e| ApiError::internal(format!("warm-up task: {e}")))?
+        .map_err(|e| {
+            if e.is_panic() {
+                self.panics.inc();
+            }
+            ApiError::internal(format!("warm-up task: {}", panic_message(e)))
+        })?
         .map_err(ApiError::from)
     }
 
     fn refresh_gauges(&self) {
-        if let Ok(Some(e)) = self.engine.read().map(|g| g.clone()) {
+        if let Some(s) = self.served_now() {
+            let e = &s.engine;
             if let Some(d) = e.queue_depth() {
                 self.metrics.queue_depth.set(d as i64);
             }
@@ -248,6 +280,18 @@ impl Core {
                 self.metrics.observe_batch_counts("features", &counts);
             }
         }
+    }
+}
+
+/// A task's panic payload as text (for the log; clients get a generic message).
+fn panic_message(e: tokio::task::JoinError) -> String {
+    match e.try_into_panic() {
+        Ok(p) => p
+            .downcast_ref::<&str>()
+            .map(|s| s.to_string())
+            .or_else(|| p.downcast_ref::<String>().cloned())
+            .unwrap_or_else(|| "a non-text panic payload".into()),
+        Err(e) => e.to_string(),
     }
 }
 
@@ -314,12 +358,20 @@ pub async fn start(cfg: ServerConfig, loader: Loader) -> anyhow::Result<RunningS
         let loaded = tokio::task::spawn_blocking(loader).await;
         let engine = match loaded {
             Ok(Ok(e)) => e,
-            Ok(Err(e)) => return c.set_phase(Phase::Failed(format!("loading maps: {e:#}"))).await,
+            Ok(Err(e)) => {
+                tracing::error!(error = %format!("{e:#}"), "no usable map: start-up failed");
+                return c.set_phase(Phase::Failed(format!("loading maps: {e:#}"))).await;
+            }
             Err(e) => return c.set_phase(Phase::Failed(format!("loading maps panicked: {e}"))).await,
         };
         let maps: Vec<String> = engine.maps().into_iter().map(|m| format!("{}@{}", m.id, m.version)).collect();
-        tracing::info!(?maps, seconds = t0.elapsed().as_secs_f64(), "maps loaded; warming up");
-        c.set_engine(engine.clone());
+        let refused: Vec<String> = engine.map_failures().iter().map(|f| f.dir.display().to_string()).collect();
+        if refused.is_empty() {
+            tracing::info!(?maps, seconds = t0.elapsed().as_secs_f64(), "maps loaded; warming up");
+        } else {
+            tracing::warn!(?maps, ?refused, seconds = t0.elapsed().as_secs_f64(), "maps loaded, some bundles refused (see /readyz); warming up");
+        }
+        c.install_initial(engine.clone());
         c.set_phase(Phase::WarmingUp).await;
         let t1 = Instant::now();
         match tokio::task::spawn_blocking(move || engine.warm_up()).await {

@@ -323,6 +323,7 @@ mod tests {
             reason: Some(Reason::LowConfidence),
             map: "lund".into(),
             map_version: "abc".into(),
+            map_generation: 3,
             cam_from_world: Some(rigid),
             world_from_cam: Some(rigid),
             geo: Some(GeoPose { latitude: 1.0, longitude: 2.0, altitude: 3.0, heading_deg: 4.0, pitch_deg: 5.0, roll_deg: 6.0 }),
