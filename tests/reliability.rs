@@ -433,8 +433,22 @@ async fn a_panicking_request_is_a_500_and_the_server_keeps_serving() {
     drop(tx);
     assert!(out.message().await.unwrap().is_none());
 
+    // A panic in an async handler (here: listing the maps) is caught too, on both listeners.
+    switch.panic_next_listing(1);
+    let r = reqwest::get(format!("http://{}/v1/maps", srv.http_addr)).await.unwrap();
+    assert_eq!(r.status(), 500);
+    let v: serde_json::Value = r.json().await.unwrap();
+    assert_eq!(v["error"]["kind"], "internal", "{v}");
+    let r = reqwest::get(format!("http://{}/v1/maps", srv.http_addr)).await.unwrap();
+    assert_eq!(r.status(), 200);
+    switch.panic_next_listing(1);
+    let e = c.grpc.clone().list_maps(pb::ListMapsRequest {}).await.unwrap_err();
+    assert_eq!(e.code(), tonic::Code::Internal, "{e}");
+    let maps = c.grpc.clone().list_maps(pb::ListMapsRequest {}).await.expect("ListMaps after a panic").into_inner();
+    assert_eq!(maps.maps.len(), 1);
+
     let m = metrics(&srv).await;
-    assert_eq!(metric_value(&m, "sensloc_panics_total"), Some(3.0), "{m}");
+    assert_eq!(metric_value(&m, "sensloc_panics_total"), Some(5.0), "{m}");
     assert_eq!(metric_value(&m, "sensloc_in_flight_localizations"), Some(0.0), "{m}");
     let (code, _) = get_json(format!("http://{}/readyz", srv.http_addr)).await;
     assert_eq!(code, 200);

@@ -41,6 +41,7 @@ pub fn router(
         .add_service(reflection_v1alpha);
     Ok(routes
         .into_axum_router()
+        .layer(super::panic::catch_layer(core.panics.clone(), true))
         .layer(axum::middleware::from_fn_with_state(core, request_id::grpc_layer)))
 }
 

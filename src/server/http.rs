@@ -44,6 +44,7 @@ pub fn router(core: Arc<Core>) -> Router {
         .merge(open)
         .fallback(not_found)
         .layer(DefaultBodyLimit::max(body_limit))
+        .layer(super::panic::catch_layer(core.panics.clone(), false))
         .layer(middleware::from_fn_with_state(core.clone(), request_id::http_layer))
         .with_state(core)
 }

@@ -286,11 +286,7 @@ impl Core {
 /// A task's panic payload as text (for the log; clients get a generic message).
 fn panic_message(e: tokio::task::JoinError) -> String {
     match e.try_into_panic() {
-        Ok(p) => p
-            .downcast_ref::<&str>()
-            .map(|s| s.to_string())
-            .or_else(|| p.downcast_ref::<String>().cloned())
-            .unwrap_or_else(|| "a non-text panic payload".into()),
+        Ok(p) => panic::payload_text(p.as_ref()),
         Err(e) => e.to_string(),
     }
 }
