@@ -454,3 +454,76 @@ async fn a_panicking_request_is_a_500_and_the_server_keeps_serving() {
     assert_eq!(code, 200);
     srv.shutdown().await;
 }
+
+/// SIGHUP to the real `sensloc serve`: a good bundle set is swapped in (a new generation and
+/// version in the answers); a damaged one is refused and the serving set stays.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sighup_reloads_the_maps_of_the_real_binary() {
+    use std::io::{BufRead, BufReader};
+    let tmp = tempfile::tempdir().unwrap();
+    let maps = tmp.path().join("maps");
+    copy_bundle(&maps.join("lund"));
+    let v2 = tmp.path().join("v2");
+    copy_bundle(&v2);
+    edit_manifest(&v2, |m| m["build"]["tool"] = "sensloc 0.1.0 (rebuilt)".into());
+    let mut child = Command::new(env!("CARGO_BIN_EXE_sensloc"))
+        .args(["serve", "--maps"])
+        .arg(&maps)
+        .args(["--http-addr", "127.0.0.1:0", "--grpc-addr", "127.0.0.1:0", "--drain-timeout-s", "10"])
+        .current_dir(root())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let stdout = child.stdout.take().unwrap();
+    let (tx, rx) = std::sync::mpsc::channel::<String>();
+    std::thread::spawn(move || {
+        for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+            let _ = tx.send(line);
+        }
+    });
+    let wait_line = |prefix: &str| -> String {
+        loop {
+            let line = rx.recv_timeout(Duration::from_secs(120)).unwrap_or_else(|_| panic!("no {prefix:?} line"));
+            if line.starts_with(prefix) {
+                return line;
+            }
+        }
+    };
+    let listening = wait_line("sensloc listening");
+    let addr = |key: &str| -> std::net::SocketAddr { listening.split_whitespace().find_map(|w| w.strip_prefix(key)).unwrap().parse().unwrap() };
+    let (http_addr, grpc_addr) = (addr("http="), addr("grpc="));
+    wait_line("sensloc ready");
+    let c = Client::connect(http_addr, grpc_addr).await.unwrap();
+    let pid = child.id().to_string();
+    let signal = |sig: &str| assert!(Command::new("kill").args([sig, &pid]).status().unwrap().success());
+    let answer = || async {
+        let (s, v) = c.multipart(&queries()[0]).await.unwrap();
+        assert_eq!(s, 200, "{v}");
+        (v["map_generation"].as_u64().unwrap(), v["map_version"].as_str().unwrap().to_string())
+    };
+    let (g1, v1) = answer().await;
+    assert_eq!(g1, 1);
+
+    std::fs::rename(maps.join("lund"), tmp.path().join("v1")).unwrap();
+    std::fs::rename(&v2, maps.join("lund")).unwrap();
+    signal("-HUP");
+    assert_eq!(wait_line("sensloc reload"), "sensloc reloaded generation=2");
+    let (g2, version2) = answer().await;
+    assert_eq!(g2, 2);
+    assert_ne!(version2, v1);
+
+    // Moved into place, never rewritten in place: the serving set maps its files.
+    let bad = tmp.path().join("bad");
+    copy_bundle(&bad);
+    flip_byte(&bad.join("points.safetensors"));
+    std::fs::rename(maps.join("lund"), tmp.path().join("v2-parked")).unwrap();
+    std::fs::rename(&bad, maps.join("lund")).unwrap();
+    signal("-HUP");
+    assert_eq!(wait_line("sensloc reload"), "sensloc reload failed");
+    assert_eq!(answer().await, (2, version2), "a failed reload must keep the serving set");
+
+    signal("-TERM");
+    let status = child.wait().unwrap();
+    assert!(status.success(), "{status}");
+}

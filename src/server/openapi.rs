@@ -215,6 +215,20 @@ fn build() -> Result<String, Box<dyn std::error::Error>> {
                     .response("422", err("coordinates out of range")),
             ),
         )
+        .path(
+            "/v1/admin/maps/reload",
+            PathItem::new(
+                HttpMethod::Post,
+                OperationBuilder::new()
+                    .operation_id(Some("reload_maps"))
+                    .tag("admin")
+                    .summary(Some("Hot reload: load and verify every bundle beside the serving set, then swap atomically (admin key)"))
+                    .response("200", ResponseBuilder::new().description("swapped: {generation, previous_generation, maps: [{id, version}], seconds}").build())
+                    .response("401", err("no or unknown key"))
+                    .response("403", err("a user key, or the admin API is disabled"))
+                    .response("422", err("a bundle failed its checks; the serving set is unchanged")),
+            ),
+        )
         .path("/healthz", PathItem::new(HttpMethod::Get, open("Liveness; ?deep=1 runs one real inference", "healthz").response("200", ResponseBuilder::new().description("alive").build())))
         .path("/readyz", PathItem::new(HttpMethod::Get, open("Readiness: maps loaded and warm-up done", "readyz").response("200", ResponseBuilder::new().description("ready").build()).response("503", ResponseBuilder::new().description("loading, warming up, failed or draining").build())))
         .path("/metrics", PathItem::new(HttpMethod::Get, open("Prometheus metrics", "metrics").response("200", ResponseBuilder::new().description("text exposition format").build())));
@@ -273,7 +287,7 @@ mod tests {
     #[test]
     fn document_builds_and_has_the_routes() {
         let doc: serde_json::Value = serde_json::from_str(&document().unwrap()).unwrap();
-        for p in ["/v1/localize", "/v1/maps/{id}/localize", "/v1/maps", "/v1/coverage", "/readyz", "/metrics"] {
+        for p in ["/v1/localize", "/v1/maps/{id}/localize", "/v1/maps", "/v1/coverage", "/v1/admin/maps/reload", "/readyz", "/metrics"] {
             assert!(doc["paths"].get(p).is_some(), "missing {p}");
         }
         let result = &doc["components"]["schemas"]["LocalizeResult"]["properties"];
