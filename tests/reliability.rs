@@ -278,6 +278,7 @@ async fn hot_reload_under_load_drops_nothing() {
             let (code, v) = reload(http, srv, Some(ADMIN_KEY)).await;
             let before = Instant::now();
             assert_eq!(code == 200, expect_ok, "reload gave {code}: {v}");
+            eprintln!("reload: {code} in {:?} (server: {} s)", before - after, v["seconds"]);
             (v, after, before)
         }
     };
@@ -326,6 +327,11 @@ async fn hot_reload_under_load_drops_nothing() {
             assert!(a.sent <= next.before, "{a:?} answered by generation {} after generation {} was live", s.generation, next.generation);
         }
         per_generation[a.generation as usize] += 1;
+    }
+    // Under load: requests were running during every reload (between its request and answer).
+    for s in &swaps[1..] {
+        let during = answers.iter().filter(|a| a.sent < s.before && a.done > s.after).count();
+        assert!(during > 0, "no request ran during the reload to generation {}", s.generation);
     }
     eprintln!("{} answers in {elapsed:?} by generation {:?}", answers.len(), &per_generation[1..]);
     for how in ["multipart", "json", "grpc"] {
