@@ -274,6 +274,21 @@ mod tests {
     }
 
     #[test]
+    fn admin_keys_file_flag_and_alias() {
+        let dir = tempfile::tempdir().unwrap();
+        let (users, admins) = (dir.path().join("users"), dir.path().join("admins"));
+        std::fs::write(&users, "app user-0123456789abcdef\n").unwrap();
+        std::fs::write(&admins, "ops admin-0123456789abcdef\n").unwrap();
+        for flag in ["--admin-keys-file", "--admin-keys"] {
+            let cli = Cli::try_parse_from(["x", "--api-keys-file", users.to_str().unwrap(), flag, admins.to_str().unwrap()]).unwrap();
+            let c = cli.s.resolve().unwrap();
+            assert_eq!(c.admin_keys.names(), ["ops"]);
+            assert_eq!(c.api_keys.names(), ["app"]);
+        }
+        assert!(!ServeSettings::default().resolve().unwrap().admin_keys.is_enabled());
+    }
+
+    #[test]
     fn bad_settings_are_named() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("serve.toml");
