@@ -177,7 +177,7 @@ async fn sigterm_mid_load_finishes_in_flight_refuses_new_connections_and_closes_
     for c in clients {
         c.await.unwrap();
     }
-    let outcomes = outcomes.lock().unwrap();
+    let outcomes = std::mem::take(&mut *outcomes.lock().unwrap());
     let in_flight: Vec<&Outcome> = outcomes.iter().filter(|o| o.sent < t_sig && o.done > t_sig).collect();
     let failed: Vec<&String> = outcomes.iter().filter_map(|o| o.result.as_ref().err()).collect();
     assert!(failed.is_empty(), "{} of {} requests failed: {failed:?}", failed.len(), outcomes.len());

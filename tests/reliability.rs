@@ -313,9 +313,9 @@ async fn hot_reload_under_load_drops_nothing() {
     }
     let elapsed = t_start.elapsed();
 
-    let failures = failures.lock().unwrap();
+    let failures = std::mem::take(&mut *failures.lock().unwrap());
     assert!(failures.is_empty(), "{} requests failed across reloads: {failures:?}", failures.len());
-    let answers = answers.lock().unwrap();
+    let answers = std::mem::take(&mut *answers.lock().unwrap());
     let mut per_generation = [0usize; 5];
     for a in answers.iter() {
         let i = swaps.iter().position(|s| s.generation == a.generation).unwrap_or_else(|| panic!("unknown generation: {a:?}"));
