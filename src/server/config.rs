@@ -9,6 +9,8 @@ use std::time::Duration;
 use serde::Deserialize;
 
 use super::auth::ApiKeys;
+use super::rate_limit::{self, RateLimitConfig};
+use super::tls::TlsFiles;
 
 pub const DEFAULT_MAPS_DIR: &str = "maps";
 pub const DEFAULT_HTTP_ADDR: &str = "127.0.0.1:8080";
@@ -62,6 +64,25 @@ pub struct ServeSettings {
     /// On SIGTERM/SIGINT, how long in-flight requests may take to finish (s) [default: 30]
     #[arg(long, env = "SENSLOC_DRAIN_TIMEOUT_S")]
     pub drain_timeout_s: Option<f64>,
+    /// Requests per second per API key (token bucket; 0 = off). Set explicitly, it also limits
+    /// each client address when authentication is off [default: 20 with API keys, off without]
+    #[arg(long, env = "SENSLOC_RATE_LIMIT_PER_S")]
+    pub rate_limit_per_s: Option<f64>,
+    /// Token-bucket size: requests a client may send at once before the rate applies [default: 40]
+    #[arg(long, env = "SENSLOC_RATE_LIMIT_BURST")]
+    pub rate_limit_burst: Option<u32>,
+    /// Clients (keys or addresses) whose buckets are kept at once [default: 10000]
+    #[arg(long, env = "SENSLOC_RATE_LIMIT_MAX_CLIENTS")]
+    pub rate_limit_max_clients: Option<usize>,
+    /// PEM certificate chain: with `tls_key`, both listeners serve TLS only [default: plain TCP]
+    #[arg(long, env = "SENSLOC_TLS_CERT")]
+    pub tls_cert: Option<PathBuf>,
+    /// PEM private key of `tls_cert`
+    #[arg(long, env = "SENSLOC_TLS_KEY")]
+    pub tls_key: Option<PathBuf>,
+    /// Origins allowed by CORS, comma-separated (`https://app.example.com`) [default: none, CORS off]
+    #[arg(long, env = "SENSLOC_CORS_ALLOWED_ORIGINS", value_delimiter = ',')]
+    pub cors_allowed_origins: Option<Vec<String>>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -74,6 +95,8 @@ pub enum ConfigError {
     Invalid { name: &'static str, problem: String, allowed: &'static str },
     #[error(transparent)]
     Keys(#[from] super::auth::KeyFileError),
+    #[error("invalid setting `cors_allowed_origins`: {0}")]
+    Cors(String),
 }
 
 /// Per-request limits, shared by both transports.
@@ -109,6 +132,11 @@ pub struct ServerConfig {
     pub api_keys: ApiKeys,
     pub limits: Limits,
     pub drain_timeout: Duration,
+    pub rate_limit: RateLimitConfig,
+    /// Direct TLS on both listeners; `None`: plain TCP (behind an ingress).
+    pub tls: Option<TlsFiles>,
+    /// CORS origins; empty: CORS off.
+    pub cors_allowed_origins: Vec<axum::http::HeaderValue>,
 }
 
 impl ServerConfig {
@@ -122,6 +150,9 @@ impl ServerConfig {
             api_keys: ApiKeys::disabled(),
             limits: Limits::default(),
             drain_timeout: Duration::from_secs_f64(DEFAULT_DRAIN_TIMEOUT_S),
+            rate_limit: RateLimitConfig::off(),
+            tls: None,
+            cors_allowed_origins: Vec::new(),
         }
     }
 }
@@ -149,6 +180,12 @@ impl ServeSettings {
             max_deadline_ms: self.max_deadline_ms.or(lower.max_deadline_ms),
             max_in_flight: self.max_in_flight.or(lower.max_in_flight),
             drain_timeout_s: self.drain_timeout_s.or(lower.drain_timeout_s),
+            rate_limit_per_s: self.rate_limit_per_s.or(lower.rate_limit_per_s),
+            rate_limit_burst: self.rate_limit_burst.or(lower.rate_limit_burst),
+            rate_limit_max_clients: self.rate_limit_max_clients.or(lower.rate_limit_max_clients),
+            tls_cert: self.tls_cert.or(lower.tls_cert),
+            tls_key: self.tls_key.or(lower.tls_key),
+            cors_allowed_origins: self.cors_allowed_origins.or(lower.cors_allowed_origins),
         }
     }
 
@@ -199,6 +236,32 @@ impl ServeSettings {
             Some(p) => ApiKeys::from_file(p)?,
             None => ApiKeys::disabled(),
         };
+        let rate_limit = rate_limit_config(
+            self.rate_limit_per_s,
+            self.rate_limit_burst,
+            self.rate_limit_max_clients,
+            api_keys.is_enabled(),
+        )?;
+        let tls = match (self.tls_cert, self.tls_key) {
+            (Some(cert), Some(key)) => Some(TlsFiles { cert, key }),
+            (None, None) => None,
+            (c, _) => {
+                return Err(ConfigError::Invalid {
+                    name: if c.is_some() { "tls_key" } else { "tls_cert" },
+                    problem: "missing while the other TLS file is set".into(),
+                    allowed: "both tls_cert and tls_key (PEM files), or neither",
+                })
+            }
+        };
+        let cors_allowed_origins = self
+            .cors_allowed_origins
+            .unwrap_or_default()
+            .iter()
+            .map(|o| o.trim())
+            .filter(|o| !o.is_empty())
+            .map(super::cors::parse_origin)
+            .collect::<Result<Vec<_>, _>>()
+            .map_err(ConfigError::Cors)?;
         Ok(ServerConfig {
             maps_dir: self.maps.unwrap_or_else(|| PathBuf::from(DEFAULT_MAPS_DIR)),
             http_addr: self.http_addr.unwrap_or_else(|| parse_addr(DEFAULT_HTTP_ADDR)),
@@ -213,8 +276,36 @@ impl ServeSettings {
                 max_in_flight,
             },
             drain_timeout: Duration::from_secs_f64(drain),
+            rate_limit,
+            tls,
+            cors_allowed_origins,
         })
     }
+}
+
+/// The rate-limit defaults: per key when keys are on; per address only when a rate is set.
+fn rate_limit_config(
+    per_s: Option<f64>,
+    burst: Option<u32>,
+    max_clients: Option<usize>,
+    keys_on: bool,
+) -> Result<RateLimitConfig, ConfigError> {
+    // Behind an ingress every anonymous client shares the ingress's address, so limiting
+    // addresses by default would throttle everyone as one client.
+    let per_address = per_s.is_some() && !keys_on;
+    let per_s = per_s.unwrap_or(if keys_on { rate_limit::DEFAULT_RATE_PER_S } else { 0.0 });
+    if !(per_s.is_finite() && (0.0..=1.0e6).contains(&per_s)) {
+        return Err(ConfigError::Invalid { name: "rate_limit_per_s", problem: format!("{per_s}"), allowed: "[0, 1e6] requests/s (0 = off)" });
+    }
+    let burst = burst.unwrap_or(rate_limit::DEFAULT_BURST);
+    if burst == 0 {
+        return Err(ConfigError::Invalid { name: "rate_limit_burst", problem: "0".into(), allowed: ">= 1 requests" });
+    }
+    let max_clients = max_clients.unwrap_or(rate_limit::DEFAULT_MAX_CLIENTS);
+    if max_clients == 0 {
+        return Err(ConfigError::Invalid { name: "rate_limit_max_clients", problem: "0".into(), allowed: ">= 1" });
+    }
+    Ok(RateLimitConfig { per_s, burst, max_clients, per_address })
 }
 
 #[cfg(test)]
@@ -238,6 +329,37 @@ mod tests {
         assert_eq!(c.limits.max_body_bytes, 20 * 1024 * 1024);
         assert_eq!(c.limits.default_deadline, Duration::from_secs(10));
         assert!(!c.api_keys.is_enabled());
+        assert!(!c.rate_limit.is_on(), "no keys and no rate set: no rate limit");
+        assert!(c.tls.is_none());
+        assert!(c.cors_allowed_origins.is_empty());
+    }
+
+    #[test]
+    fn security_settings() {
+        let dir = tempfile::tempdir().unwrap();
+        let keys = dir.path().join("keys");
+        std::fs::write(&keys, "alice alice-key-0123456789\n").unwrap();
+        let c = ServeSettings { api_keys_file: Some(keys.clone()), ..Default::default() }.resolve().unwrap();
+        assert_eq!((c.rate_limit.per_s, c.rate_limit.burst, c.rate_limit.per_address), (20.0, 40, false));
+        let c = ServeSettings { rate_limit_per_s: Some(5.0), ..Default::default() }.resolve().unwrap();
+        assert!(c.rate_limit.per_address && c.rate_limit.is_on());
+        let c = ServeSettings { api_keys_file: Some(keys), rate_limit_per_s: Some(0.0), ..Default::default() }.resolve().unwrap();
+        assert!(!c.rate_limit.is_on());
+        let e = ServeSettings { rate_limit_per_s: Some(f64::INFINITY), ..Default::default() }.resolve().unwrap_err();
+        assert!(e.to_string().contains("rate_limit_per_s"), "{e}");
+        let e = ServeSettings { rate_limit_burst: Some(0), ..Default::default() }.resolve().unwrap_err();
+        assert!(e.to_string().contains("rate_limit_burst"), "{e}");
+        let e = ServeSettings { tls_cert: Some("c.pem".into()), ..Default::default() }.resolve().unwrap_err();
+        assert!(e.to_string().contains("tls_key"), "{e}");
+        let path = dir.path().join("serve.toml");
+        std::fs::write(&path, "cors_allowed_origins = [\"https://a.example\", \"http://localhost:3000\"]\ntls_cert = \"c.pem\"\ntls_key = \"k.pem\"\n").unwrap();
+        let c = ServeSettings { config: Some(path.clone()), ..Default::default() }.resolve().unwrap();
+        assert_eq!(c.cors_allowed_origins.len(), 2);
+        assert_eq!(c.tls.unwrap().key, PathBuf::from("k.pem"));
+        let cli = Cli::try_parse_from(["x", "--cors-allowed-origins", "https://a.example,https://b.example"]).unwrap();
+        assert_eq!(cli.s.resolve().unwrap().cors_allowed_origins.len(), 2);
+        let e = ServeSettings { cors_allowed_origins: Some(vec!["https://a.example/".into()]), ..Default::default() }.resolve().unwrap_err();
+        assert!(e.to_string().contains("cors_allowed_origins"), "{e}");
     }
 
     #[test]

@@ -28,6 +28,8 @@ pub enum ErrorKind {
     NotFound,
     /// Admission control: the queue is full; retry after `Retry-After` seconds.
     Overloaded,
+    /// The caller's own rate limit (token bucket per API key or address); retry after `Retry-After`.
+    RateLimited,
     DeadlineExceeded,
     /// Not ready yet (maps loading, warm-up) or draining for shutdown.
     Unavailable,
@@ -44,6 +46,7 @@ pub const TABLE: &[(ErrorKind, &str, u16, tonic::Code)] = &[
     (ErrorKind::UnknownMap, "unknown_map", 404, tonic::Code::NotFound),
     (ErrorKind::NotFound, "not_found", 404, tonic::Code::NotFound),
     (ErrorKind::Overloaded, "overloaded", 429, tonic::Code::ResourceExhausted),
+    (ErrorKind::RateLimited, "rate_limited", 429, tonic::Code::ResourceExhausted),
     (ErrorKind::DeadlineExceeded, "deadline_exceeded", 504, tonic::Code::DeadlineExceeded),
     (ErrorKind::Unavailable, "unavailable", 503, tonic::Code::Unavailable),
     (ErrorKind::Internal, "internal", 500, tonic::Code::Internal),
@@ -77,11 +80,21 @@ pub struct ApiError {
     pub field: Option<String>,
     /// What is accepted there.
     pub allowed: Option<String>,
+    /// Seconds for `Retry-After` (429s); `DEFAULT_RETRY_AFTER_S` when unset.
+    pub retry_after_s: Option<u64>,
 }
 
 impl ApiError {
     pub fn new(kind: ErrorKind, message: impl Into<String>) -> Self {
-        Self { kind, message: message.into(), field: None, allowed: None }
+        Self { kind, message: message.into(), field: None, allowed: None, retry_after_s: None }
+    }
+    pub fn with_retry_after(mut self, seconds: u64) -> Self {
+        self.retry_after_s = Some(seconds);
+        self
+    }
+    fn retry_after(&self) -> Option<u64> {
+        matches!(self.kind, ErrorKind::Overloaded | ErrorKind::RateLimited)
+            .then(|| self.retry_after_s.unwrap_or(DEFAULT_RETRY_AFTER_S))
     }
     pub fn with_field(mut self, field: impl Into<String>, allowed: impl Into<String>) -> Self {
         self.field = Some(field.into());
@@ -129,8 +142,8 @@ impl ApiError {
 
     pub fn to_grpc(&self) -> tonic::Status {
         let mut status = tonic::Status::new(self.kind.grpc_code(), self.client_message());
-        if self.kind == ErrorKind::Overloaded {
-            status.metadata_mut().insert("retry-after", tonic::metadata::MetadataValue::from(DEFAULT_RETRY_AFTER_S));
+        if let Some(s) = self.retry_after() {
+            status.metadata_mut().insert("retry-after", tonic::metadata::MetadataValue::from(s));
         }
         if let Some(f) = self.field.as_deref().and_then(|f| f.parse().ok()) {
             status.metadata_mut().insert("sensloc-field", f);
@@ -235,14 +248,11 @@ impl IntoResponse for ApiError {
         };
         let mut resp = (self.kind.http_status(), axum::Json(body)).into_response();
         let headers = resp.headers_mut();
-        match self.kind {
-            ErrorKind::Overloaded => {
-                headers.insert(header::RETRY_AFTER, HeaderValue::from(DEFAULT_RETRY_AFTER_S));
-            }
-            ErrorKind::Unauthenticated => {
-                headers.insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
-            }
-            _ => {}
+        if let Some(s) = self.retry_after() {
+            headers.insert(header::RETRY_AFTER, HeaderValue::from(s));
+        }
+        if self.kind == ErrorKind::Unauthenticated {
+            headers.insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
         }
         // Handlers log with the request id; the error kind also goes to the access log via this.
         resp.extensions_mut().insert(self);
@@ -254,7 +264,7 @@ impl IntoResponse for ApiError {
 mod tests {
     use super::*;
 
-    const ALL: [ErrorKind; 11] = [
+    const ALL: [ErrorKind; 12] = [
         ErrorKind::Malformed,
         ErrorKind::Validation,
         ErrorKind::PayloadTooLarge,
@@ -263,6 +273,7 @@ mod tests {
         ErrorKind::UnknownMap,
         ErrorKind::NotFound,
         ErrorKind::Overloaded,
+        ErrorKind::RateLimited,
         ErrorKind::DeadlineExceeded,
         ErrorKind::Unavailable,
         ErrorKind::Internal,

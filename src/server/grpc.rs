@@ -53,10 +53,16 @@ fn deadline_of<T>(req: &Request<T>, core: &Core) -> Deadline {
 }
 
 impl LocalizationService {
+    /// Authentication, then the caller's rate limit (one token per call).
     fn authenticate<T>(&self, req: &Request<T>) -> Result<(), ApiError> {
+        let caller = self.caller(req)?;
+        self.core.check_rate(&caller, super::peer_ip(req.extensions()))
+    }
+
+    fn caller<T>(&self, req: &Request<T>) -> Result<super::auth::Caller, ApiError> {
         // MetadataMap keeps the HTTP header names (authorization, x-api-key).
         let headers = req.metadata().clone().into_headers();
-        self.core.keys.authenticate(&headers).map(|_| ())
+        self.core.keys.authenticate(&headers)
     }
 
     fn record<T>(&self, method: &str, t0: Instant, r: &Result<T, Status>) {
@@ -107,11 +113,16 @@ impl Localization for LocalizationService {
         req: Request<Streaming<pb::LocalizeRequest>>,
     ) -> Result<Response<Self::LocalizeStreamStream>, Status> {
         let t0 = Instant::now();
-        if let Err(e) = self.authenticate(&req) {
-            let r = Err(Status::from(e));
-            self.record("LocalizeStream", t0, &r);
-            return r;
-        }
+        // Opening a stream authenticates; each frame then takes a rate-limit token.
+        let caller = match self.caller(&req) {
+            Ok(c) => c,
+            Err(e) => {
+                let r = Err(Status::from(e));
+                self.record("LocalizeStream", t0, &r);
+                return r;
+            }
+        };
+        let peer = super::peer_ip(req.extensions());
         let stream_deadline = req.extensions().get::<Deadline>().copied();
         let mut inbound = req.into_inner();
         let (tx, rx) = mpsc::channel::<Result<pb::StreamResult, Status>>(2);
@@ -148,6 +159,7 @@ impl Localization for LocalizationService {
                     deadline.at = deadline.at.min(d.at);
                 }
                 let outcome = async {
+                    core.check_rate(&caller, peer)?;
                     let (image, meta) = convert::proto_request(msg)?;
                     let meta = ctx.frame_metadata(meta)?;
                     core.localize("grpc", image, meta, None, deadline).await

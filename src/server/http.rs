@@ -40,15 +40,25 @@ pub fn router(core: Arc<Core>) -> Router {
         .route("/metrics", get(metrics))
         .route("/openapi.json", get(openapi_json))
         .route("/docs", get(docs));
-    api.merge(open)
+    let app = api
+        .merge(open)
         .fallback(not_found)
         .layer(DefaultBodyLimit::max(body_limit))
-        .layer(middleware::from_fn_with_state(core.clone(), request_id::http_layer))
-        .with_state(core)
+        .layer(middleware::from_fn_with_state(core.clone(), request_id::http_layer));
+    // Outermost, so that preflights are answered before authentication (browsers send none).
+    let app = match super::cors::layer(&core.cors_allowed_origins) {
+        Some(cors) => app.layer(cors),
+        None => app,
+    };
+    app.with_state(core)
 }
 
 async fn require_key(State(core): State<Arc<Core>>, req: Request, next: Next) -> Response {
-    match core.keys.authenticate(req.headers()) {
+    let checked = core
+        .keys
+        .authenticate(req.headers())
+        .and_then(|caller| core.check_rate(&caller, super::peer_ip(req.extensions())).map(|()| caller));
+    match checked {
         Ok(caller) => {
             let mut req = req;
             req.extensions_mut().insert(caller);

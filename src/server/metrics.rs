@@ -27,6 +27,8 @@ pub struct Metrics {
     batch_counts_seen: std::sync::Mutex<Vec<u64>>,
     pub ready: IntGauge,
     pub maps_loaded: IntGauge,
+    /// Requests refused by the per-client rate limit, by key name (`anonymous` for addresses).
+    pub rate_limited: IntCounterVec,
 }
 
 fn latency_buckets() -> Vec<f64> {
@@ -67,6 +69,10 @@ impl Metrics {
         )?;
         let ready = IntGauge::new("ready", "1 when maps are loaded and warm-up is done")?;
         let maps_loaded = IntGauge::new("maps_loaded", "Number of loaded maps")?;
+        let rate_limited = IntCounterVec::new(
+            Opts::new("rate_limited_total", "Requests refused by the per-client rate limit, by API key name"),
+            &["key"],
+        )?;
         for c in [
             Box::new(requests.clone()) as Box<dyn prometheus::core::Collector>,
             Box::new(request_seconds.clone()),
@@ -78,6 +84,7 @@ impl Metrics {
             Box::new(batch_size.clone()),
             Box::new(ready.clone()),
             Box::new(maps_loaded.clone()),
+            Box::new(rate_limited.clone()),
         ] {
             registry.register(c)?;
         }
@@ -94,6 +101,7 @@ impl Metrics {
             batch_counts_seen: Default::default(),
             ready,
             maps_loaded,
+            rate_limited,
         })
     }
 

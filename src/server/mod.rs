@@ -10,6 +10,7 @@ pub mod auth;
 pub mod bench;
 pub mod config;
 pub mod convert;
+pub mod cors;
 pub mod deadline;
 pub mod engine;
 pub mod error;
@@ -19,7 +20,9 @@ pub mod image_check;
 pub mod metrics;
 pub mod openapi;
 pub mod proto;
+pub mod rate_limit;
 pub mod request_id;
+pub mod tls;
 
 use std::net::SocketAddr;
 use std::sync::{Arc, RwLock};
@@ -69,6 +72,8 @@ pub struct Core {
     pub limits: Limits,
     pub keys: auth::ApiKeys,
     pub metrics: metrics::Metrics,
+    pub rate_limit: rate_limit::RateLimiter,
+    pub cors_allowed_origins: Vec<axum::http::HeaderValue>,
     admission: Arc<Semaphore>,
     health: HealthReporter,
     shutdown: watch::Receiver<bool>,
@@ -90,6 +95,8 @@ impl Core {
             limits: cfg.limits.clone(),
             keys: cfg.api_keys.clone(),
             metrics: metrics::Metrics::new().context("creating the metrics registry")?,
+            rate_limit: rate_limit::RateLimiter::new(cfg.rate_limit.clone()),
+            cors_allowed_origins: cfg.cors_allowed_origins.clone(),
             admission: Arc::new(Semaphore::new(cfg.limits.max_in_flight)),
             health,
             shutdown,
@@ -128,6 +135,14 @@ impl Core {
         }
         let guard = self.engine.read().map_err(|_| ApiError::internal("engine lock poisoned"))?;
         guard.clone().ok_or_else(|| ApiError::unavailable("not ready: no maps loaded"))
+    }
+
+    /// The per-client rate limit (after authentication, before any parsing); counts refusals.
+    pub fn check_rate(&self, caller: &auth::Caller, peer: Option<std::net::IpAddr>) -> Result<(), ApiError> {
+        self.rate_limit.check(caller, peer).map_err(|(label, e)| {
+            self.metrics.rate_limited.with_label_values(&[&label]).inc();
+            e
+        })
     }
 
     /// True once shutdown has begun; long-lived streams end after their current frame.
@@ -273,6 +288,41 @@ pub struct RunningServer {
 /// to observe the not-ready phase.
 pub type Loader = Box<dyn FnOnce() -> anyhow::Result<Arc<dyn Engine>> + Send>;
 
+/// The client's address, in each request's extensions as `ConnectInfo<PeerAddr>` (for the
+/// per-address rate limit), whatever the listener (plain TCP or TLS).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct PeerAddr(pub SocketAddr);
+
+impl axum::extract::connect_info::Connected<axum::serve::IncomingStream<'_, tls::PlainListener>> for PeerAddr {
+    fn connect_info(stream: axum::serve::IncomingStream<'_, tls::PlainListener>) -> Self {
+        PeerAddr(*stream.remote_addr())
+    }
+}
+
+impl axum::extract::connect_info::Connected<axum::serve::IncomingStream<'_, tls::TlsListener>> for PeerAddr {
+    fn connect_info(stream: axum::serve::IncomingStream<'_, tls::TlsListener>) -> Self {
+        PeerAddr(*stream.remote_addr())
+    }
+}
+
+/// The peer address recorded by the listener, from a request's extensions.
+pub fn peer_ip(ext: &::http::Extensions) -> Option<std::net::IpAddr> {
+    ext.get::<axum::extract::ConnectInfo<PeerAddr>>().map(|c| c.0 .0.ip())
+}
+
+/// Serves `app` on `listener` until `stop` turns true, then drains (HTTP/2 GOAWAY).
+async fn serve_on<L>(listener: L, app: axum::Router, mut stop: watch::Receiver<bool>) -> std::io::Result<()>
+where
+    L: axum::serve::Listener<Addr = SocketAddr>,
+    PeerAddr: for<'a> axum::extract::connect_info::Connected<axum::serve::IncomingStream<'a, L>>,
+{
+    axum::serve(listener, app.into_make_service_with_connect_info::<PeerAddr>())
+        .with_graceful_shutdown(async move {
+            let _ = stop.wait_for(|s| *s).await;
+        })
+        .await
+}
+
 async fn bind(addr: SocketAddr, what: &str) -> anyhow::Result<TcpListener> {
     TcpListener::bind(addr).await.with_context(|| format!("binding the {what} listener on {addr}"))
 }
@@ -280,6 +330,11 @@ async fn bind(addr: SocketAddr, what: &str) -> anyhow::Result<TcpListener> {
 /// Binds both listeners, starts serving health/readiness at once, and loads + warms up the
 /// engine in the background.
 pub async fn start(cfg: ServerConfig, loader: Loader) -> anyhow::Result<RunningServer> {
+    // Certificate problems are start-up errors, before anything listens.
+    let tls = match &cfg.tls {
+        Some(files) => Some(tls::server_config(files)?),
+        None => None,
+    };
     let http_listener = bind(cfg.http_addr, "HTTP").await?;
     let grpc_listener = bind(cfg.grpc_addr, "gRPC").await?;
     let http_addr = http_listener.local_addr()?;
@@ -293,20 +348,18 @@ pub async fn start(cfg: ServerConfig, loader: Loader) -> anyhow::Result<RunningS
     let grpc_app = grpc::router(core.clone(), health_service)?;
     let mut servers = tokio::task::JoinSet::new();
     for (listener, app) in [(http_listener, http_app), (grpc_listener, grpc_app)] {
-        let mut rx = shutdown_rx.clone();
-        // Nagle + delayed ACK would add up to 40 ms to small HTTP/2 frames.
-        let listener = axum::serve::ListenerExt::tap_io(listener, |tcp| {
-            let _ = tcp.set_nodelay(true);
-        });
-        servers.spawn(async move {
-            axum::serve(listener, app)
-                .with_graceful_shutdown(async move {
-                    let _ = rx.wait_for(|stop| *stop).await;
-                })
-                .await
-        });
+        let rx = shutdown_rx.clone();
+        match &tls {
+            Some(tls_cfg) => {
+                let listener = tls::TlsListener::new(listener, tls_cfg.clone(), rx.clone())?;
+                servers.spawn(serve_on(listener, app, rx));
+            }
+            None => {
+                servers.spawn(serve_on(tls::PlainListener(listener), app, rx));
+            }
+        }
     }
-    tracing::info!(%http_addr, %grpc_addr, maps = %cfg.maps_dir.display(), "listening; loading maps");
+    tracing::info!(%http_addr, %grpc_addr, tls = tls.is_some(), maps = %cfg.maps_dir.display(), "listening; loading maps");
 
     let c = core.clone();
     tokio::spawn(async move {
