@@ -12,6 +12,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         .file_descriptor_set_path(out.join("sensloc_descriptor.bin"))
         // The image travels as `Bytes` so that it reaches the localizer without a copy.
         .bytes(".sensloc.v1.LocalizeRequest.image")
+        // Undecodable requests are INVALID_ARGUMENT, not tonic-prost's INTERNAL.
+        .codec_path("crate::server::codec::ProtoCodec")
         .compile_protos(&[proto], &["proto"])?;
     Ok(())
 }

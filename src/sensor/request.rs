@@ -96,6 +96,16 @@ impl RequestMetadata {
         if bytes.len() > max_bytes {
             return Err(MetadataParseError::TooLarge { size: bytes.len(), limit: max_bytes });
         }
+        // serde's derived structs also accept a JSON array (fields by position): `["lund"]`
+        // would be taken as `{"map": "lund"}`, past the unknown-field check below.
+        if let Some(&c) = bytes.iter().find(|b| !b.is_ascii_whitespace()) {
+            if c != b'{' {
+                return Err(MetadataParseError::Syntax(format!(
+                    "expected a JSON object `{{...}}` at the top level, found `{}`",
+                    char::from(c).escape_default()
+                )));
+            }
+        }
         let de = &mut serde_json::Deserializer::from_slice(bytes);
         let parsed: Result<Self, _> = serde_path_to_error::deserialize(de);
         match parsed {

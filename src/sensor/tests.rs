@@ -119,6 +119,11 @@ fn nan_strings_and_wrong_types_name_the_path() {
 fn syntax_and_size_errors() {
     assert!(matches!(parse("{\"map\": "), Err(MetadataError::Parse(MetadataParseError::Syntax(_)))));
     assert!(matches!(parse("[1,2]"), Err(MetadataError::Parse(_))));
+    // An array would otherwise be read positionally as the struct's fields.
+    match parse(r#"  ["lund"]"#) {
+        Err(MetadataError::Parse(MetadataParseError::Syntax(m))) => assert!(m.contains("JSON object"), "{m}"),
+        other => panic!("an array was accepted as metadata: {other:?}"),
+    }
     let big = format!("{{\"map\":\"{}\"}}", "a".repeat(100));
     assert!(matches!(
         parse_and_validate(big.as_bytes(), 50),

@@ -8,6 +8,7 @@
 
 pub mod auth;
 pub mod bench;
+pub mod codec;
 pub mod config;
 pub mod convert;
 pub mod cors;
