@@ -35,6 +35,16 @@ async fn serve(cfg: ServerConfig) -> anyhow::Result<()> {
     } else {
         tracing::warn!("no --api-keys-file: authentication is off");
     }
+    let rl = &cfg.rate_limit;
+    if rl.is_on() {
+        tracing::info!(per_s = rl.per_s, burst = rl.burst, per_address = rl.per_address, "rate limit on");
+    }
+    if let Some(t) = &cfg.tls {
+        tracing::info!(cert = %t.cert.display(), "TLS on both listeners");
+    }
+    if !cfg.cors_allowed_origins.is_empty() {
+        tracing::info!(origins = ?cfg.cors_allowed_origins, "CORS on");
+    }
     let loader = localizer_loader(&cfg);
     let srv = server::start(cfg, loader).await?;
     // One machine-readable line per milestone on stdout, for scripts and tests.
