@@ -33,10 +33,11 @@ pub struct TlsFiles {
 
 #[derive(Debug, thiserror::Error)]
 pub enum TlsError {
-    #[error("cannot read the TLS certificate file {path}: {source}")]
-    ReadCert { path: String, source: std::io::Error },
-    #[error("cannot read the TLS key file {path}: {source}")]
-    ReadKey { path: String, source: std::io::Error },
+    // `err`, not `source`: the message already says it, so error chains do not repeat it.
+    #[error("cannot read the TLS certificate file {path}: {err}")]
+    ReadCert { path: String, err: std::io::Error },
+    #[error("cannot read the TLS key file {path}: {err}")]
+    ReadKey { path: String, err: std::io::Error },
     #[error("the TLS certificate file {path} holds no certificate: {problem} (expected PEM `-----BEGIN CERTIFICATE-----` blocks, leaf first)")]
     BadCert { path: String, problem: String },
     #[error("the TLS key file {path} holds no private key: {problem} (expected one PEM PKCS#8, PKCS#1 or SEC1 private key)")]
@@ -47,7 +48,7 @@ pub enum TlsError {
 
 fn certificates(path: &Path) -> Result<Vec<CertificateDer<'static>>, TlsError> {
     let shown = path.display().to_string();
-    let bytes = std::fs::read(path).map_err(|source| TlsError::ReadCert { path: shown.clone(), source })?;
+    let bytes = std::fs::read(path).map_err(|err| TlsError::ReadCert { path: shown.clone(), err })?;
     let certs = CertificateDer::pem_slice_iter(&bytes)
         .collect::<Result<Vec<_>, _>>()
         .map_err(|e| TlsError::BadCert { path: shown.clone(), problem: e.to_string() })?;
@@ -59,7 +60,7 @@ fn certificates(path: &Path) -> Result<Vec<CertificateDer<'static>>, TlsError> {
 
 fn private_key(path: &Path) -> Result<PrivateKeyDer<'static>, TlsError> {
     let shown = path.display().to_string();
-    let bytes = std::fs::read(path).map_err(|source| TlsError::ReadKey { path: shown.clone(), source })?;
+    let bytes = std::fs::read(path).map_err(|err| TlsError::ReadKey { path: shown.clone(), err })?;
     PrivateKeyDer::from_pem_slice(&bytes).map_err(|e| TlsError::BadKey { path: shown, problem: e.to_string() })
 }
 
