@@ -60,7 +60,7 @@ async fn per_key_rate_limit_gives_429_then_recovers_and_spares_other_keys() {
     let mut cfg = ServerConfig::ephemeral(maps_dir());
     cfg.api_keys = server::auth::ApiKeys::from_file(&keys).unwrap();
     // Slow enough that a loaded machine cannot refill a token between the calls below.
-    cfg.rate_limit = RateLimitConfig { per_s: 0.5, burst: 3, max_clients: 100, per_address: false };
+    cfg.rate_limit = RateLimitConfig { per_s: 0.2, burst: 3, max_clients: 100, per_address: false };
     let srv = start_with(cfg).await;
     let c = Client::connect(srv.http_addr, srv.grpc_addr).await.unwrap();
 
@@ -72,8 +72,8 @@ async fn per_key_rate_limit_gives_429_then_recovers_and_spares_other_keys() {
     }
     let (s, retry, text) = get_as(&c, "/v1/maps", ALICE).await;
     assert_eq!(s, 429, "{text}");
-    assert_eq!(retry.as_deref(), Some("2"), "429 without the time to the next token as Retry-After");
-    assert!(text.contains("rate limit exceeded for API key 'alice'") && text.contains("0.5 requests/s") && text.contains("burst of 3"), "{text}");
+    assert_eq!(retry.as_deref(), Some("5"), "429 without the time to the next token as Retry-After");
+    assert!(text.contains("rate limit exceeded for API key 'alice'") && text.contains("0.2 requests/s") && text.contains("burst of 3"), "{text}");
     assert!(text.contains("rate_limited") && !text.contains(ALICE), "{text}");
     // A refused localization: 429 before the body is parsed.
     let r = c.http.post(format!("{}/v1/localize", c.base)).header("content-type", MP).header("x-api-key", ALICE).body(body.clone()).send().await.unwrap();
@@ -86,7 +86,7 @@ async fn per_key_rate_limit_gives_429_then_recovers_and_spares_other_keys() {
     let e = g.list_maps(with_key(pb::ListMapsRequest {}, ALICE)).await.unwrap_err();
     assert_eq!(e.code(), tonic::Code::ResourceExhausted, "{e}");
     assert!(e.message().contains("rate limit exceeded for API key 'alice'"), "{e}");
-    assert_eq!(e.metadata().get("retry-after").map(|v| v.to_str().unwrap()), Some("2"));
+    assert_eq!(e.metadata().get("retry-after").map(|v| v.to_str().unwrap()), Some("5"));
     let frame = pb::LocalizeRequest { image: q.image.clone(), ..Default::default() };
     let results: Vec<pb::StreamResult> = {
         use futures_util::StreamExt;
@@ -100,8 +100,8 @@ async fn per_key_rate_limit_gives_429_then_recovers_and_spares_other_keys() {
         }
         other => panic!("a stream frame over the rate limit was not refused: {other:?}"),
     }
-    // Wait for one token (2 s at 0.5/s): alice is served again, by a real localization.
-    tokio::time::sleep(Duration::from_millis(2100)).await;
+    // Wait for one token (5 s at 0.2/s): alice is served again, by a real localization.
+    tokio::time::sleep(Duration::from_millis(5100)).await;
     let r = c.http.post(format!("{}/v1/localize", c.base)).header("content-type", MP).header("x-api-key", ALICE).body(body).send().await.unwrap();
     assert_eq!(r.status(), 200, "{}", r.text().await.unwrap());
     // The metric counts refusals by key name, never by secret.
@@ -116,14 +116,14 @@ async fn per_key_rate_limit_gives_429_then_recovers_and_spares_other_keys() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn without_keys_an_explicit_rate_limits_each_address() {
     let mut cfg = ServerConfig::ephemeral(maps_dir());
-    cfg.rate_limit = RateLimitConfig { per_s: 1.0, burst: 2, max_clients: 100, per_address: true };
+    cfg.rate_limit = RateLimitConfig { per_s: 0.2, burst: 2, max_clients: 100, per_address: true };
     let srv = start_with(cfg).await;
     let c = Client::connect(srv.http_addr, srv.grpc_addr).await.unwrap();
     for _ in 0..2 {
         assert_eq!(get_as(&c, "/v1/maps", "").await.0, 200);
     }
     let (s, retry, text) = get_as(&c, "/v1/maps", "").await;
-    assert_eq!((s, retry.as_deref()), (429, Some("1")), "{text}");
+    assert_eq!((s, retry.as_deref()), (429, Some("5")), "{text}");
     assert!(text.contains("client address 127.0.0.1"), "{text}");
     // Open routes are never limited.
     for _ in 0..5 {
