@@ -141,7 +141,7 @@ fn localize_operation(id: &str, summary: &str) -> OperationBuilder {
         .response("413", err("body, metadata or image pixels over the limit"))
         .response("415", err("neither multipart/form-data nor application/json"))
         .response("422", err("a value out of range (latitude, NaN, zero gravity, camera params...)"))
-        .response("429", err("overloaded; see Retry-After"))
+        .response("429", err("overloaded or over the caller's rate limit; see Retry-After"))
         .response("503", err("not ready or shutting down"))
         .response("504", err("deadline exceeded (x-request-timeout-ms or the 10 s default)"))
 }
