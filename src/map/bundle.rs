@@ -413,6 +413,15 @@ pub fn read_manifest(dir: &Path) -> Result<Manifest> {
         return Err(BundleError::Manifest { path, what: format!("{} bytes is too large for a manifest", meta.len()) });
     }
     let text = std::fs::read(&path).map_err(io_err(&path))?;
+    parse_manifest(&path, &text)
+}
+
+/// [`read_manifest`] on bytes in memory; `path` only names the source in errors.
+pub fn parse_manifest(path: &Path, text: &[u8]) -> Result<Manifest> {
+    let path = path.to_path_buf();
+    if text.len() > 64 << 20 {
+        return Err(BundleError::Manifest { path, what: format!("{} bytes is too large for a manifest", text.len()) });
+    }
     let v: serde_json::Value = serde_json::from_slice(&text).map_err(|e| BundleError::Manifest { path: path.clone(), what: e.to_string() })?;
     // Check the version before the full schema: a newer format may have changed other fields.
     if v.get("format").and_then(|f| f.as_str()) != Some(FORMAT_NAME) {
@@ -439,120 +448,174 @@ pub fn read_manifest(dir: &Path) -> Result<Manifest> {
     Ok(m)
 }
 
+/// The bundle's files by role; the paths only name them in errors.
+struct BundlePaths {
+    names: PathBuf,
+    images: PathBuf,
+    points: PathBuf,
+    global: PathBuf,
+}
+
+impl BundlePaths {
+    fn in_dir(dir: &Path) -> Self {
+        BundlePaths { names: dir.join(FILE_IMAGES_JSON), images: dir.join(FILE_IMAGES), points: dir.join(FILE_POINTS), global: dir.join(FILE_GLOBAL) }
+    }
+}
+
+/// What the checks derive from the files: owned cameras and images, and byte ranges of the
+/// validated arrays within their files.
+struct Checked {
+    cameras: Vec<MapCamera>,
+    images: Vec<MapImage>,
+    offsets: Range<usize>,
+    point_ids: Range<usize>,
+    xyz: Range<usize>,
+    desc: Range<usize>,
+    num_obs: Range<usize>,
+    rgb: Range<usize>,
+    centroids: Range<usize>,
+    global: Range<usize>,
+    spatial: RTree<GeomWithData<[f64; 2], u32>>,
+}
+
+/// Every load check after the manifest: checksums, images.json, and the three safetensors files
+/// against the manifest counts. The safetensors buffers must be 8-byte aligned (an mmap is).
+fn check_arrays(m: &Manifest, paths: &BundlePaths, names_bytes: &[u8], images_mmap: &[u8], points_mmap: &[u8], global_mmap: &[u8], opts: &LoadOptions) -> Result<Checked> {
+    let (c, n, p, o, k) = (m.num_cameras, m.num_images, m.num_points, m.num_observations, m.vlad_clusters);
+    let (names_path, ip, pp, gp) = (&paths.names, &paths.images, &paths.points, &paths.global);
+    if opts.verify_checksums {
+        verify(&names_path, &names_bytes, &m, FILE_IMAGES_JSON)?;
+        verify(&ip, &images_mmap, &m, FILE_IMAGES)?;
+        verify(&pp, &points_mmap, &m, FILE_POINTS)?;
+        verify(&gp, &global_mmap, &m, FILE_GLOBAL)?;
+    }
+    let entries: Vec<ImageEntry> = serde_json::from_slice(&names_bytes).map_err(|e| BundleError::Manifest { path: names_path.clone(), what: e.to_string() })?;
+    if entries.len() != n {
+        return Err(invalid(format!("images.json lists {} images, the manifest {n}", entries.len())));
+    }
+
+    // images.safetensors
+    let st = parse_st(&ip, &images_mmap)?;
+    let b: &[u8] = &images_mmap;
+    let r_model = tensor_range(&ip, &st, b, "camera_model_id", Dtype::I32, &[c])?;
+    let r_size = tensor_range(&ip, &st, b, "camera_size", Dtype::U32, &[c, 2])?;
+    let r_params = tensor_range(&ip, &st, b, "camera_params", Dtype::F64, &[c, MAX_PARAMS])?;
+    let r_icam = tensor_range(&ip, &st, b, "image_camera", Dtype::U32, &[n])?;
+    let r_q = tensor_range(&ip, &st, b, "image_cam_from_world_q", Dtype::F64, &[n, 4])?;
+    let r_t = tensor_range(&ip, &st, b, "image_cam_from_world_t", Dtype::F64, &[n, 3])?;
+    let r_c = tensor_range(&ip, &st, b, "image_center", Dtype::F64, &[n, 3])?;
+    let r_a = tensor_range(&ip, &st, b, "image_axis", Dtype::F64, &[n, 3])?;
+    let offsets = tensor_range(&ip, &st, b, "image_point_offsets", Dtype::U64, &[n + 1])?;
+    let point_ids = tensor_range(&ip, &st, b, "image_point_ids", Dtype::U32, &[o])?;
+
+    let mut cameras = Vec::with_capacity(c);
+    let (models, sizes, params) = (cast::<i32>(&b[r_model]), cast::<[u32; 2]>(&b[r_size]), cast::<[f64; MAX_PARAMS]>(&b[r_params]));
+    for i in 0..c {
+        let model = CameraModel::from_colmap_id(models[i]).ok_or_else(|| invalid(format!("camera {i}: unknown model id {}; supported: {}", models[i], CameraModel::supported_names())))?;
+        let [w, h] = sizes[i];
+        let pr = &params[i][..model.num_params()];
+        if w == 0 || h == 0 || !pr.iter().all(|v| v.is_finite()) {
+            return Err(invalid(format!("camera {i}: size {w}x{h} or parameters {pr:?} invalid")));
+        }
+        cameras.push(MapCamera { model, width: w, height: h, params: pr.to_vec() });
+    }
+
+    let (icam, qs, ts, cs, axs) = (cast::<u32>(&b[r_icam]), cast::<[f64; 4]>(&b[r_q]), cast::<[f64; 3]>(&b[r_t]), cast::<[f64; 3]>(&b[r_c]), cast::<[f64; 3]>(&b[r_a]));
+    let mut images = Vec::with_capacity(n);
+    for (i, e) in entries.into_iter().enumerate() {
+        let cam = icam[i] as usize;
+        if cam >= c {
+            return Err(invalid(format!("image {i} ({}): camera index {cam} ≥ {c} cameras", e.name)));
+        }
+        let all = qs[i].iter().chain(&ts[i]).chain(&cs[i]).chain(&axs[i]);
+        if !all.into_iter().all(|v| v.is_finite()) {
+            return Err(invalid(format!("image {i} ({}): non-finite pose, centre or axis", e.name)));
+        }
+        let q = nalgebra::Quaternion::new(qs[i][0], qs[i][1], qs[i][2], qs[i][3]);
+        if (q.norm() - 1.0).abs() > 1e-6 {
+            return Err(invalid(format!("image {i} ({}): rotation quaternion norm {} is not 1", e.name, q.norm())));
+        }
+        // Keep the stored bits when already unit, so a bundle round-trips exactly.
+        let rot = if (q.norm() - 1.0).abs() < 1e-15 { UnitQuaternion::new_unchecked(q) } else { UnitQuaternion::new_normalize(q) };
+        let img = MapImage::new(e.id, e.name, cam, rot, Vector3::from(ts[i]));
+        // Centre and axis are stored for readers of the files; they must agree with the pose.
+        let (dc, da) = ((img.centre - Vector3::from(cs[i])).norm(), (img.axis - Vector3::from(axs[i])).norm());
+        if dc > 1e-6 * (1.0 + img.centre.norm()) || da > 1e-6 {
+            return Err(invalid(format!("image {i} ({}): stored centre/axis disagree with the pose by {dc:.3e} m / {da:.3e}", img.name)));
+        }
+        images.push(img);
+    }
+
+    let offs = cast::<u64>(&b[offsets.clone()]);
+    if offs.first() != Some(&0) || offs.last().copied() != Some(o as u64) || offs.windows(2).any(|w| w[0] > w[1]) {
+        return Err(invalid(format!("image_point_offsets must rise from 0 to num_observations ({o})")));
+    }
+
+    // points.safetensors
+    let stp = parse_st(&pp, &points_mmap)?;
+    let bp: &[u8] = &points_mmap;
+    let xyz = tensor_range(&pp, &stp, bp, "point_xyz", Dtype::F32, &[p, 3])?;
+    let desc = tensor_range(&pp, &stp, bp, "point_descriptor", Dtype::F16, &[p, DESCRIPTOR_DIM])?;
+    let num_obs = tensor_range(&pp, &stp, bp, "point_num_obs", Dtype::U32, &[p])?;
+    let rgb = tensor_range(&pp, &stp, bp, "point_rgb", Dtype::U8, &[p, 3])?;
+
+    // Observation counts must be exactly what the CSR implies.
+    let mut counted = vec![0u32; p];
+    for &id in cast::<u32>(&b[point_ids.clone()]) {
+        let slot = counted.get_mut(id as usize).ok_or_else(|| invalid(format!("image_point_ids holds point {id} ≥ {p} points")))?;
+        *slot += 1;
+    }
+    if counted.as_slice() != cast::<u32>(&bp[num_obs.clone()]) {
+        return Err(invalid("point_num_obs disagrees with the image → point lists".into()));
+    }
+    drop(counted);
+    if let Some(i) = cast::<f32>(&bp[xyz.clone()]).iter().position(|v| !v.is_finite()) {
+        return Err(invalid(format!("point {}: non-finite coordinate", i / 3)));
+    }
+    check_descriptors(cast::<u16>(&bp[desc.clone()]), "point_descriptor")?;
+
+    // global.safetensors
+    let stg = parse_st(&gp, &global_mmap)?;
+    let bg: &[u8] = &global_mmap;
+    let centroids = tensor_range(&gp, &stg, bg, "vlad_centroids", Dtype::F32, &[k, DESCRIPTOR_DIM])?;
+    let global = tensor_range(&gp, &stg, bg, "image_global", Dtype::F16, &[n, k * DESCRIPTOR_DIM])?;
+    if !cast::<f32>(&bg[centroids.clone()]).iter().all(|v| v.is_finite()) {
+        return Err(invalid("vlad_centroids: non-finite value".into()));
+    }
+    if cast::<u16>(&bg[global.clone()]).iter().any(|&h| h & 0x7c00 == 0x7c00) {
+        return Err(invalid("image_global: non-finite value".into()));
+    }
+
+    let spatial = RTree::bulk_load(images.iter().enumerate().map(|(i, im)| GeomWithData::new([im.centre.x, im.centre.y], i as u32)).collect());
+    Ok(Checked { cameras, images, offsets, point_ids, xyz, desc, num_obs, rgb, centroids, global, spatial })
+}
+
+/// Runs every check of [`Map::load`] on the five files in memory (manifest.json, images.json,
+/// images/points/global.safetensors) and returns the manifest; for fuzzing and tools that
+/// receive a bundle over the wire. Errors name the files by their bundle names.
+pub fn check_bundle_bytes(manifest: &[u8], images_json: &[u8], images: &[u8], points: &[u8], global: &[u8], opts: &LoadOptions) -> Result<Manifest> {
+    let m = parse_manifest(Path::new(FILE_MANIFEST), manifest)?;
+    // Zero-copy casts need the alignment an mmap gives; copy into u64-aligned buffers.
+    let aligned = |bytes: &[u8]| -> Vec<u64> {
+        let mut v = vec![0u64; bytes.len().div_ceil(8)];
+        bytemuck::cast_slice_mut::<u64, u8>(&mut v)[..bytes.len()].copy_from_slice(bytes);
+        v
+    };
+    let (ia, pa, ga) = (aligned(images), aligned(points), aligned(global));
+    let (ib, pb, gb) = (&bytemuck::cast_slice::<u64, u8>(&ia)[..images.len()], &bytemuck::cast_slice::<u64, u8>(&pa)[..points.len()], &bytemuck::cast_slice::<u64, u8>(&ga)[..global.len()]);
+    check_arrays(&m, &BundlePaths::in_dir(Path::new("")), images_json, ib, pb, gb, opts)?;
+    Ok(m)
+}
+
 impl Map {
     /// Loads and validates a bundle; either the whole map or an error.
     pub fn load(dir: &Path, opts: &LoadOptions) -> Result<Self> {
         let m = read_manifest(dir)?;
-        let (c, n, p, o, k) = (m.num_cameras, m.num_images, m.num_points, m.num_observations, m.vlad_clusters);
-
-        let names_path = dir.join(FILE_IMAGES_JSON);
-        let names_bytes = std::fs::read(&names_path).map_err(io_err(&names_path))?;
-        let (ip, pp, gp) = (dir.join(FILE_IMAGES), dir.join(FILE_POINTS), dir.join(FILE_GLOBAL));
-        let (images_mmap, points_mmap, global_mmap) = (open_mmap(&ip)?, open_mmap(&pp)?, open_mmap(&gp)?);
-        if opts.verify_checksums {
-            verify(&names_path, &names_bytes, &m, FILE_IMAGES_JSON)?;
-            verify(&ip, &images_mmap, &m, FILE_IMAGES)?;
-            verify(&pp, &points_mmap, &m, FILE_POINTS)?;
-            verify(&gp, &global_mmap, &m, FILE_GLOBAL)?;
-        }
-        let entries: Vec<ImageEntry> = serde_json::from_slice(&names_bytes).map_err(|e| BundleError::Manifest { path: names_path.clone(), what: e.to_string() })?;
-        if entries.len() != n {
-            return Err(invalid(format!("images.json lists {} images, the manifest {n}", entries.len())));
-        }
-
-        // images.safetensors
-        let st = parse_st(&ip, &images_mmap)?;
-        let b: &[u8] = &images_mmap;
-        let r_model = tensor_range(&ip, &st, b, "camera_model_id", Dtype::I32, &[c])?;
-        let r_size = tensor_range(&ip, &st, b, "camera_size", Dtype::U32, &[c, 2])?;
-        let r_params = tensor_range(&ip, &st, b, "camera_params", Dtype::F64, &[c, MAX_PARAMS])?;
-        let r_icam = tensor_range(&ip, &st, b, "image_camera", Dtype::U32, &[n])?;
-        let r_q = tensor_range(&ip, &st, b, "image_cam_from_world_q", Dtype::F64, &[n, 4])?;
-        let r_t = tensor_range(&ip, &st, b, "image_cam_from_world_t", Dtype::F64, &[n, 3])?;
-        let r_c = tensor_range(&ip, &st, b, "image_center", Dtype::F64, &[n, 3])?;
-        let r_a = tensor_range(&ip, &st, b, "image_axis", Dtype::F64, &[n, 3])?;
-        let offsets = tensor_range(&ip, &st, b, "image_point_offsets", Dtype::U64, &[n + 1])?;
-        let point_ids = tensor_range(&ip, &st, b, "image_point_ids", Dtype::U32, &[o])?;
-
-        let mut cameras = Vec::with_capacity(c);
-        let (models, sizes, params) = (cast::<i32>(&b[r_model]), cast::<[u32; 2]>(&b[r_size]), cast::<[f64; MAX_PARAMS]>(&b[r_params]));
-        for i in 0..c {
-            let model = CameraModel::from_colmap_id(models[i]).ok_or_else(|| invalid(format!("camera {i}: unknown model id {}; supported: {}", models[i], CameraModel::supported_names())))?;
-            let [w, h] = sizes[i];
-            let pr = &params[i][..model.num_params()];
-            if w == 0 || h == 0 || !pr.iter().all(|v| v.is_finite()) {
-                return Err(invalid(format!("camera {i}: size {w}x{h} or parameters {pr:?} invalid")));
-            }
-            cameras.push(MapCamera { model, width: w, height: h, params: pr.to_vec() });
-        }
-
-        let (icam, qs, ts, cs, axs) = (cast::<u32>(&b[r_icam]), cast::<[f64; 4]>(&b[r_q]), cast::<[f64; 3]>(&b[r_t]), cast::<[f64; 3]>(&b[r_c]), cast::<[f64; 3]>(&b[r_a]));
-        let mut images = Vec::with_capacity(n);
-        for (i, e) in entries.into_iter().enumerate() {
-            let cam = icam[i] as usize;
-            if cam >= c {
-                return Err(invalid(format!("image {i} ({}): camera index {cam} ≥ {c} cameras", e.name)));
-            }
-            let all = qs[i].iter().chain(&ts[i]).chain(&cs[i]).chain(&axs[i]);
-            if !all.into_iter().all(|v| v.is_finite()) {
-                return Err(invalid(format!("image {i} ({}): non-finite pose, centre or axis", e.name)));
-            }
-            let q = nalgebra::Quaternion::new(qs[i][0], qs[i][1], qs[i][2], qs[i][3]);
-            if (q.norm() - 1.0).abs() > 1e-6 {
-                return Err(invalid(format!("image {i} ({}): rotation quaternion norm {} is not 1", e.name, q.norm())));
-            }
-            // Keep the stored bits when already unit, so a bundle round-trips exactly.
-            let rot = if (q.norm() - 1.0).abs() < 1e-15 { UnitQuaternion::new_unchecked(q) } else { UnitQuaternion::new_normalize(q) };
-            let img = MapImage::new(e.id, e.name, cam, rot, Vector3::from(ts[i]));
-            // Centre and axis are stored for readers of the files; they must agree with the pose.
-            let (dc, da) = ((img.centre - Vector3::from(cs[i])).norm(), (img.axis - Vector3::from(axs[i])).norm());
-            if dc > 1e-6 * (1.0 + img.centre.norm()) || da > 1e-6 {
-                return Err(invalid(format!("image {i} ({}): stored centre/axis disagree with the pose by {dc:.3e} m / {da:.3e}", img.name)));
-            }
-            images.push(img);
-        }
-
-        let offs = cast::<u64>(&b[offsets.clone()]);
-        if offs.first() != Some(&0) || offs.last().copied() != Some(o as u64) || offs.windows(2).any(|w| w[0] > w[1]) {
-            return Err(invalid(format!("image_point_offsets must rise from 0 to num_observations ({o})")));
-        }
-
-        // points.safetensors
-        let stp = parse_st(&pp, &points_mmap)?;
-        let bp: &[u8] = &points_mmap;
-        let xyz = tensor_range(&pp, &stp, bp, "point_xyz", Dtype::F32, &[p, 3])?;
-        let desc = tensor_range(&pp, &stp, bp, "point_descriptor", Dtype::F16, &[p, DESCRIPTOR_DIM])?;
-        let num_obs = tensor_range(&pp, &stp, bp, "point_num_obs", Dtype::U32, &[p])?;
-        let rgb = tensor_range(&pp, &stp, bp, "point_rgb", Dtype::U8, &[p, 3])?;
-
-        // Observation counts must be exactly what the CSR implies.
-        let mut counted = vec![0u32; p];
-        for &id in cast::<u32>(&b[point_ids.clone()]) {
-            let slot = counted.get_mut(id as usize).ok_or_else(|| invalid(format!("image_point_ids holds point {id} ≥ {p} points")))?;
-            *slot += 1;
-        }
-        if counted.as_slice() != cast::<u32>(&bp[num_obs.clone()]) {
-            return Err(invalid("point_num_obs disagrees with the image → point lists".into()));
-        }
-        drop(counted);
-        if let Some(i) = cast::<f32>(&bp[xyz.clone()]).iter().position(|v| !v.is_finite()) {
-            return Err(invalid(format!("point {}: non-finite coordinate", i / 3)));
-        }
-        check_descriptors(cast::<u16>(&bp[desc.clone()]), "point_descriptor")?;
-
-        // global.safetensors
-        let stg = parse_st(&gp, &global_mmap)?;
-        let bg: &[u8] = &global_mmap;
-        let centroids = tensor_range(&gp, &stg, bg, "vlad_centroids", Dtype::F32, &[k, DESCRIPTOR_DIM])?;
-        let global = tensor_range(&gp, &stg, bg, "image_global", Dtype::F16, &[n, k * DESCRIPTOR_DIM])?;
-        if !cast::<f32>(&bg[centroids.clone()]).iter().all(|v| v.is_finite()) {
-            return Err(invalid("vlad_centroids: non-finite value".into()));
-        }
-        if cast::<u16>(&bg[global.clone()]).iter().any(|&h| h & 0x7c00 == 0x7c00) {
-            return Err(invalid("image_global: non-finite value".into()));
-        }
-
-        let spatial = RTree::bulk_load(images.iter().enumerate().map(|(i, im)| GeomWithData::new([im.centre.x, im.centre.y], i as u32)).collect());
+        let paths = BundlePaths::in_dir(dir);
+        let names_bytes = std::fs::read(&paths.names).map_err(io_err(&paths.names))?;
+        let (images_mmap, points_mmap, global_mmap) = (open_mmap(&paths.images)?, open_mmap(&paths.points)?, open_mmap(&paths.global)?);
+        let Checked { cameras, images, offsets, point_ids, xyz, desc, num_obs, rgb, centroids, global, spatial } =
+            check_arrays(&m, &paths, &names_bytes, &images_mmap, &points_mmap, &global_mmap, opts)?;
         let frame = EnuFrame::new(m.origin);
         Ok(Map {
             dir: dir.to_path_buf(),

@@ -182,8 +182,12 @@ fn check_finite(vals: &[f64]) -> bool {
 }
 
 pub fn read_cameras_bin(path: &Path) -> Result<BTreeMap<u32, Camera>> {
-    let buf = read_file(path)?;
-    let mut r = BinReader { file: path, buf: &buf, pos: 0 };
+    parse_cameras_bin(path, &read_file(path)?)
+}
+
+/// [`read_cameras_bin`] on bytes already in memory; `path` only names the source in errors.
+pub fn parse_cameras_bin(path: &Path, buf: &[u8]) -> Result<BTreeMap<u32, Camera>> {
+    let mut r = BinReader { file: path, buf, pos: 0 };
     // Smallest record: id, model, width, height, no params = 24 bytes.
     let n = r.count("camera", 24)?;
     let mut out = BTreeMap::new();
@@ -224,8 +228,12 @@ fn check_camera(c: &Camera) -> std::result::Result<(), String> {
 }
 
 pub fn read_images_bin(path: &Path) -> Result<BTreeMap<u32, Image>> {
-    let buf = read_file(path)?;
-    let mut r = BinReader { file: path, buf: &buf, pos: 0 };
+    parse_images_bin(path, &read_file(path)?)
+}
+
+/// [`read_images_bin`] on bytes already in memory; `path` only names the source in errors.
+pub fn parse_images_bin(path: &Path, buf: &[u8]) -> Result<BTreeMap<u32, Image>> {
+    let mut r = BinReader { file: path, buf, pos: 0 };
     // Smallest record: id 4 + pose 56 + camera 4 + empty name 1 + count 8 = 73 bytes.
     let n = r.count("image", 73)?;
     let mut out = BTreeMap::new();
@@ -290,8 +298,12 @@ fn check_image(img: &Image) -> std::result::Result<(), String> {
 }
 
 pub fn read_points3d_bin(path: &Path) -> Result<BTreeMap<u64, Point3D>> {
-    let buf = read_file(path)?;
-    let mut r = BinReader { file: path, buf: &buf, pos: 0 };
+    parse_points3d_bin(path, &read_file(path)?)
+}
+
+/// [`read_points3d_bin`] on bytes already in memory; `path` only names the source in errors.
+pub fn parse_points3d_bin(path: &Path, buf: &[u8]) -> Result<BTreeMap<u64, Point3D>> {
+    let mut r = BinReader { file: path, buf, pos: 0 };
     // Smallest record: id 8 + xyz 24 + rgb 3 + error 8 + track length 8 = 51 bytes.
     let n = r.count("3D point", 51)?;
     let mut out = BTreeMap::new();
@@ -342,12 +354,11 @@ fn text_lines(text: &str, keep_empty: bool) -> Vec<(usize, &str)> {
         .collect()
 }
 
-fn read_text(path: &Path) -> Result<String> {
-    let bytes = read_file(path)?;
-    String::from_utf8(bytes).map_err(|e| ColmapError::Parse {
+fn utf8_text<'a>(path: &Path, bytes: &'a [u8]) -> Result<&'a str> {
+    std::str::from_utf8(bytes).map_err(|e| ColmapError::Parse {
         file: path.to_path_buf(),
         line: 0,
-        what: format!("not UTF-8 text (byte {})", e.utf8_error().valid_up_to()),
+        what: format!("not UTF-8 text (byte {})", e.valid_up_to()),
     })
 }
 
@@ -357,7 +368,12 @@ fn parse<T: std::str::FromStr>(path: &Path, line: usize, tok: Option<&str>, what
 }
 
 pub fn read_cameras_txt(path: &Path) -> Result<BTreeMap<u32, Camera>> {
-    let text = read_text(path)?;
+    parse_cameras_txt(path, &read_file(path)?)
+}
+
+/// [`read_cameras_txt`] on bytes already in memory; `path` only names the source in errors.
+pub fn parse_cameras_txt(path: &Path, bytes: &[u8]) -> Result<BTreeMap<u32, Camera>> {
+    let text = utf8_text(path, bytes)?;
     let mut out = BTreeMap::new();
     for (line, l) in text_lines(&text, false) {
         let mut t = l.split_whitespace();
@@ -391,7 +407,12 @@ pub fn read_cameras_txt(path: &Path) -> Result<BTreeMap<u32, Camera>> {
 }
 
 pub fn read_images_txt(path: &Path) -> Result<BTreeMap<u32, Image>> {
-    let text = read_text(path)?;
+    parse_images_txt(path, &read_file(path)?)
+}
+
+/// [`read_images_txt`] on bytes already in memory; `path` only names the source in errors.
+pub fn parse_images_txt(path: &Path, bytes: &[u8]) -> Result<BTreeMap<u32, Image>> {
+    let text = utf8_text(path, bytes)?;
     let lines = text_lines(&text, true);
     // Leading empty lines (before the first image) are not records.
     let mut it = lines.into_iter().skip_while(|(_, l)| l.trim().is_empty());
@@ -445,7 +466,12 @@ pub fn read_images_txt(path: &Path) -> Result<BTreeMap<u32, Image>> {
 }
 
 pub fn read_points3d_txt(path: &Path) -> Result<BTreeMap<u64, Point3D>> {
-    let text = read_text(path)?;
+    parse_points3d_txt(path, &read_file(path)?)
+}
+
+/// [`read_points3d_txt`] on bytes already in memory; `path` only names the source in errors.
+pub fn parse_points3d_txt(path: &Path, bytes: &[u8]) -> Result<BTreeMap<u64, Point3D>> {
+    let text = utf8_text(path, bytes)?;
     let mut out = BTreeMap::new();
     for (line, l) in text_lines(&text, false) {
         let mut t = l.split_whitespace();

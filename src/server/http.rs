@@ -9,7 +9,7 @@ use std::collections::HashMap;
 use std::sync::Arc;
 
 use axum::body::Bytes;
-use axum::extract::{DefaultBodyLimit, FromRequest, Multipart, Path, Query, Request, State};
+use axum::extract::{DefaultBodyLimit, Path, Query, Request, State};
 use axum::http::{header, StatusCode};
 use axum::middleware::{self, Next};
 use axum::response::{Html, IntoResponse, Response};
@@ -104,25 +104,31 @@ async fn read_body(req: Request, max_body: usize, max_meta: usize) -> Result<(By
     // The whole body first (bounded), so that a parse error never leaves unread bytes behind.
     let bytes = axum::body::to_bytes(body, max_body).await.map_err(|_| ApiError::too_large("body", max_body + 1, max_body))?;
     if multipart {
-        multipart_body(Request::from_parts(parts, axum::body::Body::from(bytes)), max_body, max_meta).await
+        let raw_ctype = parts.headers.get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("");
+        parse_multipart(raw_ctype, bytes, max_body, max_meta).await
     } else {
         convert::json_body(&bytes, max_meta)
     }
 }
 
-fn multipart_error(e: axum::extract::multipart::MultipartError, max_body: usize) -> ApiError {
-    if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
+fn multipart_error(e: multer::Error, max_body: usize) -> ApiError {
+    if matches!(e, multer::Error::FieldSizeExceeded { .. } | multer::Error::StreamSizeExceeded { .. }) {
         ApiError::too_large("body", max_body + 1, max_body)
     } else {
-        ApiError::malformed("body", format!("bad multipart body: {}", e.body_text()), "multipart/form-data with parts `image` and `metadata`")
+        ApiError::malformed("body", format!("bad multipart body: {e}"), "multipart/form-data with parts `image` and `metadata`")
     }
 }
 
-/// The router's `DefaultBodyLimit` bounds the whole stream; `max_body` is for the message.
-async fn multipart_body(req: Request, max_body: usize, max_meta: usize) -> Result<(Bytes, RequestMetadata), ApiError> {
-    let mut mp = Multipart::from_request(req, &())
-        .await
-        .map_err(|e| ApiError::malformed("body", e.body_text(), "multipart/form-data with a boundary"))?;
+/// A whole `multipart/form-data` body (already read, so bounded by `max_body`) → image +
+/// metadata, exactly as the localize routes parse it; `content_type` is the raw header value
+/// (the boundary is case-sensitive). Built on `multer`, which axum's extractor wraps; no I/O,
+/// so the fuzz target drives it directly.
+pub async fn parse_multipart(content_type: &str, body: Bytes, max_body: usize, max_meta: usize) -> Result<(Bytes, RequestMetadata), ApiError> {
+    let boundary = multer::parse_boundary(content_type).map_err(|_| {
+        ApiError::malformed("body", "Invalid `boundary` for `multipart/form-data` request", "multipart/form-data with a boundary")
+    })?;
+    let stream = futures_util::stream::once(async move { Ok::<Bytes, std::convert::Infallible>(body) });
+    let mut mp = multer::Multipart::new(stream, boundary);
     let mut image: Option<Bytes> = None;
     let mut meta: Option<RequestMetadata> = None;
     while let Some(mut field) = mp.next_field().await.map_err(|e| multipart_error(e, max_body))? {
