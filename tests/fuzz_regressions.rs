@@ -56,3 +56,16 @@ fn split_parts_always_gives_n_parts() {
     assert_eq!(harness::split_parts(b"xyz", 3), vec![b"xyz".as_slice(), b"", b""]);
     assert_eq!(harness::split_parts(&joined, 2)[1].len(), joined.len() - 1 - s.len());
 }
+
+/// proto_request, 10-minute run: a finite but huge `gps.horizontal_accuracy_m` (1.7e260 here)
+/// passed validation and made the retrieval radius max(τ_t, 3σ) infinite. Now a typed error.
+#[test]
+fn huge_gps_accuracy_is_refused_by_name() {
+    use prost::Message as _;
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("fuzz/regressions/proto_request/huge_horizontal_accuracy_radius_inf");
+    let req = sensloc::server::proto::v1::LocalizeRequest::decode(std::fs::read(path).unwrap().as_slice()).unwrap();
+    let (_, meta) = sensloc::server::convert::proto_request(req).unwrap();
+    let e = sensloc::sensor::validate(&meta).unwrap_err();
+    assert_eq!(e.field, "gps.horizontal_accuracy_m", "{e}");
+    assert!(e.allowed.contains("<= 1000000"), "{e}");
+}

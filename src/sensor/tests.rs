@@ -60,6 +60,11 @@ fn bad_inputs_name_field_and_range() {
         (r#"{"gps":{"latitude":0,"longitude":0,"vertical_accuracy_m":-3}}"#, "gps.vertical_accuracy_m", "> 0"),
         (r#"{"heading":{"degrees":10,"accuracy_deg":0}}"#, "heading.accuracy_deg", "> 0"),
         (r#"{"heading":{"degrees":400}}"#, "heading.degrees", "[-360, 360]"),
+        // Fuzzing (issue 9): a huge finite σ made the retrieval radius 3σ infinite.
+        (r#"{"gps":{"latitude":0,"longitude":0,"horizontal_accuracy_m":1e308}}"#, "gps.horizontal_accuracy_m", "<= 1000000"),
+        (r#"{"gps":{"latitude":0,"longitude":0,"vertical_accuracy_m":2e6}}"#, "gps.vertical_accuracy_m", "<= 1000000"),
+        (r#"{"heading":{"degrees":10,"accuracy_deg":1e300}}"#, "heading.accuracy_deg", "<= 360"),
+        (r#"{"gravity":{"x":0,"y":1,"z":0,"accuracy_deg":361}}"#, "gravity.accuracy_deg", "<= 360"),
         (r#"{"gravity":{"x":0,"y":0,"z":0}}"#, "gravity", "non-zero"),
         (r#"{"gravity":{"x":0,"y":1,"z":0,"accuracy_deg":-1}}"#, "gravity.accuracy_deg", "> 0"),
         (r#"{"camera":{"model":"PINHOLE","width":640,"height":480,"params":[500,320,240]}}"#, "camera.params", "exactly 4"),
@@ -255,4 +260,13 @@ proptest! {
         let back = rotation_from_heading_gravity(h, &g).unwrap();
         prop_assert!((back.matrix() - r.matrix()).norm() < 1e-9);
     }
+}
+
+#[test]
+fn huge_finite_gravity_keeps_its_direction() {
+    // |v| of these components overflows f64; the direction is still well defined.
+    let r = parse(r#"{"gravity":{"x":0,"y":1e300,"z":-1e300}}"#).unwrap();
+    let d = r.gravity.unwrap().down;
+    let h = std::f64::consts::FRAC_1_SQRT_2;
+    assert!(d.x.abs() < 1e-15 && (d.y - h).abs() < 1e-12 && (d.z + h).abs() < 1e-12, "{d:?}");
 }

@@ -95,13 +95,21 @@ fn in_range(field: &str, v: f64, lo: f64, hi: f64, unit: &str) -> Result<f64, Va
     }
 }
 
-fn accuracy(field: &str, v: Option<f64>, unit: &str) -> Result<Option<f64>, ValidationError> {
+/// Largest accepted GPS accuracy (1000 km): a larger σ says nothing about the position, and the
+/// retrieval radius 3σ of a huge finite σ overflows to infinity (found by fuzzing).
+pub const MAX_ACCURACY_M: f64 = 1.0e6;
+/// Largest accepted heading / gravity accuracy: a full turn.
+pub const MAX_ACCURACY_DEG: f64 = 360.0;
+
+fn accuracy(field: &str, v: Option<f64>, unit: &str, max: f64) -> Result<Option<f64>, ValidationError> {
     match v {
         None => Ok(None),
         Some(a) => {
             let a = finite(field, a)?;
-            if a > 0.0 {
+            if a > 0.0 && a <= max {
                 Ok(Some(a))
+            } else if a > max {
+                Err(ValidationError::new(field, format!("{a} is out of range"), format!("> 0 and <= {max} {unit} (omit the field if unknown)")))
             } else {
                 Err(ValidationError::new(field, format!("{a} is not positive"), format!("> 0 {unit} (omit the field if unknown)")))
             }
@@ -175,8 +183,8 @@ pub fn validate(meta: &RequestMetadata) -> Result<ValidatedRequest, ValidationEr
             Some(ValidGps {
                 position,
                 altitude_known: alt.is_some(),
-                horizontal_accuracy_m: accuracy("gps.horizontal_accuracy_m", g.horizontal_accuracy_m, "metres")?,
-                vertical_accuracy_m: accuracy("gps.vertical_accuracy_m", g.vertical_accuracy_m, "metres")?,
+                horizontal_accuracy_m: accuracy("gps.horizontal_accuracy_m", g.horizontal_accuracy_m, "metres", MAX_ACCURACY_M)?,
+                vertical_accuracy_m: accuracy("gps.vertical_accuracy_m", g.vertical_accuracy_m, "metres", MAX_ACCURACY_M)?,
             })
         }
     };
@@ -184,18 +192,21 @@ pub fn validate(meta: &RequestMetadata) -> Result<ValidatedRequest, ValidationEr
         None => None,
         Some(h) => Some(ValidHeading {
             degrees: wrap_heading("heading.degrees", h.degrees)?,
-            accuracy_deg: accuracy("heading.accuracy_deg", h.accuracy_deg, "degrees")?,
+            accuracy_deg: accuracy("heading.accuracy_deg", h.accuracy_deg, "degrees", MAX_ACCURACY_DEG)?,
         }),
     };
     let gravity = match &meta.gravity {
         None => None,
         Some(g) => {
             let v = Vector3::new(finite("gravity.x", g.x)?, finite("gravity.y", g.y)?, finite("gravity.z", g.z)?);
+            // Scale by the largest component first: the norm of a huge finite vector overflows.
+            let m = v.amax();
+            let v = if m > 0.0 { v / m } else { v };
             let n = v.norm();
             if !(n > 1e-9 && n.is_finite()) {
                 return Err(ValidationError::new("gravity", format!("vector ({}, {}, {}) has no direction", g.x, g.y, g.z), "a non-zero down vector in the camera frame (any scale; it is normalised)"));
             }
-            Some(ValidGravity { down: Unit::new_unchecked(v / n), accuracy_deg: accuracy("gravity.accuracy_deg", g.accuracy_deg, "degrees")? })
+            Some(ValidGravity { down: Unit::new_unchecked(v / n), accuracy_deg: accuracy("gravity.accuracy_deg", g.accuracy_deg, "degrees", MAX_ACCURACY_DEG)? })
         }
     };
     if let Some(t) = &meta.capture_time {
