@@ -28,6 +28,8 @@ pub struct Report {
     pub latency_ms: Percentiles,
     /// 429 / RESOURCE_EXHAUSTED answers, the same way.
     pub rejected_latency_ms: Percentiles,
+    /// Share of the 429 answers that came within 10 ms (null without any).
+    pub rejected_within_10ms: Option<f64>,
     pub counts: Counts,
     /// Share of requests that were not 2xx.
     pub error_rate: f64,
@@ -61,6 +63,7 @@ impl Report {
             goodput: per_s(rec.counts.ok),
             latency_ms: Percentiles::of(&rec.accepted),
             rejected_latency_ms: Percentiles::of(&rec.rejected),
+            rejected_within_10ms: rec.rejected_share_within(std::time::Duration::from_millis(10)),
             counts: rec.counts.clone(),
             error_rate: rec.counts.error_rate(),
             max_send_lag_ms,
@@ -216,6 +219,7 @@ mod tests {
             assert!(v["counts"][k].is_number(), "counts.{k}: {v}");
         }
         assert_eq!(v["counts"]["429"], 1);
+        assert_eq!(v["rejected_within_10ms"], 1.0);
         assert_eq!(v["goodput"], 1.0);
         let ramp = RampReport {
             slo_ms: 400.0,

@@ -135,6 +135,17 @@ impl Recorder {
         }
     }
 
+    /// Share of the rejections answered within `limit`.
+    pub fn rejected_share_within(&self, limit: Duration) -> Option<f64> {
+        let n = self.rejected.len();
+        if n == 0 {
+            return None;
+        }
+        let us = limit.as_micros().min(u128::from(MAX_US)) as u64;
+        let within: u64 = self.rejected.iter_recorded().filter(|v| v.value_iterated_to() <= us).map(|v| v.count_at_value()).sum();
+        Some(within as f64 / n as f64)
+    }
+
     /// Mean per stage over the accepted answers.
     pub fn stage_means(&self) -> BTreeMap<String, f64> {
         self.stage_sums.iter().map(|(k, (s, n))| (k.clone(), s / *n as f64)).collect()
@@ -159,6 +170,9 @@ mod tests {
         let near = |a: Option<f64>, b: f64| (a.unwrap() - b).abs() <= b * 1e-3;
         assert!(near(p.p50, 50.0) && near(p.p90, 90.0) && near(p.p99, 99.0) && near(p.max, 100.0), "{p:?}");
         assert!(near(Percentiles::of(&r.rejected).max, 1.5));
+        r.record(&Outcome::of(StatusClass::Rejected), Duration::from_millis(30));
+        assert_eq!(r.rejected_share_within(Duration::from_millis(10)), Some(0.5));
+        r.counts.rejected -= 1;
         assert_eq!((r.counts.ok, r.counts.rejected, r.counts.timeout, r.counts.not_sent, r.counts.server_error), (100, 1, 1, 1, 1));
         assert_eq!(r.counts.total(), 103);
         assert!((r.counts.error_rate() - 3.0 / 103.0).abs() < 1e-12);

@@ -18,7 +18,18 @@ pub const DEFAULT_MAX_METADATA_BYTES: usize = 64 * 1024;
 pub const DEFAULT_MAX_PIXELS: u64 = 50_000_000;
 pub const DEFAULT_DEADLINE_MS: u64 = 10_000;
 pub const DEFAULT_MAX_DEADLINE_MS: u64 = 60_000;
-pub const DEFAULT_MAX_IN_FLIGHT: usize = 32;
+/// The old fixed admission limit, kept for comparison (`loadtest/capacity.sh`).
+pub const LEGACY_MAX_IN_FLIGHT: usize = 32;
+
+/// Default admission limit: one localization per CPU (at least 2). Admitted requests share the
+/// cores, so by Little's law an overloaded server answers them after ≈ max_in_flight / capacity;
+/// with one per core that is about one service time, and the excess gets 429 at once. The old
+/// fixed 32 let 2× capacity on 2 cores queue for seconds (p99 4.4 s against 0.3 s at capacity,
+/// and 1.1 GiB peak RSS instead of 0.2–0.3 GiB; docs/capacity.md). Throughput does not gain from
+/// more: on 2 cores the closed loop peaks at 2 concurrent requests.
+pub fn default_max_in_flight() -> usize {
+    std::thread::available_parallelism().map_or(2, |n| n.get()).max(2)
+}
 pub const DEFAULT_DRAIN_TIMEOUT_S: f64 = 30.0;
 
 /// The settings as given; every field optional so that the layers can be merged.
@@ -56,7 +67,7 @@ pub struct ServeSettings {
     /// Cap on a client-requested deadline (ms) [default: 60000]
     #[arg(long, env = "SENSLOC_MAX_DEADLINE_MS")]
     pub max_deadline_ms: Option<u64>,
-    /// Localizations running or queued at once; beyond it requests get 429 at once [default: 32]
+    /// Localizations running or queued at once; beyond it requests get 429 at once [default: the number of CPUs, at least 2]
     #[arg(long, env = "SENSLOC_MAX_IN_FLIGHT")]
     pub max_in_flight: Option<usize>,
     /// On SIGTERM/SIGINT, how long in-flight requests may take to finish (s) [default: 30]
@@ -95,7 +106,7 @@ impl Default for Limits {
             max_pixels: DEFAULT_MAX_PIXELS,
             default_deadline: Duration::from_millis(DEFAULT_DEADLINE_MS),
             max_deadline: Duration::from_millis(DEFAULT_MAX_DEADLINE_MS),
-            max_in_flight: DEFAULT_MAX_IN_FLIGHT,
+            max_in_flight: default_max_in_flight(),
         }
     }
 }
@@ -189,7 +200,7 @@ impl ServeSettings {
                 allowed: "<= max_deadline_ms",
             });
         }
-        let max_in_flight = positive("max_in_flight", self.max_in_flight.unwrap_or(DEFAULT_MAX_IN_FLIGHT), ">= 1")?;
+        let max_in_flight = positive("max_in_flight", self.max_in_flight.unwrap_or_else(default_max_in_flight), ">= 1")?;
         let drain = self.drain_timeout_s.unwrap_or(DEFAULT_DRAIN_TIMEOUT_S);
         if !(drain.is_finite() && (0.0..=3600.0).contains(&drain)) {
             return Err(ConfigError::Invalid { name: "drain_timeout_s", problem: format!("{drain}"), allowed: "[0, 3600] seconds" });

@@ -1,0 +1,125 @@
+//! Overload (issue 9): the real server in-process over the demo map, loaded at twice its
+//! measured capacity with the open-loop generator for 30 s. Rates come from the measured
+//! capacity, so the test means the same on a fast machine and on a 2-core CI runner.
+//!
+//! Asserts: the excess is shed as 429 (and gRPC RESOURCE_EXHAUSTED) within 10 ms; nothing else
+//! fails (no 4xx/5xx, no timeouts, no connection errors); the process's peak RSS stays under
+//! `PEAK_RSS_BOUND_MIB`; after the load stops, latency is back at its baseline within 5 s.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use sensloc::server::{self, ServerConfig};
+use sensloc_loadtest::client::{self, Target, Workload};
+use sensloc_loadtest::{Generator, Report, RunOptions};
+
+/// Server + client + the ONNX session and the demo map in one process (about 0.5 GiB measured
+/// on the dev machine); the bound leaves room for allocator noise, not for a leak per request.
+const PEAK_RSS_BOUND_MIB: f64 = 1536.0;
+const OVERLOAD_S: f64 = 30.0;
+const RECOVERY_S: f64 = 5.0;
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+fn vm_hwm_mib() -> Option<f64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let kb: f64 = s.lines().find_map(|l| l.strip_prefix("VmHWM:"))?.trim().trim_end_matches("kB").trim().parse().ok()?;
+    Some(kb / 1024.0)
+}
+
+fn no_stop() -> tokio::sync::watch::Receiver<bool> {
+    let (tx, rx) = tokio::sync::watch::channel(false);
+    std::mem::forget(tx); // never stopped
+    rx
+}
+
+fn failures(r: &Report) -> u64 {
+    r.counts.client_error + r.counts.server_error + r.counts.timeout + r.counts.error
+}
+
+/// Rejections are 429 within 10 ms, and nothing else failed.
+fn assert_shed_cleanly(what: &str, r: &Report) {
+    eprintln!("{what}: {}", r.summary_line());
+    assert_eq!(failures(r), 0, "{what}: requests failed other than by 429: {:?}", r.counts);
+    assert!(r.counts.rejected > 0, "{what}: 2× capacity was not rejected at all: {:?}", r.counts);
+    let fast = r.rejected_within_10ms.unwrap_or(0.0);
+    assert!(fast >= 0.95, "{what}: only {:.1} % of the 429s came within 10 ms ({:?})", fast * 100.0, r.rejected_latency_ms);
+    assert!(r.counts.ok > 0, "{what}: nothing was accepted");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn twice_capacity_is_shed_with_fast_429s_and_recovers() {
+    let maps = root().join("maps/lund");
+    let engine = {
+        let m = maps.clone();
+        tokio::task::spawn_blocking(move || server::engine::localizer_engine(&m)).await.unwrap().expect("demo map + XFeat")
+    };
+    let srv = server::start(ServerConfig::ephemeral(&maps), Box::new(move || Ok(engine))).await.expect("server start");
+    srv.wait_ready(Duration::from_secs(60)).await.expect("ready");
+    let workload = Workload::from_queries_file(&maps.join("queries/queries.jsonl"), None).expect("demo queries");
+    let opts = RunOptions { timeout: Duration::from_secs(10), max_outstanding: 512, ..Default::default() };
+    let http = Target::Http { authority: srv.http_addr.to_string(), path: "/v1/localize".into() };
+    let gen = Generator::new(client::connect(&http, workload.clone(), opts.max_outstanding).await.unwrap(), http.to_string());
+    let stop = no_stop();
+
+    // Baseline: one request at a time (also warms the connection pool).
+    let baseline = gen.closed(1, Duration::from_secs(3), &opts, &stop).await.unwrap();
+    assert_eq!(baseline.counts.ok, baseline.counts.total(), "baseline: {:?}", baseline.counts);
+    let base_p50 = baseline.latency_ms.p50.expect("baseline answers");
+    // Capacity: a closed loop that keeps every core busy.
+    let cap = gen.closed(4, Duration::from_secs(5), &opts, &stop).await.unwrap();
+    assert_eq!(failures(&cap), 0, "capacity run: {:?}", cap.counts);
+    let capacity = cap.goodput;
+    eprintln!("baseline p50 {base_p50:.1} ms; capacity {capacity:.2} q/s ({})", cap.summary_line());
+    assert!(capacity > 0.5, "capacity {capacity} q/s");
+
+    // 2× capacity, HTTP, 30 s.
+    let t_load = Instant::now();
+    let over = gen.open(2.0 * capacity, Duration::from_secs_f64(OVERLOAD_S), &opts, &stop).await.unwrap();
+    let load_end = t_load + Duration::from_secs_f64(OVERLOAD_S);
+    assert_shed_cleanly("HTTP at 2× capacity", &over);
+    eprintln!(
+        "accepted p50 {:?} p99 {:?} ms; 429 p50 {:?} p99 {:?} max {:?} ms; at capacity p99 {:?} ms",
+        over.latency_ms.p50, over.latency_ms.p99, over.rejected_latency_ms.p50, over.rejected_latency_ms.p99, over.rejected_latency_ms.max, cap.latency_ms.p99
+    );
+
+    // Latency back at baseline within 5 s of the load stopping: three answers in a row within
+    // 1.5× the baseline p50 (+ 20 ms of scheduling slack on a shared runner).
+    let good = base_p50 * 1.5 + 20.0;
+    let mut in_a_row = 0;
+    let mut recovered_at = None;
+    let client = Arc::new(sensloc::server::bench::Client::connect(srv.http_addr, srv.grpc_addr).await.unwrap());
+    let q = sensloc::server::bench::load_queries(&maps.join("queries/queries.jsonl")).unwrap();
+    let mut i = 0;
+    while Instant::now() < load_end + Duration::from_secs_f64(RECOVERY_S) {
+        let t = Instant::now();
+        let (status, v) = client.multipart(&q[i % q.len()]).await.unwrap();
+        i += 1;
+        assert_eq!(status, 200, "after the load: {v}");
+        let ms = t.elapsed().as_secs_f64() * 1e3;
+        in_a_row = if ms <= good { in_a_row + 1 } else { 0 };
+        if in_a_row == 3 {
+            recovered_at = Some(Instant::now().saturating_duration_since(load_end).as_secs_f64());
+            break;
+        }
+    }
+    let recovered_at = recovered_at.unwrap_or_else(|| panic!("latency not back within {good:.0} ms by {RECOVERY_S} s after the load"));
+    eprintln!("recovered {recovered_at:.2} s after the load stopped (threshold {good:.0} ms)");
+
+    // A short gRPC phase: the same shedding as RESOURCE_EXHAUSTED.
+    let grpc = Target::Grpc { authority: srv.grpc_addr.to_string() };
+    let ggen = Generator::new(client::connect(&grpc, workload, opts.max_outstanding).await.unwrap(), grpc.to_string());
+    let g = ggen.open(2.0 * capacity, Duration::from_secs(4), &opts, &stop).await.unwrap();
+    assert_shed_cleanly("gRPC at 2× capacity", &g);
+
+    let peak = vm_hwm_mib();
+    eprintln!("peak RSS (VmHWM) {peak:?} MiB, bound {PEAK_RSS_BOUND_MIB} MiB");
+    if let Some(p) = peak {
+        assert!(p < PEAK_RSS_BOUND_MIB, "peak RSS {p:.0} MiB ≥ {PEAK_RSS_BOUND_MIB} MiB");
+    }
+    let drain = srv.shutdown().await;
+    assert!(drain.drained, "{drain:?}");
+}
