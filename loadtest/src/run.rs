@@ -121,6 +121,11 @@ impl Generator {
 
     /// Open loop at `rate` for `duration`.
     pub async fn open(&self, rate: f64, duration: Duration, opts: &RunOptions, stop: &watch::Receiver<bool>) -> anyhow::Result<Report> {
+        Ok(self.open_recorded(rate, duration, opts, stop).await?.0)
+    }
+
+    /// `open`, also returning the raw histograms.
+    pub async fn open_recorded(&self, rate: f64, duration: Duration, opts: &RunOptions, stop: &watch::Receiver<bool>) -> anyhow::Result<(Report, Recorder)> {
         // A short lead so that the first due time is not already past when the loop starts.
         let sched = Schedule::new(Instant::now() + Duration::from_millis(5), rate)?;
         let n = sched.count_within(duration).min(opts.max_requests);
@@ -153,8 +158,9 @@ impl Generator {
         }
         let interrupted_drain = finish(&mut tasks, &rec, interrupted, stop, opts.grace).await;
         let elapsed = Instant::now().saturating_duration_since(sched.start()).as_secs_f64();
-        let rec = rec.lock().unwrap_or_else(|p| p.into_inner());
-        Ok(Report::from_recorder("open", &self.target, Some(rate), None, &rec, elapsed, max_lag.as_secs_f64() * 1e3, interrupted_drain))
+        let rec = rec.lock().unwrap_or_else(|p| p.into_inner()).clone();
+        let report = Report::from_recorder("open", &self.target, Some(rate), None, &rec, elapsed, max_lag.as_secs_f64() * 1e3, interrupted_drain);
+        Ok((report, rec))
     }
 
     /// Closed loop: `concurrency` workers for `duration` (or `max_requests` in all).
