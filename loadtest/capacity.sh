@@ -7,7 +7,7 @@
 #
 # 1. ramp (open loop, +RAMP_STEP q/s every STEP_S s) until p99 > SLO_MS or errors > 1 %: capacity C;
 # 2. open loop at 0.5 C and 0.8 C;
-# 3. 2 C with the default admission limit, and with the old limit (32) for comparison: share of
+# 3. 2 C with the default admission limit (CPUs + 1), and with the old limit (32) for comparison: share of
 #    429s, their latency, the accepted p99, the server's peak RSS (VmHWM);
 # 4. gRPC at 0.8 C beside HTTP at 0.8 C.
 set -euo pipefail
@@ -16,7 +16,7 @@ SLO_MS=${SLO_MS:-400}
 STEP_S=${STEP_S:-8}
 RUN_S=${RUN_S:-20}
 RAMP_START=${RAMP_START:-2}
-RAMP_STEP=${RAMP_STEP:-2}
+RAMP_STEP=${RAMP_STEP:-1}
 OLD_MAX_IN_FLIGHT=${OLD_MAX_IN_FLIGHT:-32}
 HTTP_PORT=${HTTP_PORT:-18080}
 GRPC_PORT=${GRPC_PORT:-18051}
@@ -91,7 +91,8 @@ stop_server
 LOAD_AFTER=$(cut -d' ' -f1-3 /proc/loadavg)
 
 row() { # label, json file
-  jq -r --arg l "$1" '"| \($l) | \(.offered_rate // "–" | tostring | .[0:6]) | \(.achieved_rate*100|round/100) | \(.latency_ms.p50) | \(.latency_ms.p90) | \(.latency_ms.p99) | \(.latency_ms.max) | \(.counts["2xx"]) | \(.counts["429"]) | \(.counts["4xx"] + .counts["5xx"] + .counts.timeout + .counts.error) | \(.rejected_latency_ms.p50 // "–") | \(.rejected_latency_ms.p99 // "–") | \(if .rejected_within_10ms == null then "–" else (.rejected_within_10ms*1000|round/10|tostring) + " %" end) |"' "$2"
+  jq -r --arg l "$1" 'def f: if . == null then "–" else (. * 10 | round / 10 | tostring) end;
+    "| \($l) | \(.offered_rate | f) | \(.achieved_rate | f) | \(.latency_ms.p50 | f) | \(.latency_ms.p90 | f) | \(.latency_ms.p99 | f) | \(.latency_ms.max | f) | \(.counts["2xx"]) | \(.counts["429"]) | \(.counts["4xx"] + .counts["5xx"] + .counts.timeout + .counts.error) | \(.rejected_latency_ms.p50 | f) | \(.rejected_latency_ms.p99 | f) | \(if .rejected_within_10ms == null then "–" else (.rejected_within_10ms*1000|round/10|tostring) + " %" end) |"' "$2"
 }
 
 # The share of the excess (requests beyond what was accepted) that got a 429 within 10 ms.
@@ -102,6 +103,7 @@ excess_fast() {
 }
 
 CAP_P99=$(jq -r '.latency_ms.p99' "$OUT/ramp.json")
+r1() { awk -v x="$1" 'BEGIN {printf "%.1f", x}'; }
 cat <<MD
 ## Capacity on this machine (demo map \`maps/lund\`, release build)
 
@@ -123,11 +125,11 @@ $(row "2× capacity, --max-in-flight $OLD_MAX_IN_FLIGHT" "$OUT/double_old.json")
 
 At 2× capacity (default admission): $(jq -r '(.counts["429"] / (.counts["2xx"] + .counts["429"] + .counts["4xx"] + .counts["5xx"] + .counts.timeout + .counts.error) * 1000 | round / 10)' "$OUT/double.json") % of the requests got 429;
 the share of the excess rejected with 429 within 10 ms is $(excess_fast "$OUT/double.json"); the accepted requests' p99 is
-$(jq -r .latency_ms.p99 "$OUT/double.json") ms against $CAP_P99 ms at capacity (bound: 2× = $(awk -v p="$CAP_P99" 'BEGIN {print 2 * p}') ms).
-With \`--max-in-flight $OLD_MAX_IN_FLIGHT\`: $(excess_fast "$OUT/double_old.json") of the excess rejected within 10 ms, accepted p99 $(jq -r .latency_ms.p99 "$OUT/double_old.json") ms.
+$(r1 "$(jq -r .latency_ms.p99 "$OUT/double.json")") ms against $(r1 "$CAP_P99") ms at capacity (bound: 2× = $(awk -v p="$CAP_P99" 'BEGIN {printf "%.1f", 2 * p}') ms).
+With \`--max-in-flight $OLD_MAX_IN_FLIGHT\`: $(excess_fast "$OUT/double_old.json") of the excess rejected within 10 ms, accepted p99 $(r1 "$(jq -r .latency_ms.p99 "$OUT/double_old.json")") ms.
 Server peak RSS (VmHWM): $HWM_IDLE MiB after start-up, $HWM_DOUBLE MiB after the 2× run (default), $HWM_DOUBLE_OLD MiB after the 2× run with \`--max-in-flight $OLD_MAX_IN_FLIGHT\`.
 
-HTTP vs gRPC at $(rate_of "$CAP" 0.8) q/s: p50 $(jq -r .latency_ms.p50 "$OUT/eighty.json") vs $(jq -r .latency_ms.p50 "$OUT/grpc_eighty.json") ms, p99 $(jq -r .latency_ms.p99 "$OUT/eighty.json") vs $(jq -r .latency_ms.p99 "$OUT/grpc_eighty.json") ms.
+HTTP vs gRPC at $(rate_of "$CAP" 0.8) q/s: p50 $(r1 "$(jq -r .latency_ms.p50 "$OUT/eighty.json")") vs $(r1 "$(jq -r .latency_ms.p50 "$OUT/grpc_eighty.json")") ms, p99 $(r1 "$(jq -r .latency_ms.p99 "$OUT/eighty.json")") vs $(r1 "$(jq -r .latency_ms.p99 "$OUT/grpc_eighty.json")") ms.
 
 Per-stage profile at capacity (the localizer's own \`timing_ms\`, mean over the accepted answers of the capacity step):
 $(jq -r '.stages_ms | to_entries | map("\(.key) \(.value*10|round/10)") | join(", ")' "$OUT/ramp.json") ms.

@@ -606,7 +606,7 @@ async fn sigterm_drains_in_flight_requests_and_exits_0() {
     let mut child = Command::new(env!("CARGO_BIN_EXE_sensloc"))
         .args(["serve", "--maps"])
         .arg(maps_dir())
-        .args(["--http-addr", "127.0.0.1:0", "--grpc-addr", "127.0.0.1:0", "--drain-timeout-s", "20"])
+        .args(["--http-addr", "127.0.0.1:0", "--grpc-addr", "127.0.0.1:0", "--drain-timeout-s", "20", "--max-in-flight", "16"])
         .current_dir(root())
         .stdout(Stdio::piped())
         .stderr(Stdio::null())

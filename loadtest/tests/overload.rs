@@ -87,7 +87,10 @@ async fn twice_capacity_is_shed_with_fast_429s_and_recovers() {
         let m = maps.clone();
         tokio::task::spawn_blocking(move || server::engine::localizer_engine(&m)).await.unwrap().expect("demo map + XFeat")
     };
-    let srv = server::start(ServerConfig::ephemeral(&maps), Box::new(move || Ok(engine))).await.expect("server start");
+    // The production admission limit (`ephemeral` keeps a generous one for other tests).
+    let mut cfg = ServerConfig::ephemeral(&maps);
+    cfg.limits.max_in_flight = server::config::default_max_in_flight();
+    let srv = server::start(cfg, Box::new(move || Ok(engine))).await.expect("server start");
     srv.wait_ready(Duration::from_secs(60)).await.expect("ready");
     let workload = Workload::from_queries_file(&maps.join("queries/queries.jsonl"), None).expect("demo queries");
     let opts = RunOptions { timeout: Duration::from_secs(10), max_outstanding: 512, ..Default::default() };

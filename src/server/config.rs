@@ -21,14 +21,15 @@ pub const DEFAULT_MAX_DEADLINE_MS: u64 = 60_000;
 /// The old fixed admission limit, kept for comparison (`loadtest/capacity.sh`).
 pub const LEGACY_MAX_IN_FLIGHT: usize = 32;
 
-/// Default admission limit: one localization per CPU (at least 2). Admitted requests share the
-/// cores, so by Little's law an overloaded server answers them after ≈ max_in_flight / capacity;
-/// with one per core that is about one service time, and the excess gets 429 at once. The old
-/// fixed 32 let 2× capacity on 2 cores queue for seconds (p99 4.4 s against 0.3 s at capacity,
-/// and 1.1 GiB peak RSS instead of 0.2–0.3 GiB; docs/capacity.md). Throughput does not gain from
-/// more: on 2 cores the closed loop peaks at 2 concurrent requests.
+/// Default admission limit: one localization per CPU plus one ready to start when a core frees
+/// up (at least 3). Admitted requests share the cores, so by Little's law an overloaded server
+/// answers them after ≈ max_in_flight / capacity, about one service time here, and the excess
+/// gets 429 at once. The old fixed 32 let 2× capacity on 2 cores queue for seconds (p99 4.4 s
+/// against 0.3 s at capacity, 1.1 GiB peak RSS instead of 0.3 GiB; docs/capacity.md), and
+/// throughput does not gain from more: on 2 cores the closed loop peaks at 2–3 outstanding.
+/// Exactly one per CPU sheds a few % already below capacity (a core idles between requests).
 pub fn default_max_in_flight() -> usize {
-    std::thread::available_parallelism().map_or(2, |n| n.get()).max(2)
+    std::thread::available_parallelism().map_or(2, |n| n.get()) + 1
 }
 pub const DEFAULT_DRAIN_TIMEOUT_S: f64 = 30.0;
 
@@ -67,7 +68,7 @@ pub struct ServeSettings {
     /// Cap on a client-requested deadline (ms) [default: 60000]
     #[arg(long, env = "SENSLOC_MAX_DEADLINE_MS")]
     pub max_deadline_ms: Option<u64>,
-    /// Localizations running or queued at once; beyond it requests get 429 at once [default: the number of CPUs, at least 2]
+    /// Localizations running or queued at once; beyond it requests get 429 at once [default: the number of CPUs + 1]
     #[arg(long, env = "SENSLOC_MAX_IN_FLIGHT")]
     pub max_in_flight: Option<usize>,
     /// On SIGTERM/SIGINT, how long in-flight requests may take to finish (s) [default: 30]
@@ -123,7 +124,9 @@ pub struct ServerConfig {
 }
 
 impl ServerConfig {
-    /// Defaults with both listeners on ephemeral loopback ports (tests, benches).
+    /// Defaults with both listeners on ephemeral loopback ports (tests, benches), except the
+    /// admission limit: tests send several requests at once on purpose, so they keep the old 32
+    /// (a test of admission sets its own).
     pub fn ephemeral(maps_dir: impl Into<PathBuf>) -> Self {
         let any: SocketAddr = ([127, 0, 0, 1], 0).into();
         Self {
@@ -131,7 +134,7 @@ impl ServerConfig {
             http_addr: any,
             grpc_addr: any,
             api_keys: ApiKeys::disabled(),
-            limits: Limits::default(),
+            limits: Limits { max_in_flight: LEGACY_MAX_IN_FLIGHT, ..Limits::default() },
             drain_timeout: Duration::from_secs_f64(DEFAULT_DRAIN_TIMEOUT_S),
         }
     }
