@@ -5,7 +5,8 @@
 #   bash loadtest/capacity.sh            # Markdown on stdout, JSON of every run in target/capacity/
 #   SLO_MS=400 STEP_S=8 RUN_S=20 bash loadtest/capacity.sh
 #
-# 1. ramp (open loop, +RAMP_STEP q/s every STEP_S s) until p99 > SLO_MS or errors > 1 %: capacity C;
+# 1. ramp (open loop, +RAMP_STEP q/s every STEP_S s) until p99 > SLO_MS or errors > 1 % twice in
+#    a row at one rate: capacity C;
 # 2. open loop at 0.5 C and 0.8 C;
 # 3. 2 C with the default admission limit (CPUs + 1), and with the old limit (32) for comparison: share of
 #    429s, their latency, the accepted p99, the server's peak RSS (VmHWM);
@@ -13,7 +14,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 SLO_MS=${SLO_MS:-400}
-STEP_S=${STEP_S:-8}
+STEP_S=${STEP_S:-10}
 RUN_S=${RUN_S:-20}
 RAMP_START=${RAMP_START:-2}
 RAMP_STEP=${RAMP_STEP:-1}
@@ -112,7 +113,7 @@ The server is \`sensloc serve --maps maps\` on loopback; the load is \`sensloc-l
 (fixed timetable, latency from each request's scheduled send time), HTTP multipart over the five demo
 queries in turn unless noted. Latencies in ms.
 
-**Capacity at p99 ≤ $SLO_MS ms: $CAP q/s** (ramp from $RAMP_START q/s in steps of $RAMP_STEP q/s, $STEP_S s each; $(jq -r .stop_reason "$OUT/ramp.json")).
+**Capacity at p99 ≤ $SLO_MS ms: $CAP q/s** (ramp from $RAMP_START q/s in steps of $RAMP_STEP q/s, $STEP_S s each, a failing step repeated once; stopped at: $(jq -r .stop_reason "$OUT/ramp.json")).
 
 | run | offered q/s | achieved q/s | p50 | p90 | p99 | max | 2xx | 429 | other failures | 429 p50 | 429 p99 | 429 ≤ 10 ms |
 |---|---|---|---|---|---|---|---|---|---|---|---|---|

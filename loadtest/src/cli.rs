@@ -48,7 +48,7 @@ pub struct Args {
     /// Closed loop: requests outstanding.
     #[arg(long, default_value_t = 4)]
     pub concurrency: usize,
-    /// Step the open-loop rate from --ramp-start by --ramp-step until p99 > --slo-ms or errors > --max-error-pct.
+    /// Step the open-loop rate from --ramp-start by --ramp-step until p99 > --slo-ms or errors > --max-error-pct (a failing step is repeated once).
     #[arg(long)]
     pub ramp: bool,
     #[arg(long, default_value_t = 2.0)]
@@ -134,6 +134,7 @@ impl Args {
                 slo_ms: range("slo-ms", self.slo_ms, 0.0, MAX_DURATION_S * 1e3)?,
                 max_error_rate: range("max-error-pct", self.max_error_pct, -f64::MIN_POSITIVE, 100.0)? / 100.0,
                 max_steps: MAX_RAMP_STEPS,
+                confirm_failures: true,
             };
             let steps = crate::schedule::ramp_rates(cfg.start, cfg.step, cfg.max_rate, MAX_RAMP_STEPS).len();
             if steps as f64 * duration > MAX_DURATION_S {

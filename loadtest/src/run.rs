@@ -45,6 +45,8 @@ pub struct RampConfig {
     /// Stop when the share of non-2xx requests exceeds this.
     pub max_error_rate: f64,
     pub max_steps: usize,
+    /// Repeat a failing step once before stopping.
+    pub confirm_failures: bool,
 }
 
 /// Why a step fails the SLO, if it does.
@@ -197,21 +199,29 @@ impl Generator {
         let mut steps: Vec<Report> = Vec::new();
         let mut capacity: Option<usize> = None;
         let mut stop_reason = format!("every step up to {:.1} q/s passed", rates[rates.len() - 1]);
-        for rate in rates {
-            let r = self.open(rate, cfg.step_duration, opts, stop).await?;
-            on_step(&r);
-            let verdict = step_verdict(&r, cfg.slo_ms, cfg.max_error_rate);
-            let interrupted = r.interrupted;
-            steps.push(r);
-            if interrupted {
-                stop_reason = "interrupted".into();
-                break;
-            }
-            match verdict {
-                None => capacity = Some(steps.len() - 1),
-                Some(why) => {
-                    stop_reason = why;
-                    break;
+        'rates: for rate in rates {
+            // A failing step is run once more: on a shared machine one scheduling spike is the
+            // p99 of a short step; two failures in a row end the ramp.
+            for attempt in 0..2 {
+                let r = self.open(rate, cfg.step_duration, opts, stop).await?;
+                on_step(&r);
+                let verdict = step_verdict(&r, cfg.slo_ms, cfg.max_error_rate);
+                let interrupted = r.interrupted;
+                steps.push(r);
+                if interrupted {
+                    stop_reason = "interrupted".into();
+                    break 'rates;
+                }
+                match verdict {
+                    None => {
+                        capacity = Some(steps.len() - 1);
+                        continue 'rates;
+                    }
+                    Some(why) if attempt == 1 || !cfg.confirm_failures => {
+                        stop_reason = why;
+                        break 'rates;
+                    }
+                    Some(_) => {}
                 }
             }
         }
@@ -332,12 +342,15 @@ mod tests {
         // One worker at 100 ms: 10 q/s. With 2-second steps and SLO 400 ms, 2..8 q/s pass
         // (latency 100 ms) and 12 q/s builds a queue past the SLO.
         let g = Generator::new(Queueing::new(100, 1, 1000), "fake");
-        let cfg = RampConfig { start: 2.0, step: 2.0, max_rate: 20.0, step_duration: Duration::from_secs(2), slo_ms: 400.0, max_error_rate: 0.01, max_steps: 50 };
+        let cfg = RampConfig { start: 2.0, step: 2.0, max_rate: 20.0, step_duration: Duration::from_secs(2), slo_ms: 400.0, max_error_rate: 0.01, max_steps: 50, confirm_failures: true };
         let r = g.ramp(&cfg, &RunOptions::default(), &no_stop(), |_| {}).await.unwrap();
         let cap = r.capacity_rate.unwrap();
         assert!((8.0..=10.0).contains(&cap), "capacity {cap}; {}", r.stop_reason);
         assert!(r.stop_reason.contains("p99"), "{}", r.stop_reason);
         assert_eq!(r.at_capacity.offered_rate, Some(cap));
+        // 2, 4, 6, 8, 10 pass; 12 fails twice.
+        let rates: Vec<f64> = r.steps.iter().filter_map(|s| s.offered_rate).collect();
+        assert_eq!(rates, vec![2.0, 4.0, 6.0, 8.0, 10.0, 12.0, 12.0]);
     }
 
     #[tokio::test(start_paused = true)]
