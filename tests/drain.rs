@@ -65,6 +65,8 @@ async fn sigterm_mid_load_finishes_in_flight_refuses_new_connections_and_closes_
         .arg(root().join("maps/lund"))
         .args(["--http-addr", "127.0.0.1:0", "--grpc-addr", "127.0.0.1:0"])
         .args(["--drain-timeout-s", &DRAIN_TIMEOUT_S.to_string()])
+        // Room for every client at once: the production default (CPUs + 1) would shed some with 429.
+        .args(["--max-in-flight", "16"])
         .current_dir(root())
         .stdout(Stdio::piped())
         .stderr(Stdio::null())
