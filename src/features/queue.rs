@@ -233,6 +233,20 @@ impl FeatureQueue {
     }
 
     pub fn start_with_observer(model: XFeat, cfg: QueueConfig, observer: Arc<dyn QueueObserver>) -> Result<Self, FeatureError> {
+        Self::start_loading(move || Ok(model), cfg, observer, 0)
+    }
+
+    /// Starts the queue with a model loaded ON the inference thread after that thread's nice
+    /// value was raised by `nice` (Linux; 0 = unchanged). ONNX Runtime creates its intra-op pool
+    /// when the session is made, and threads inherit their creator's priority, so the whole
+    /// network then yields to the threads that parse, admit and reject requests: on a saturated
+    /// CPU a 429 stays a few milliseconds instead of waiting behind a convolution.
+    pub fn start_loading(
+        load: impl FnOnce() -> Result<XFeat, FeatureError> + Send + 'static,
+        cfg: QueueConfig,
+        observer: Arc<dyn QueueObserver>,
+        nice: i32,
+    ) -> Result<Self, FeatureError> {
         if cfg.max_batch == 0 || cfg.capacity == 0 {
             return Err(FeatureError::Config(format!("queue max_batch ({}) and capacity ({}) must be at least 1", cfg.max_batch, cfg.capacity)));
         }
@@ -241,7 +255,21 @@ impl FeatureQueue {
         let (btx, brx) = crossbeam_channel::bounded::<Vec<Request>>(0);
         let spawn_err = |e: std::io::Error| FeatureError::Config(format!("cannot start queue thread: {e}"));
         let obs = observer.clone();
-        std::thread::Builder::new().name("xfeat-infer".into()).spawn(move || inference_loop(model, brx, obs)).map_err(spawn_err)?;
+        let (loaded_tx, loaded_rx) = crossbeam_channel::bounded::<Result<(), FeatureError>>(1);
+        std::thread::Builder::new()
+            .name("xfeat-infer".into())
+            .spawn(move || {
+                lower_thread_priority(nice);
+                match load() {
+                    Ok(model) => {
+                        let _ = loaded_tx.send(Ok(()));
+                        inference_loop(model, brx, obs)
+                    }
+                    Err(e) => drop(loaded_tx.send(Err(e))),
+                }
+            })
+            .map_err(spawn_err)?;
+        loaded_rx.recv().map_err(|_| FeatureError::Config("the inference thread ended while loading the model".into()))??;
         let capacity = cfg.capacity;
         let obs = observer.clone();
         std::thread::Builder::new().name("xfeat-batcher".into()).spawn(move || batcher_loop(rx, btx, cfg, obs)).map_err(spawn_err)?;
@@ -339,6 +367,25 @@ fn batcher_loop(rx: Receiver<Request>, btx: Sender<Vec<Request>>, cfg: QueueConf
         pending = rest;
         if btx.send(batch).is_err() {
             return; // inference thread gone; dropping the requests answers them QueueClosed
+        }
+    }
+}
+
+/// Raises the calling thread's nice value by `nice` (best effort: a failure only logs).
+fn lower_thread_priority(nice: i32) {
+    if nice == 0 {
+        return;
+    }
+    #[cfg(target_os = "linux")]
+    {
+        // SAFETY: plain syscalls on the calling thread's own id.
+        let rc = unsafe {
+            let tid = libc::gettid() as libc::id_t;
+            let now = libc::getpriority(libc::PRIO_PROCESS, tid);
+            libc::setpriority(libc::PRIO_PROCESS, tid, now + nice)
+        };
+        if rc != 0 {
+            tracing::warn!(nice, "could not lower the inference thread's priority: {}", std::io::Error::last_os_error());
         }
     }
 }

@@ -30,6 +30,11 @@ use crate::pose::{self, AbsolutePoseOptions, CamFromWorld, PoseMode};
 use crate::retrieval::{self, GateOutcome};
 use crate::sensor::{self, PriorConfig, RequestMetadata, SensorPrior, ValidatedRequest};
 
+/// How much lower the feature network's threads run than the request threads (nice steps): on
+/// a saturated CPU, parsing, admission and 429s must not wait behind a convolution. Measured on
+/// the 2-core machine at 2× capacity: 94.4 % of the 429s within 10 ms at 0 (`loadtest/capacity.sh`).
+const INFERENCE_NICE: i32 = 10;
+
 /// Every knob of the pipeline; defaults are the calibrated values (README, "Calibration").
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(default)]
@@ -317,7 +322,6 @@ impl Localizer {
             Some(p) => p.clone(),
             None => features::xfeat::default_model_path()?,
         };
-        let xfeat = features::XFeat::load(&model, &RuntimeConfig { intra_threads: cfg.intra_threads, ..Default::default() })?;
         let served = crate::map::build::file_sha256(&model)?;
         for m in &maps {
             let built = &m.map.manifest().feature_model_sha256;
@@ -327,14 +331,17 @@ impl Localizer {
             }
         }
         let batches = Arc::new(BatchSizes::default());
-        let queue = FeatureQueue::start_with_observer(
-            xfeat,
+        let runtime = RuntimeConfig { intra_threads: cfg.intra_threads, ..Default::default() };
+        let model_path = model.clone();
+        let queue = FeatureQueue::start_loading(
+            move || features::XFeat::load(&model_path, &runtime),
             QueueConfig {
                 max_batch: cfg.max_batch,
                 max_wait: std::time::Duration::from_secs_f64(cfg.max_wait_ms / 1000.0),
                 capacity: cfg.queue_capacity,
             },
             batches.clone(),
+            INFERENCE_NICE,
         )?;
         Ok(Self { maps, queue, cfg, batches, served_model_sha256: served, maps_dir: None, failures: Vec::new() })
     }
@@ -369,16 +376,18 @@ impl Localizer {
         if maps.is_empty() {
             anyhow::bail!("no map bundle under {} could be loaded: {}", dir.display(), describe_failures(&failures));
         }
-        let xfeat = features::XFeat::load(&model, &RuntimeConfig { intra_threads: cfg.intra_threads, ..Default::default() })?;
         let batches = Arc::new(BatchSizes::default());
-        let queue = FeatureQueue::start_with_observer(
-            xfeat,
+        let runtime = RuntimeConfig { intra_threads: cfg.intra_threads, ..Default::default() };
+        let model_path = model.clone();
+        let queue = FeatureQueue::start_loading(
+            move || features::XFeat::load(&model_path, &runtime),
             QueueConfig {
                 max_batch: cfg.max_batch,
                 max_wait: std::time::Duration::from_secs_f64(cfg.max_wait_ms / 1000.0),
                 capacity: cfg.queue_capacity,
             },
             batches.clone(),
+            INFERENCE_NICE,
         )?;
         Ok(Self { maps, queue, cfg, batches, served_model_sha256: served, maps_dir: Some(dir.to_path_buf()), failures })
     }
