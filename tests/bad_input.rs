@@ -3,38 +3,20 @@
 //! raw protobuf bytes, streams). Every case must get a 4xx (or the matching gRPC code), an error
 //! message naming what was wrong, and the server must answer the next good request.
 
-use std::path::PathBuf;
-use std::sync::{Arc, OnceLock};
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use base64::Engine as _;
 use prost::bytes::BufMut as _;
-use sensloc::server::bench::{json_body, multipart_parts, Client, DemoQuery, MULTIPART_BOUNDARY};
+use sensloc::server::bench::{json_body, multipart_parts, Client, MULTIPART_BOUNDARY};
 use sensloc::server::proto::v1 as pb;
-use sensloc::server::{self, convert, Engine, RunningServer, ServerConfig};
+use sensloc::server::{self, convert, RunningServer, ServerConfig};
 use tonic::Code;
 
-fn maps_dir() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("maps/lund")
-}
-
-fn engine() -> Arc<dyn Engine> {
-    static ENGINE: OnceLock<Arc<dyn Engine>> = OnceLock::new();
-    ENGINE
-        .get_or_init(|| server::engine::localizer_engine(&maps_dir()).expect("loading the lund demo map"))
-        .clone()
-}
-
-fn queries() -> &'static [DemoQuery] {
-    static Q: OnceLock<Vec<DemoQuery>> = OnceLock::new();
-    Q.get_or_init(|| server::bench::load_queries(&maps_dir().join("queries/queries.jsonl")).expect("demo queries"))
-}
+mod common;
+use common::{maps_dir, queries, start_with};
 
 async fn start() -> RunningServer {
-    let e = tokio::task::spawn_blocking(engine).await.unwrap();
-    let srv = server::start(ServerConfig::ephemeral(maps_dir()), Box::new(move || Ok(e))).await.expect("server start");
-    srv.wait_ready(Duration::from_secs(60)).await.expect("ready");
-    srv
+    start_with(ServerConfig::ephemeral(maps_dir())).await
 }
 
 // ---------- inputs ----------

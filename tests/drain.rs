@@ -5,24 +5,17 @@
 
 use std::io::{BufRead, BufReader};
 use std::net::SocketAddr;
-use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::{mpsc, Arc, Mutex, OnceLock};
+use std::sync::{mpsc, Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use sensloc::server::bench::{Client, DemoQuery};
+use sensloc::server::bench::Client;
 use sensloc::server::proto::v1 as pb;
-use sensloc::server::{self, convert};
+use sensloc::server::convert;
 
-fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-}
-
-fn queries() -> &'static [DemoQuery] {
-    static Q: OnceLock<Vec<DemoQuery>> = OnceLock::new();
-    Q.get_or_init(|| server::bench::load_queries(&root().join("maps/lund/queries/queries.jsonl")).expect("demo queries"))
-}
+mod common;
+use common::{queries, root};
 
 /// Kills the server if the test fails half-way.
 struct Server(Child);

@@ -3,40 +3,17 @@
 //! metric), direct TLS (a self-signed certificate made at test time; HTTPS and gRPC over TLS;
 //! start-up errors for bad files) and CORS (off by default; exactly the listed origins).
 
-use std::path::PathBuf;
-use std::sync::{Arc, OnceLock};
 use std::time::Duration;
 
-use sensloc::server::bench::{multipart_body, Client, DemoQuery};
+use sensloc::server::bench::{multipart_body, Client};
 use sensloc::server::proto::v1 as pb;
 use sensloc::server::rate_limit::RateLimitConfig;
 use sensloc::server::tls::TlsFiles;
-use sensloc::server::{self, Engine, RunningServer, ServerConfig};
+use sensloc::server::{self, ServerConfig};
 
-fn maps_dir() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("maps/lund")
-}
+mod common;
+use common::{maps_dir, queries, start_with, MP};
 
-fn engine() -> Arc<dyn Engine> {
-    static ENGINE: OnceLock<Arc<dyn Engine>> = OnceLock::new();
-    ENGINE
-        .get_or_init(|| server::engine::localizer_engine(&maps_dir()).expect("loading the lund demo map"))
-        .clone()
-}
-
-fn queries() -> &'static [DemoQuery] {
-    static Q: OnceLock<Vec<DemoQuery>> = OnceLock::new();
-    Q.get_or_init(|| server::bench::load_queries(&maps_dir().join("queries/queries.jsonl")).expect("demo queries"))
-}
-
-async fn start_with(cfg: ServerConfig) -> RunningServer {
-    let e = tokio::task::spawn_blocking(engine).await.unwrap();
-    let srv = server::start(cfg, Box::new(move || Ok(e))).await.expect("server start");
-    srv.wait_ready(Duration::from_secs(60)).await.expect("ready");
-    srv
-}
-
-const MP: &str = "multipart/form-data; boundary=sensloc-bench-boundary-7c1f";
 const ALICE: &str = "alice-key-0123456789";
 const BOB: &str = "bob-key-0123456789abc";
 

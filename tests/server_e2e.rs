@@ -8,47 +8,21 @@
 use std::io::{BufRead, BufReader};
 use std::path::PathBuf;
 use std::process::{Command, Stdio};
-use std::sync::{Arc, OnceLock};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use sensloc::server::bench::{json_body, multipart_body, multipart_parts, Answer, Client, DemoQuery, MULTIPART_BOUNDARY};
 use sensloc::server::proto::v1 as pb;
-use sensloc::server::{self, convert, Engine, RunningServer, ServerConfig};
+use sensloc::server::{self, convert, RunningServer, ServerConfig};
 
-fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-}
-
-fn maps_dir() -> PathBuf {
-    root().join("maps/lund")
-}
-
-fn engine() -> Arc<dyn Engine> {
-    static ENGINE: OnceLock<Arc<dyn Engine>> = OnceLock::new();
-    ENGINE
-        .get_or_init(|| server::engine::localizer_engine(&maps_dir()).expect("loading the lund demo map"))
-        .clone()
-}
-
-fn queries() -> &'static [DemoQuery] {
-    static Q: OnceLock<Vec<DemoQuery>> = OnceLock::new();
-    Q.get_or_init(|| server::bench::load_queries(&maps_dir().join("queries/queries.jsonl")).expect("demo queries"))
-}
-
-async fn start_with(cfg: ServerConfig) -> RunningServer {
-    let e = tokio::task::spawn_blocking(engine).await.unwrap();
-    let srv = server::start(cfg, Box::new(move || Ok(e))).await.expect("server start");
-    srv.wait_ready(Duration::from_secs(60)).await.expect("ready");
-    srv
-}
+mod common;
+use common::{engine, maps_dir, queries, root, start_with, MP};
 
 async fn start() -> (RunningServer, Client) {
     let srv = start_with(ServerConfig::ephemeral(maps_dir())).await;
     let client = Client::connect(srv.http_addr, srv.grpc_addr).await.unwrap();
     (srv, client)
 }
-
-const MP: &str = "multipart/form-data; boundary=sensloc-bench-boundary-7c1f";
 
 fn meta_bytes(q: &DemoQuery) -> Vec<u8> {
     serde_json::to_vec(&q.request_json).unwrap()

@@ -330,19 +330,7 @@ impl Localizer {
                 anyhow::bail!("map '{}' was built with feature model {built}, but {} is {served}; rebuild the map", m.map.id(), model.display());
             }
         }
-        let batches = Arc::new(BatchSizes::default());
-        let runtime = RuntimeConfig { intra_threads: cfg.intra_threads, ..Default::default() };
-        let model_path = model.clone();
-        let queue = FeatureQueue::start_loading(
-            move || features::XFeat::load(&model_path, &runtime),
-            QueueConfig {
-                max_batch: cfg.max_batch,
-                max_wait: std::time::Duration::from_secs_f64(cfg.max_wait_ms / 1000.0),
-                capacity: cfg.queue_capacity,
-            },
-            batches.clone(),
-            INFERENCE_NICE,
-        )?;
+        let (queue, batches) = start_feature_queue(&model, &cfg)?;
         Ok(Self { maps, queue, cfg, batches, served_model_sha256: served, maps_dir: None, failures: Vec::new() })
     }
 
@@ -376,19 +364,7 @@ impl Localizer {
         if maps.is_empty() {
             anyhow::bail!("no map bundle under {} could be loaded: {}", dir.display(), describe_failures(&failures));
         }
-        let batches = Arc::new(BatchSizes::default());
-        let runtime = RuntimeConfig { intra_threads: cfg.intra_threads, ..Default::default() };
-        let model_path = model.clone();
-        let queue = FeatureQueue::start_loading(
-            move || features::XFeat::load(&model_path, &runtime),
-            QueueConfig {
-                max_batch: cfg.max_batch,
-                max_wait: std::time::Duration::from_secs_f64(cfg.max_wait_ms / 1000.0),
-                capacity: cfg.queue_capacity,
-            },
-            batches.clone(),
-            INFERENCE_NICE,
-        )?;
+        let (queue, batches) = start_feature_queue(&model, &cfg)?;
         Ok(Self { maps, queue, cfg, batches, served_model_sha256: served, maps_dir: Some(dir.to_path_buf()), failures })
     }
 
@@ -780,4 +756,22 @@ pub fn find_bundles(dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
         out.extend(find_bundles(&d)?);
     }
     Ok(out)
+}
+
+/// The XFeat batching queue of a new localizer, with its batch-size histogram.
+fn start_feature_queue(model: &Path, cfg: &LocalizerConfig) -> anyhow::Result<(FeatureQueue, Arc<BatchSizes>)> {
+    let batches = Arc::new(BatchSizes::default());
+    let runtime = RuntimeConfig { intra_threads: cfg.intra_threads, ..Default::default() };
+    let model_path = model.to_path_buf();
+    let queue = FeatureQueue::start_loading(
+        move || features::XFeat::load(&model_path, &runtime),
+        QueueConfig {
+            max_batch: cfg.max_batch,
+            max_wait: std::time::Duration::from_secs_f64(cfg.max_wait_ms / 1000.0),
+            capacity: cfg.queue_capacity,
+        },
+        batches.clone(),
+        INFERENCE_NICE,
+    )?;
+    Ok((queue, batches))
 }

@@ -267,7 +267,7 @@ impl IntoResponse for ApiError {
 mod tests {
     use super::*;
 
-    const ALL: [ErrorKind; 12] = [
+    const ALL: [ErrorKind; 13] = [
         ErrorKind::Malformed,
         ErrorKind::Validation,
         ErrorKind::PayloadTooLarge,

@@ -1,0 +1,42 @@
+//! What the server integration tests share: the demo map, its queries, one loaded engine per
+//! test binary, and an in-process server on loopback.
+#![allow(dead_code)] // each test binary uses its own subset
+
+use std::path::PathBuf;
+use std::sync::{Arc, OnceLock};
+use std::time::Duration;
+
+use sensloc::server::bench::DemoQuery;
+use sensloc::server::{self, Engine, RunningServer, ServerConfig};
+
+/// The multipart content type of `server::bench::multipart_body`.
+pub const MP: &str = "multipart/form-data; boundary=sensloc-bench-boundary-7c1f";
+
+pub fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+pub fn maps_dir() -> PathBuf {
+    root().join("maps/lund")
+}
+
+/// The demo map's engine, loaded once per test binary (loading is the slow part).
+pub fn engine() -> Arc<dyn Engine> {
+    static ENGINE: OnceLock<Arc<dyn Engine>> = OnceLock::new();
+    ENGINE
+        .get_or_init(|| server::engine::localizer_engine(&maps_dir()).expect("loading the lund demo map"))
+        .clone()
+}
+
+pub fn queries() -> &'static [DemoQuery] {
+    static Q: OnceLock<Vec<DemoQuery>> = OnceLock::new();
+    Q.get_or_init(|| server::bench::load_queries(&maps_dir().join("queries/queries.jsonl")).expect("demo queries"))
+}
+
+/// A real server on loopback over the shared engine, once it reports ready.
+pub async fn start_with(cfg: ServerConfig) -> RunningServer {
+    let e = tokio::task::spawn_blocking(engine).await.unwrap();
+    let srv = server::start(cfg, Box::new(move || Ok(e))).await.expect("server start");
+    srv.wait_ready(Duration::from_secs(60)).await.expect("ready");
+    srv
+}
