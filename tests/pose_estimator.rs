@@ -233,6 +233,37 @@ fn bad_input_is_a_typed_error() {
     assert!(e.contains("gravity") && e.contains("up2p"), "{e}");
 }
 
+/// Radial coefficients (k1, k2) of a generated camera (0 for the pinhole models).
+fn radial_coefficients(cam: &Camera) -> (f64, f64) {
+    match cam.model {
+        CameraModel::SimpleRadial => (cam.params[3], 0.0),
+        CameraModel::Radial => (cam.params[3], cam.params[4]),
+        CameraModel::Opencv => (cam.params[4], cam.params[5]),
+        _ => (0.0, 0.0),
+    }
+}
+
+/// The largest distorted normalised radius r·(1 + k1 r² + k2 r⁴) reaches while it still grows.
+fn reachable_radius(cam: &Camera) -> f64 {
+    let (k1, k2) = radial_coefficients(cam);
+    let (mut best, mut r) = (0.0f64, 0.0f64);
+    while r < 4.0 {
+        let g = r * (1.0 + k1 * r * r + k2 * r.powi(4));
+        if g < best {
+            break;
+        }
+        best = g;
+        r += 1e-3;
+    }
+    best
+}
+
+fn distorted_radius(cam: &Camera, px: &Vector2<f64>) -> f64 {
+    let (fx, fy) = cam.focal();
+    let (cx, cy) = cam.principal_point();
+    Vector2::new((px.x - cx) / fx, (px.y - cy) / fy).norm()
+}
+
 fn any_camera() -> impl Strategy<Value = Camera> {
     (0usize..5, 300.0f64..2000.0, 0.9f64..1.1, -0.15f64..0.05, -0.01f64..0.01, -1e-3f64..1e-3).prop_map(
         |(m, f, aspect, k1, k2, p)| {
@@ -268,6 +299,9 @@ proptest! {
     #[test]
     fn camera_round_trip(cam in any_camera(), x in 0.0f64..1280.0, y in 0.0f64..960.0) {
         let px = Vector2::new(x, y);
+        // Strong barrel distortion folds back before the image corner: such pixels have no
+        // undistorted preimage, so only pixels inside the invertible disc can round-trip.
+        prop_assume!(distorted_radius(&cam, &px) < 0.95 * reachable_radius(&cam));
         let back = cam.project(&(cam.unproject(&px) * 7.0)).unwrap();
         prop_assert!((back - px).norm() < 1e-6, "{:?}: {} -> {}", cam.model, px, back);
     }
