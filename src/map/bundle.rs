@@ -335,26 +335,16 @@ pub struct Map {
     dir: PathBuf,
     manifest: Manifest,
     frame: EnuFrame,
-    cameras: Vec<MapCamera>,
-    images: Vec<MapImage>,
     images_mmap: Mmap,
     points_mmap: Mmap,
     global_mmap: Mmap,
-    offsets: Range<usize>,
-    point_ids: Range<usize>,
-    xyz: Range<usize>,
-    desc: Range<usize>,
-    num_obs: Range<usize>,
-    rgb: Range<usize>,
-    centroids: Range<usize>,
-    global: Range<usize>,
-    /// x-y of camera centres → image index.
-    spatial: RTree<GeomWithData<[f64; 2], u32>>,
+    /// What the load checks derived: cameras, images, array ranges and the spatial index.
+    arrays: Checked,
 }
 
 impl std::fmt::Debug for Map {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Map").field("dir", &self.dir).field("map_id", &self.manifest.map_id).field("num_images", &self.images.len()).field("num_points", &self.manifest.num_points).finish()
+        f.debug_struct("Map").field("dir", &self.dir).field("map_id", &self.manifest.map_id).field("num_images", &self.arrays.images.len()).field("num_points", &self.manifest.num_points).finish()
     }
 }
 
@@ -475,6 +465,7 @@ struct Checked {
     rgb: Range<usize>,
     centroids: Range<usize>,
     global: Range<usize>,
+    /// x-y of camera centres → image index.
     spatial: RTree<GeomWithData<[f64; 2], u32>>,
 }
 
@@ -614,27 +605,17 @@ impl Map {
         let paths = BundlePaths::in_dir(dir);
         let names_bytes = std::fs::read(&paths.names).map_err(io_err(&paths.names))?;
         let (images_mmap, points_mmap, global_mmap) = (open_mmap(&paths.images)?, open_mmap(&paths.points)?, open_mmap(&paths.global)?);
-        let Checked { cameras, images, offsets, point_ids, xyz, desc, num_obs, rgb, centroids, global, spatial } =
+        let arrays =
             check_arrays(&m, &paths, &names_bytes, &images_mmap, &points_mmap, &global_mmap, opts)?;
         let frame = EnuFrame::new(m.origin);
         Ok(Map {
             dir: dir.to_path_buf(),
             manifest: m,
             frame,
-            cameras,
-            images,
             images_mmap,
             points_mmap,
             global_mmap,
-            offsets,
-            point_ids,
-            xyz,
-            desc,
-            num_obs,
-            rgb,
-            centroids,
-            global,
-            spatial,
+            arrays,
         })
     }
 
@@ -652,16 +633,16 @@ impl Map {
         &self.frame
     }
     pub fn cameras(&self) -> &[MapCamera] {
-        &self.cameras
+        &self.arrays.cameras
     }
     pub fn images(&self) -> &[MapImage] {
-        &self.images
+        &self.arrays.images
     }
     pub fn camera_of(&self, image: usize) -> &MapCamera {
-        &self.cameras[self.images[image].camera]
+        &self.arrays.cameras[self.arrays.images[image].camera]
     }
     pub fn num_images(&self) -> usize {
-        self.images.len()
+        self.arrays.images.len()
     }
     pub fn num_points(&self) -> usize {
         self.manifest.num_points
@@ -671,13 +652,13 @@ impl Map {
     }
     /// Point indices observed by reference image `image` (CSR row).
     pub fn image_points(&self, image: usize) -> &[u32] {
-        let offs = cast::<u64>(&self.images_mmap[self.offsets.clone()]);
-        let ids = cast::<u32>(&self.images_mmap[self.point_ids.clone()]);
+        let offs = cast::<u64>(&self.images_mmap[self.arrays.offsets.clone()]);
+        let ids = cast::<u32>(&self.images_mmap[self.arrays.point_ids.clone()]);
         &ids[offs[image] as usize..offs[image + 1] as usize]
     }
     /// All point positions, map frame metres.
     pub fn point_xyz(&self) -> &[[f32; 3]] {
-        cast(&self.points_mmap[self.xyz.clone()])
+        cast(&self.points_mmap[self.arrays.xyz.clone()])
     }
     pub fn point_position(&self, point: usize) -> Vector3<f64> {
         let p = self.point_xyz()[point];
@@ -685,21 +666,21 @@ impl Map {
     }
     /// All point descriptors, row-major `num_points × 64`, unit norm (up to f16 rounding).
     pub fn point_descriptors(&self) -> &[f16] {
-        cast(&self.points_mmap[self.desc.clone()])
+        cast(&self.points_mmap[self.arrays.desc.clone()])
     }
     pub fn point_descriptor(&self, point: usize) -> &[f16] {
         &self.point_descriptors()[point * DESCRIPTOR_DIM..(point + 1) * DESCRIPTOR_DIM]
     }
     /// Number of reference images that observe each point (track length).
     pub fn point_num_obs(&self) -> &[u32] {
-        cast(&self.points_mmap[self.num_obs.clone()])
+        cast(&self.points_mmap[self.arrays.num_obs.clone()])
     }
     pub fn point_rgb(&self) -> &[[u8; 3]] {
-        cast(&self.points_mmap[self.rgb.clone()])
+        cast(&self.points_mmap[self.arrays.rgb.clone()])
     }
     /// The VLAD codebook, `k × 64` row-major.
     pub fn vlad_centroids(&self) -> &[f32] {
-        cast(&self.global_mmap[self.centroids.clone()])
+        cast(&self.global_mmap[self.arrays.centroids.clone()])
     }
     pub fn global_dim(&self) -> usize {
         self.manifest.vlad_clusters * DESCRIPTOR_DIM
@@ -707,14 +688,14 @@ impl Map {
     /// The global (VLAD) descriptor of a reference image, unit norm.
     pub fn global_descriptor(&self, image: usize) -> &[f16] {
         let d = self.global_dim();
-        &cast::<f16>(&self.global_mmap[self.global.clone()])[image * d..(image + 1) * d]
+        &cast::<f16>(&self.global_mmap[self.arrays.global.clone()])[image * d..(image + 1) * d]
     }
     /// Reference images whose camera centre lies within `radius` metres of `xy` (map frame x-y).
     pub fn images_within(&self, xy: [f64; 2], radius: f64) -> Vec<usize> {
         if !(radius.is_finite() && radius >= 0.0 && xy[0].is_finite() && xy[1].is_finite()) {
             return Vec::new();
         }
-        let mut v: Vec<usize> = self.spatial.locate_within_distance(xy, radius * radius).map(|g| g.data as usize).collect();
+        let mut v: Vec<usize> = self.arrays.spatial.locate_within_distance(xy, radius * radius).map(|g| g.data as usize).collect();
         v.sort_unstable();
         v
     }
