@@ -15,7 +15,7 @@ use sensloc::server::proto::v1 as pb;
 use sensloc::server::convert;
 
 mod common;
-use common::{queries, root};
+use common::{queries, root, serve_command};
 
 /// Kills the server if the test fails half-way.
 struct Server(Child);
@@ -53,14 +53,10 @@ async fn refused(addr: SocketAddr) -> bool {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn sigterm_mid_load_finishes_in_flight_refuses_new_connections_and_closes_streams() {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_sensloc"))
-        .args(["serve", "--maps"])
-        .arg(root().join("maps/lund"))
-        .args(["--http-addr", "127.0.0.1:0", "--grpc-addr", "127.0.0.1:0"])
+    let mut child = serve_command(&root().join("maps/lund"))
         .args(["--drain-timeout-s", &DRAIN_TIMEOUT_S.to_string()])
         // Room for every client at once: the production default (CPUs + 1) would shed some with 429.
         .args(["--max-in-flight", "16"])
-        .current_dir(root())
         .stdout(Stdio::piped())
         .stderr(Stdio::null())
         .spawn()

@@ -13,6 +13,9 @@ use sensloc::server::bench::{Client, DemoQuery};
 use sensloc::server::proto::v1 as pb;
 use sensloc::server::{self, convert, RunningServer, ServerConfig};
 
+mod common;
+use common::serve_command;
+
 fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
 }
@@ -162,11 +165,7 @@ async fn no_good_bundle_fails_start_up() {
     assert_eq!(ready["phase"], "failed", "{ready}");
     srv.shutdown().await;
 
-    let out = Command::new(env!("CARGO_BIN_EXE_sensloc"))
-        .args(["serve", "--maps"])
-        .arg(&maps)
-        .args(["--http-addr", "127.0.0.1:0", "--grpc-addr", "127.0.0.1:0"])
-        .current_dir(root())
+    let out = serve_command(&maps)
         .output()
         .unwrap();
     assert!(!out.status.success(), "serve must fail without a good map");
@@ -472,11 +471,8 @@ async fn sighup_reloads_the_maps_of_the_real_binary() {
     let v2 = tmp.path().join("v2");
     copy_bundle(&v2);
     edit_manifest(&v2, |m| m["build"]["tool"] = "sensloc 0.1.0 (rebuilt)".into());
-    let mut child = Command::new(env!("CARGO_BIN_EXE_sensloc"))
-        .args(["serve", "--maps"])
-        .arg(&maps)
-        .args(["--http-addr", "127.0.0.1:0", "--grpc-addr", "127.0.0.1:0", "--drain-timeout-s", "10"])
-        .current_dir(root())
+    let mut child = serve_command(&maps)
+        .args(["--drain-timeout-s", "10"])
         .stdout(std::process::Stdio::piped())
         .stderr(std::process::Stdio::null())
         .spawn()

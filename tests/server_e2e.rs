@@ -16,7 +16,7 @@ use sensloc::server::proto::v1 as pb;
 use sensloc::server::{self, convert, RunningServer, ServerConfig};
 
 mod common;
-use common::{engine, maps_dir, queries, root, start_with, MP};
+use common::{engine, maps_dir, queries, root, serve_command, start_with, MP};
 
 async fn start() -> (RunningServer, Client) {
     let srv = start_with(ServerConfig::ephemeral(maps_dir())).await;
@@ -577,11 +577,8 @@ async fn grpcurl_works_through_reflection() {
 /// The real binary: ready line, in-flight requests across SIGTERM, exit 0.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn sigterm_drains_in_flight_requests_and_exits_0() {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_sensloc"))
-        .args(["serve", "--maps"])
-        .arg(maps_dir())
-        .args(["--http-addr", "127.0.0.1:0", "--grpc-addr", "127.0.0.1:0", "--drain-timeout-s", "20", "--max-in-flight", "16"])
-        .current_dir(root())
+    let mut child = serve_command(&maps_dir())
+        .args(["--drain-timeout-s", "20", "--max-in-flight", "16"])
         .stdout(Stdio::piped())
         .stderr(Stdio::null())
         .spawn()

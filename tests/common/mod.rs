@@ -40,3 +40,11 @@ pub async fn start_with(cfg: ServerConfig) -> RunningServer {
     srv.wait_ready(Duration::from_secs(60)).await.expect("ready");
     srv
 }
+
+/// `sensloc serve --maps <maps>` of this build on ephemeral loopback ports, run from the
+/// repository root (where it finds the model and the ONNX Runtime library).
+pub fn serve_command(maps: &std::path::Path) -> std::process::Command {
+    let mut c = std::process::Command::new(env!("CARGO_BIN_EXE_sensloc"));
+    c.args(["serve", "--maps"]).arg(maps).args(["--http-addr", "127.0.0.1:0", "--grpc-addr", "127.0.0.1:0"]).current_dir(root());
+    c
+}
