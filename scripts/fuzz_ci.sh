@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# CI for the fuzz targets (issue 9): builds them on the stable toolchain (RUSTC_BOOTSTRAP=1 lets
+# CI for the fuzz targets: builds them on the stable toolchain (RUSTC_BOOTSTRAP=1 lets
 # cargo-fuzz use the nightly-only sanitizer-coverage flags), replays every committed corpus and
 # crash regression (-runs=0: each input once), then fuzzes each target for FUZZ_SECONDS (30).
 # Any crash, timeout or OOM fails the script; the reproducer is left in fuzz/artifacts/<target>/.

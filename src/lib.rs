@@ -4,6 +4,7 @@
 //! request → `sensor` prior → `retrieval` → `matching` → `pose` → response.
 
 pub mod cli;
+pub mod client;
 pub mod draw;
 pub mod eval;
 pub mod features;
@@ -14,4 +15,5 @@ pub mod matching;
 pub mod pose;
 pub mod retrieval;
 pub mod sensor;
+pub mod stats;
 pub mod server;

@@ -7,7 +7,7 @@ use std::time::Instant;
 
 use base64::Engine as _;
 use prost::bytes::BufMut as _;
-use sensloc::server::bench::{json_body, multipart_parts, Client, MULTIPART_BOUNDARY};
+use sensloc::client::{json_body, multipart_parts, Client, MULTIPART_BOUNDARY};
 use sensloc::server::proto::v1 as pb;
 use sensloc::server::{self, convert, RunningServer, ServerConfig};
 use tonic::Code;
@@ -16,7 +16,7 @@ mod common;
 use common::{maps_dir, queries, start_with};
 
 async fn start() -> RunningServer {
-    start_with(ServerConfig::ephemeral(maps_dir())).await
+    start_with(common::server_config(maps_dir())).await
 }
 
 // ---------- inputs ----------

@@ -10,7 +10,7 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{mpsc, Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use sensloc::server::bench::Client;
+use sensloc::client::Client;
 use sensloc::server::proto::v1 as pb;
 use sensloc::server::convert;
 

@@ -9,7 +9,7 @@ use std::sync::{Arc, Mutex, OnceLock};
 use std::time::{Duration, Instant};
 
 use sensloc::server::auth::ApiKeys;
-use sensloc::server::bench::{Client, DemoQuery};
+use sensloc::client::{Client, DemoQuery};
 use sensloc::server::proto::v1 as pb;
 use sensloc::server::{self, convert, RunningServer, ServerConfig};
 
@@ -26,7 +26,7 @@ fn demo_bundle() -> PathBuf {
 
 fn queries() -> &'static [DemoQuery] {
     static Q: OnceLock<Vec<DemoQuery>> = OnceLock::new();
-    Q.get_or_init(|| server::bench::load_queries(&demo_bundle().join("queries/queries.jsonl")).expect("demo queries"))
+    Q.get_or_init(|| sensloc::client::load_queries(&demo_bundle().join("queries/queries.jsonl")).expect("demo queries"))
 }
 
 /// The bundle's files (not the demo queries or the plot) copied to `to`.
@@ -62,16 +62,16 @@ fn truncate(file: &Path) {
     std::fs::write(file, &b[..b.len() / 2]).unwrap();
 }
 
-async fn start_over(cfg: ServerConfig, wrap_faults: bool) -> (RunningServer, Option<server::panic::FaultSwitch>) {
+async fn start_over(cfg: ServerConfig, wrap_faults: bool) -> (RunningServer, Option<common::faults::FaultSwitch>) {
     let dir = cfg.maps_dir.clone();
-    let switch: Arc<Mutex<Option<server::panic::FaultSwitch>>> = Arc::default();
+    let switch: Arc<Mutex<Option<common::faults::FaultSwitch>>> = Arc::default();
     let s = switch.clone();
     let loader: server::Loader = Box::new(move || {
         let e = server::engine::localizer_engine(&dir)?;
         if !wrap_faults {
             return Ok(e);
         }
-        let (e, sw) = server::panic::inject_faults(e);
+        let (e, sw) = common::faults::inject_faults(e);
         *s.lock().unwrap() = Some(sw);
         Ok(e)
     });
@@ -111,7 +111,7 @@ async fn damaged_bundles_are_refused_and_the_good_one_serves() {
     std::fs::create_dir_all(maps.join("garbled")).unwrap();
     std::fs::write(maps.join("garbled/manifest.json"), b"{\"format\": \"sensloc-map\", \"format_ver").unwrap();
 
-    let (srv, _) = start_over(ServerConfig::ephemeral(&maps), false).await;
+    let (srv, _) = start_over(common::server_config(&maps), false).await;
     let (code, ready) = get_json(format!("http://{}/readyz", srv.http_addr)).await;
     assert_eq!(code, 200, "{ready}");
     let ids: Vec<&str> = ready["maps"].as_array().unwrap().iter().map(|m| m["id"].as_str().unwrap()).collect();
@@ -155,7 +155,7 @@ async fn no_good_bundle_fails_start_up() {
     copy_bundle(&maps.join("lund"));
     flip_byte(&maps.join("lund/images.safetensors"));
     let dir = maps.clone();
-    let srv = server::start(ServerConfig::ephemeral(&maps), Box::new(move || server::engine::localizer_engine(&dir)))
+    let srv = server::start(common::server_config(&maps), Box::new(move || server::engine::localizer_engine(&dir)))
         .await
         .unwrap();
     let e = srv.wait_ready(Duration::from_secs(30)).await.unwrap_err().to_string();
@@ -224,7 +224,7 @@ async fn hot_reload_under_load_drops_nothing() {
     flip_byte(&bad.join("global.safetensors"));
     let v1_parked = tmp.path().join("v1");
 
-    let mut cfg = ServerConfig::ephemeral(&maps);
+    let mut cfg = common::server_config(&maps);
     cfg.admin_keys = ApiKeys::parse(&format!("ops {ADMIN_KEY}")).unwrap();
     let (srv, _) = start_over(cfg, false).await;
     let http = reqwest::Client::new();
@@ -348,7 +348,7 @@ async fn hot_reload_under_load_drops_nothing() {
 /// with no admin keys configured it is disabled (403 saying how to enable it).
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn admin_route_needs_an_admin_key() {
-    let mut cfg = ServerConfig::ephemeral(demo_bundle());
+    let mut cfg = common::server_config(demo_bundle());
     cfg.api_keys = ApiKeys::parse(&format!("app {USER_KEY}")).unwrap();
     cfg.admin_keys = ApiKeys::parse(&format!("ops {ADMIN_KEY}")).unwrap();
     let (srv, _) = start_over(cfg.clone(), false).await;
@@ -398,7 +398,7 @@ fn frame(q: &DemoQuery, first: bool) -> pb::LocalizeRequest {
 /// admission slot is given back, and `sensloc_panics_total` counts each.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_panicking_request_is_a_500_and_the_server_keeps_serving() {
-    let mut cfg = ServerConfig::ephemeral(demo_bundle());
+    let mut cfg = common::server_config(demo_bundle());
     // One slot: a leaked permit would turn the next request into a 429.
     cfg.limits.max_in_flight = 1;
     let (srv, switch) = start_over(cfg, true).await;

@@ -5,7 +5,7 @@
 
 use std::time::Duration;
 
-use sensloc::server::bench::{multipart_body, Client};
+use sensloc::client::{multipart_body, Client};
 use sensloc::server::proto::v1 as pb;
 use sensloc::server::rate_limit::RateLimitConfig;
 use sensloc::server::tls::TlsFiles;
@@ -34,7 +34,7 @@ async fn per_key_rate_limit_gives_429_then_recovers_and_spares_other_keys() {
     let dir = tempfile::tempdir().unwrap();
     let keys = dir.path().join("keys");
     std::fs::write(&keys, format!("alice {ALICE}\nbob {BOB}\n")).unwrap();
-    let mut cfg = ServerConfig::ephemeral(maps_dir());
+    let mut cfg = common::server_config(maps_dir());
     cfg.api_keys = server::auth::ApiKeys::from_file(&keys).unwrap();
     // Slow enough that a loaded machine cannot refill a token between the calls below.
     cfg.rate_limit = RateLimitConfig { per_s: 0.2, burst: 3, max_clients: 100, per_address: false };
@@ -92,7 +92,7 @@ async fn per_key_rate_limit_gives_429_then_recovers_and_spares_other_keys() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn without_keys_an_explicit_rate_limits_each_address() {
-    let mut cfg = ServerConfig::ephemeral(maps_dir());
+    let mut cfg = common::server_config(maps_dir());
     cfg.rate_limit = RateLimitConfig { per_s: 0.2, burst: 2, max_clients: 100, per_address: true };
     let srv = start_with(cfg).await;
     let c = Client::connect(srv.http_addr, srv.grpc_addr).await.unwrap();
@@ -141,7 +141,7 @@ async fn tls_listener_serves_https_and_grpc_and_refuses_bad_files() {
         (TlsFiles { cert: files.cert.clone(), key: other.key.clone() }, "does not match the certificate"),
     ];
     for (tls, needle) in bad {
-        let mut cfg = ServerConfig::ephemeral(maps_dir());
+        let mut cfg = common::server_config(maps_dir());
         cfg.tls = Some(tls);
         let err = match server::start(cfg, Box::new(|| anyhow::bail!("the loader must not run"))).await {
             Ok(_) => panic!("started with bad TLS files ({needle})"),
@@ -150,7 +150,7 @@ async fn tls_listener_serves_https_and_grpc_and_refuses_bad_files() {
         assert!(err.contains(needle), "{err:?} lacks {needle:?}");
     }
 
-    let mut cfg = ServerConfig::ephemeral(maps_dir());
+    let mut cfg = common::server_config(maps_dir());
     cfg.tls = Some(files);
     let srv = start_with(cfg).await;
     let https = reqwest::Client::builder()
@@ -215,7 +215,7 @@ async fn cors_is_off_by_default_and_exact_when_configured() {
     const APP: &str = "https://app.example.com";
     const EVIL: &str = "https://evil.example.com";
     // Off: no CORS header on a preflight or on a cross-origin GET.
-    let srv = start_with(ServerConfig::ephemeral(maps_dir())).await;
+    let srv = start_with(common::server_config(maps_dir())).await;
     let c = Client::connect(srv.http_addr, srv.grpc_addr).await.unwrap();
     let r = preflight(&c, APP).await;
     assert!(r.headers().get("access-control-allow-origin").is_none(), "CORS header with CORS off: {:?}", r.headers());
@@ -225,7 +225,7 @@ async fn cors_is_off_by_default_and_exact_when_configured() {
     srv.shutdown().await;
 
     // On for APP only.
-    let mut cfg = ServerConfig::ephemeral(maps_dir());
+    let mut cfg = common::server_config(maps_dir());
     cfg.cors_allowed_origins = vec![server::cors::parse_origin(APP).unwrap()];
     let srv = start_with(cfg).await;
     let c = Client::connect(srv.http_addr, srv.grpc_addr).await.unwrap();

@@ -11,7 +11,7 @@ use std::process::{Command, Stdio};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use sensloc::server::bench::{json_body, multipart_body, multipart_parts, Answer, Client, DemoQuery, MULTIPART_BOUNDARY};
+use sensloc::client::{json_body, multipart_body, multipart_parts, Answer, Client, DemoQuery, MULTIPART_BOUNDARY};
 use sensloc::server::proto::v1 as pb;
 use sensloc::server::{self, convert, RunningServer, ServerConfig};
 
@@ -19,7 +19,7 @@ mod common;
 use common::{engine, maps_dir, queries, root, serve_command, start_with, MP};
 
 async fn start() -> (RunningServer, Client) {
-    let srv = start_with(ServerConfig::ephemeral(maps_dir())).await;
+    let srv = start_with(common::server_config(maps_dir())).await;
     let client = Client::connect(srv.http_addr, srv.grpc_addr).await.unwrap();
     (srv, client)
 }
@@ -228,7 +228,7 @@ async fn auth_on_and_off() {
     let dir = tempfile::tempdir().unwrap();
     let keys = dir.path().join("keys");
     std::fs::write(&keys, "# test keys\nalice alice-key-0123456789\nbob-key-0123456789abc\n").unwrap();
-    let mut cfg = ServerConfig::ephemeral(maps_dir());
+    let mut cfg = common::server_config(maps_dir());
     cfg.api_keys = server::auth::ApiKeys::from_file(&keys).unwrap();
     let srv = start_with(cfg).await;
     let c = Client::connect(srv.http_addr, srv.grpc_addr).await.unwrap();
@@ -290,7 +290,7 @@ async fn readyz_before_and_after_warm_up() {
         gate.recv_timeout(Duration::from_secs(60)).ok();
         Ok(e)
     });
-    let srv = server::start(ServerConfig::ephemeral(maps_dir()), loader).await.unwrap();
+    let srv = server::start(common::server_config(maps_dir()), loader).await.unwrap();
     let c = Client::connect(srv.http_addr, srv.grpc_addr).await.unwrap();
     let (s, v) = get(&c, "/readyz").await;
     assert_eq!((s, v["phase"].as_str()), (503, Some("loading_maps")), "{v}");
@@ -498,7 +498,7 @@ async fn grpc_with_raw_timeout(addr: std::net::SocketAddr, req: pb::LocalizeRequ
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn body_over_the_limit_is_413() {
-    let mut cfg = ServerConfig::ephemeral(maps_dir());
+    let mut cfg = common::server_config(maps_dir());
     let max_image = queries().iter().map(|q| q.image.len()).max().unwrap();
     cfg.limits.max_body_bytes = max_image * 2;
     let srv = start_with(cfg).await;
@@ -635,7 +635,7 @@ async fn sigterm_drains_in_flight_requests_and_exits_0() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_full_queue_answers_429_with_retry_after_at_once() {
-    let mut cfg = ServerConfig::ephemeral(maps_dir());
+    let mut cfg = common::server_config(maps_dir());
     cfg.limits.max_in_flight = 1;
     let srv = start_with(cfg).await;
     let c = Arc::new(Client::connect(srv.http_addr, srv.grpc_addr).await.unwrap());

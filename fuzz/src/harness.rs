@@ -136,7 +136,9 @@ pub fn metadata_json(data: &[u8]) {
         Ok(meta) => validate_metadata(&meta, 1024, 768),
         Err(e) => assert_not_internal(&ApiError::from(e), "from_json_bytes"),
     }
-    let _ = sensor::parse_and_validate(data, limits.max_metadata_bytes);
+    if let Ok(meta) = sensor::RequestMetadata::from_json_bytes(data, limits.max_metadata_bytes) {
+        let _ = sensor::validate(&meta);
+    }
     match convert::json_body(data, limits.max_metadata_bytes) {
         Ok((image, meta)) => {
             let _ = image_check::check_image(&image, CHECK_MAX_PIXELS);

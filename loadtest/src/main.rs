@@ -13,7 +13,7 @@ fn main() -> anyhow::Result<()> {
     let workload = Workload::from_queries_file(&args.queries, args.limit_queries)?;
     if let Some(path) = &args.write_body {
         std::fs::write(path, &workload.multipart[0])?;
-        println!("multipart/form-data; boundary={}", sensloc::server::bench::MULTIPART_BOUNDARY);
+        println!("multipart/form-data; boundary={}", sensloc::client::MULTIPART_BOUNDARY);
         return Ok(());
     }
     let plan = args.plan()?;

@@ -90,9 +90,8 @@ async fn twice_capacity_is_shed_with_fast_429s_and_recovers() {
         let m = maps.clone();
         tokio::task::spawn_blocking(move || server::engine::localizer_engine(&m)).await.unwrap().expect("demo map + XFeat")
     };
-    // The production admission limit (`ephemeral` keeps a generous one for other tests).
-    let mut cfg = ServerConfig::ephemeral(&maps);
-    cfg.limits.max_in_flight = server::config::default_max_in_flight();
+    // The production admission limit.
+    let cfg = ServerConfig::loopback(&maps);
     let srv = server::start(cfg, Box::new(move || Ok(engine))).await.expect("server start");
     srv.wait_ready(Duration::from_secs(60)).await.expect("ready");
     let workload = Workload::from_queries_file(&maps.join("queries/queries.jsonl"), None).expect("demo queries");
@@ -132,8 +131,8 @@ async fn twice_capacity_is_shed_with_fast_429s_and_recovers() {
     let good = base_p50 * 1.5 + 20.0;
     let mut in_a_row = 0;
     let mut recovered_at = None;
-    let client = Arc::new(sensloc::server::bench::Client::connect(srv.http_addr, srv.grpc_addr).await.unwrap());
-    let q = sensloc::server::bench::load_queries(&maps.join("queries/queries.jsonl")).unwrap();
+    let client = Arc::new(sensloc::client::Client::connect(srv.http_addr, srv.grpc_addr).await.unwrap());
+    let q = sensloc::client::load_queries(&maps.join("queries/queries.jsonl")).unwrap();
     let mut i = 0;
     while Instant::now() < load_end + Duration::from_secs_f64(RECOVERY_S) {
         let t = Instant::now();

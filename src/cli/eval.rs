@@ -7,8 +7,9 @@ use std::time::Instant;
 
 use crate::cli::localize::AblationArgs;
 use crate::eval::degrade::Degradation;
-use crate::eval::{ablate, metrics::percentile, plot, read_queries, report, retrieval, run, EvalOptions, EvalReport};
+use crate::eval::{ablate, plot, read_queries, report, retrieval, run, EvalOptions, EvalReport};
 use crate::localizer::{Localizer, LocalizerConfig};
+use crate::stats::percentile;
 
 #[derive(clap::Args)]
 pub struct EvalArgs {
@@ -58,7 +59,7 @@ pub struct EvalArgs {
 
 pub fn run(a: EvalArgs) -> anyhow::Result<()> {
     let queries = a.queries.clone().unwrap_or_else(|| a.map.join("queries/queries.jsonl"));
-    let o = EvalOptions { ablation: a.ablation.clone(), degrade: a.degrade.clone(), seed: a.seed, strict: a.strict, progress: true };
+    let o = EvalOptions { ablation: a.ablation.ablation(), degrade: a.degrade.clone(), seed: a.seed, strict: a.strict, progress: true };
     if let Some(dir) = &a.export_degraded {
         let (qs, bad) = read_queries(&queries)?;
         for b in &bad {

@@ -1,7 +1,6 @@
 //! Command-line front ends, one file per subcommand group.
 
 pub mod bench;
-pub mod calibrate;
 pub mod eval;
 pub mod healthcheck;
 pub mod localize;

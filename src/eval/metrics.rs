@@ -4,6 +4,7 @@
 
 use std::collections::BTreeMap;
 
+use crate::stats::percentile;
 use serde::{Deserialize, Serialize};
 
 /// The paper's thresholds (translation m, rotation deg) and their JSON keys. Inclusive:
@@ -134,18 +135,6 @@ pub fn summarize(queries: &[&QueryOutcome]) -> ConditionSummary {
     }
 }
 
-pub fn median(v: Vec<f64>) -> Option<f64> {
-    (!v.is_empty()).then(|| percentile(&v, 0.5))
-}
-
-/// Linear-interpolated percentile (`p` in [0, 1]) of the finite values; 0 for none.
-pub fn percentile(v: &[f64], p: f64) -> f64 {
-    let mut s: Vec<f64> = v.iter().copied().filter(|x| x.is_finite()).collect();
-    if s.is_empty() {
-        return 0.0;
-    }
-    s.sort_by(f64::total_cmp);
-    let x = (s.len() - 1) as f64 * p.clamp(0.0, 1.0);
-    let (lo, hi) = (x.floor() as usize, x.ceil() as usize);
-    s[lo] + (s[hi] - s[lo]) * (x - lo as f64)
+fn median(v: Vec<f64>) -> Option<f64> {
+    (!v.is_empty()).then(|| crate::stats::median(&v))
 }

@@ -1,8 +1,10 @@
 //! Evaluation on `queries.jsonl` files: parsing, the harness, recall and the paper's tables,
-//! retrieval R@k/P@k, the ablation grid, CDF plots and a low-light degradation.
+//! retrieval R@k/P@k, ablations and the ground-truth retrieval oracle, CDF plots and a low-light
+//! degradation.
 
 pub mod ablate;
 pub mod degrade;
+pub mod demo;
 pub mod metrics;
 pub mod plot;
 pub mod queries;

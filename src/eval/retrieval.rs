@@ -10,6 +10,7 @@ use nalgebra::Vector3;
 use crate::localizer::{Localizer, Observed};
 use crate::pose::CamFromWorld;
 
+use super::ablate::Ablation;
 use super::queries::Query;
 use super::run::{prepare, EvalOptions};
 
@@ -25,7 +26,7 @@ pub fn optical_axis(p: &CamFromWorld) -> Vector3<f64> {
 
 /// Whether a reference (centre, axis) is a true match for the query pose.
 pub fn is_positive(query: &CamFromWorld, centre: &Vector3<f64>, axis: &Vector3<f64>) -> bool {
-    (centre - query.centre()).norm() <= MAX_DIST_M && crate::sensor::prior::angle_between_deg(&optical_axis(query), axis) <= MAX_ANGLE_DEG
+    (centre - query.centre()).norm() <= MAX_DIST_M && crate::pose::rotation::angle_between_deg(&optical_axis(query), axis) <= MAX_ANGLE_DEG
 }
 
 /// Per query, the ranked list's positives (true / false in rank order).
@@ -56,13 +57,13 @@ pub fn evaluate_retrieval(loc: &Localizer, queries: &[Query], o: &EvalOptions) -
     let k = *RECALL_KS.iter().max().unwrap_or(&20);
     for q in queries.iter().filter(|q| q.gt.is_some()) {
         for d in o.degradations() {
-            let mut p = prepare(q, d, o).map_err(|e| anyhow::anyhow!("line {}: {e}", q.line))?;
-            p.opts.top_k = Some(k);
+            let p = prepare(q, d, o).map_err(|e| anyhow::anyhow!("line {}: {e}", q.line))?;
             let Some(gt) = p.gt else { continue };
-            let list = match loc.observe(&p.image, &p.meta, &p.opts)? {
+            let ablation = Ablation { topk: Some(k), ..o.ablation.clone() };
+            let list = match loc.observe(&p.image, crate::sensor::validate(&p.meta)?, &ablation.options())? {
                 Observed::NoCoverage(..) => Vec::new(),
                 Observed::Ready(obs) => {
-                    let (_, info) = loc.retrieve(&obs, &p.opts);
+                    let (_, info) = loc.retrieve(&obs, &ablation.options_for(loc, &obs, Some(&gt)));
                     let map = obs.map();
                     info.reference_ids
                         .iter()

@@ -4,18 +4,18 @@
 
 use std::path::Path;
 
-use crate::cli::localize::AblationArgs;
-use crate::localizer::{LocalizeResult, Localizer, QueryOptions, Status};
+use crate::localizer::{LocalizeResult, Localizer, Status};
 use crate::pose::CamFromWorld;
 use crate::sensor::RequestMetadata;
 
+use super::ablate::Ablation;
 use super::degrade::{degrade_bytes, Degradation};
 use super::metrics::{EvalReport, LineError, QueryOutcome, LOCALIZED, NOT_LOCALIZED};
 use super::queries::{pose_error, read_queries, Query};
 
 #[derive(Clone, Default)]
 pub struct EvalOptions {
-    pub ablation: AblationArgs,
+    pub ablation: Ablation,
     /// Each query runs once per entry; empty = as is.
     pub degrade: Vec<Degradation>,
     /// Seed of the degradation noise.
@@ -52,18 +52,16 @@ pub struct Prepared {
     pub condition: String,
     pub gt: Option<CamFromWorld>,
     pub image: Vec<u8>,
+    /// The request with the ablation's sensors dropped.
     pub meta: RequestMetadata,
-    pub opts: QueryOptions,
 }
 
 /// Reads the image, degrades it and applies the ablation; the error names the problem.
 pub fn prepare(q: &Query, how: Degradation, o: &EvalOptions) -> Result<Prepared, String> {
     let raw = std::fs::read(&q.image_path).map_err(|e| format!("reading image {}: {e}", q.image_path.display()))?;
     let image = degrade_bytes(&raw, how, o.seed, &q.record.id)?;
-    let mut meta = q.record.request.clone();
-    let mut opts = o.ablation.apply(&mut meta).map_err(|e| format!("ablation: {e}"))?;
-    opts.gt_cam_from_world = q.gt;
-    Ok(Prepared { line: q.line, id: q.record.id.clone(), condition: how.label(&q.record.condition), gt: q.gt, image, meta, opts })
+    let meta = o.ablation.request(&q.record.request).map_err(|e| format!("ablation: {e}"))?;
+    Ok(Prepared { line: q.line, id: q.record.id.clone(), condition: how.label(&q.record.condition), gt: q.gt, image, meta })
 }
 
 /// The localizer's result, scored.
@@ -105,7 +103,7 @@ pub fn evaluate(loc: &Localizer, queries_path: &Path, o: &EvalOptions) -> anyhow
         for &d in &how {
             let run = prepare(q, d, o).and_then(|p| {
                 let t = std::time::Instant::now();
-                let r = loc.localize_with(&p.image, &p.meta, &p.opts);
+                let r = o.ablation.localize(loc, &p.image, &p.meta, p.gt.as_ref());
                 localize_ms += t.elapsed().as_secs_f64() * 1e3;
                 r.map(|r| (p, r)).map_err(|e| e.to_string())
             });

@@ -44,35 +44,6 @@ impl DenseFeatures {
         [(col * CELL + CELL / 2) as f64 * self.scale_x, (row * CELL + CELL / 2) as f64 * self.scale_y]
     }
 
-    /// The most likely keypoint pixel inside cell (row, col) (argmax of the heatmap over its 8x8
-    /// pixels, parabola-refined to sub-pixel within the cell), in original-image pixels, with its
-    /// probability. This is the fine position of a coarse cell match.
-    pub fn cell_peak(&self, row: usize, col: usize) -> ([f64; 2], f32) {
-        let (w, h) = self.net_size();
-        if row >= self.cells_h || col >= self.cells_w || self.heatmap.len() != w * h {
-            return (self.cell_center(row.min(self.cells_h.saturating_sub(1)), col.min(self.cells_w.saturating_sub(1))), 0.0);
-        }
-        let (y0, x0) = (row * CELL, col * CELL);
-        let mut best = (y0, x0, f32::NEG_INFINITY);
-        for y in y0..y0 + CELL {
-            for x in x0..x0 + CELL {
-                let v = self.heatmap[y * w + x];
-                if v > best.2 {
-                    best = (y, x, v);
-                }
-            }
-        }
-        let (by, bx, p) = best;
-        let at = |y: usize, x: usize| self.heatmap[y * w + x] as f64;
-        let vertex = |m: f64, c: f64, q: f64| {
-            let curv = m - 2.0 * c + q;
-            if curv < -1e-12 { (0.5 * (m - q) / curv).clamp(-0.5, 0.5) } else { 0.0 }
-        };
-        let dx = if bx > x0 && bx + 1 < x0 + CELL { vertex(at(by, bx - 1), p as f64, at(by, bx + 1)) } else { 0.0 };
-        let dy = if by > y0 && by + 1 < y0 + CELL { vertex(at(by - 1, bx), p as f64, at(by + 1, bx)) } else { 0.0 };
-        ([(bx as f64 + 0.5 + dx) * self.scale_x, (by as f64 + 0.5 + dy) * self.scale_y], p)
-    }
-
     /// Original-image point → continuous cell coordinates (u = column, v = row).
     pub fn to_cell(&self, p: [f64; 2]) -> [f64; 2] {
         [p[0] / self.scale_x / CELL as f64 - 0.5, p[1] / self.scale_y / CELL as f64 - 0.5]
@@ -176,20 +147,6 @@ mod tests {
         let h = 1.0 / 2f32.sqrt();
         assert!((s[0] - h).abs() < 1e-6 && (s[1] - h).abs() < 1e-6);
         assert!((s.iter().map(|x| x * x).sum::<f32>() - 1.0).abs() < 1e-5);
-    }
-
-    #[test]
-    fn cell_peak_finds_the_argmax_pixel() {
-        let mut f = toy();
-        // Cell (1, 2) spans net pixels x 16..24, y 8..16; peak at (x 19, y 12), symmetric.
-        let w = 24;
-        f.heatmap[12 * w + 19] = 0.9;
-        f.heatmap[12 * w + 18] = 0.5;
-        f.heatmap[12 * w + 20] = 0.5;
-        let (xy, p) = f.cell_peak(1, 2);
-        assert_eq!(p, 0.9);
-        assert!((xy[0] - 19.5 * 2.0).abs() < 1e-9 && (xy[1] - 12.5 * 2.0).abs() < 1e-9, "{xy:?}");
-        assert_eq!(f.cell_peak(9, 9).1, 0.0, "out of range is harmless");
     }
 
     #[test]

@@ -4,20 +4,21 @@ use std::path::PathBuf;
 /// Why an image was refused before it reached the network.
 #[derive(Debug, thiserror::Error)]
 pub enum ImageError {
-    #[error("image is empty (0 bytes)")]
+    #[error("the image is empty (0 bytes)")]
     Empty,
-    #[error("not a JPEG or PNG image (unrecognised header); allowed formats: JPEG, PNG")]
+    #[error("not a JPEG or PNG file (unrecognised signature)")]
     UnknownFormat,
-    #[error("unsupported image format {0}; allowed formats: JPEG, PNG")]
+    #[error("{0} images are not supported")]
     UnsupportedFormat(String),
-    #[error("image header is unreadable: {0}")]
-    BadHeader(String),
-    #[error("image is {width}x{height} = {pixels} pixels, over the limit of {max_pixels} pixels")]
+    /// The container's structure is broken: truncated, corrupt, or without a size header.
+    #[error("{0}")]
+    Malformed(String),
+    #[error("{width}x{height} has no pixels")]
+    NoPixels { width: u32, height: u32 },
+    #[error("image is {width}x{height} = {:.1} MP; at most {:.1} MP are allowed", *pixels as f64 / 1e6, *max_pixels as f64 / 1e6)]
     TooManyPixels { width: u32, height: u32, pixels: u64, max_pixels: u64 },
     #[error("image is {width}x{height}; both sides must be at least {min_side} pixels")]
     TooSmall { width: u32, height: u32, min_side: u32 },
-    #[error("JPEG data is truncated (no end-of-image marker after the scan data)")]
-    TruncatedJpeg,
     #[error("image data is corrupt or truncated: {0}")]
     Decode(String),
 }

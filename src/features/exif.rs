@@ -23,6 +23,19 @@ pub struct ExifGps {
     pub img_direction_magnetic: bool,
 }
 
+impl ExifGps {
+    /// The fix's position, if its coordinates are a valid WGS84 position (altitude 0 when absent).
+    pub fn position(&self) -> Option<crate::geodesy::Geodetic> {
+        crate::geodesy::Geodetic::new(self.latitude_deg, self.longitude_deg, self.altitude_m.unwrap_or(0.0)).ok()
+    }
+
+    /// The fix's stated 1σ horizontal accuracy: GPSHPositioningError, else the DOP read as
+    /// metres (OpenSfM's convention; phones write ~5–10).
+    pub fn horizontal_accuracy_m(&self) -> Option<f64> {
+        self.horizontal_error_m.or(self.dop).filter(|v| v.is_finite() && *v > 0.0)
+    }
+}
+
 /// Pixels per millimetre on the focal plane, in the STORED image axes.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
 pub struct FocalPlaneResolution {

@@ -19,11 +19,10 @@
 //! `cargo test --release --features cuda --test features_cuda -- --nocapture`.
 
 
-pub mod bench;
 pub mod dense;
 pub mod error;
 pub mod exif;
-pub mod keypoints;
+pub mod image_check;
 pub mod preprocess;
 pub mod queue;
 
@@ -33,8 +32,8 @@ pub mod xfeat;
 
 pub use self::dense::{DenseFeatures, DESC_DIM};
 pub use self::error::{FeatureError, ImageError};
+pub use self::image_check::{check_image, ImageHeader, ALLOWED_IMAGES};
 pub use self::exif::{ExifGps, ExifInfo, FocalSource};
-pub use self::keypoints::{detect_keypoints, Keypoint, KeypointConfig};
 pub use self::preprocess::{decode_image, preprocess, ImageLimits, NetInput, UprightImage, DEFAULT_LONG_SIDE};
 pub use self::queue::{BatchInfo, Extracted, FeatureQueue, QueueConfig, QueueObserver, Ticket};
 

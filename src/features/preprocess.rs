@@ -10,6 +10,7 @@ use image::metadata::Orientation;
 use image::{DynamicImage, ImageFormat, ImageReader, RgbImage};
 
 use super::error::{FeatureError, ImageError};
+use super::image_check::{check_image, ImageHeader};
 use super::exif::ExifInfo;
 
 pub const DEFAULT_LONG_SIDE: u32 = 640;
@@ -47,28 +48,13 @@ impl UprightImage {
     }
 }
 
-/// Decodes a JPEG or PNG: header check (size limits) → decode → RGB8 (16-bit, grayscale and
+/// Decodes a JPEG or PNG: [`check_image`] (format, size limits, a complete container) → decode → RGB8 (16-bit, grayscale and
 /// alpha are converted) → EXIF orientation. A garbage orientation value is ignored with a warning.
 pub fn decode_image(bytes: &[u8], limits: &ImageLimits) -> Result<UprightImage, ImageError> {
-    if bytes.is_empty() {
-        return Err(ImageError::Empty);
-    }
-    let format = image::guess_format(bytes).map_err(|_| ImageError::UnknownFormat)?;
-    if !matches!(format, ImageFormat::Jpeg | ImageFormat::Png) {
-        return Err(ImageError::UnsupportedFormat(format!("{format:?}")));
-    }
-    let (width, height) = ImageReader::with_format(Cursor::new(bytes), format)
-        .into_dimensions()
-        .map_err(|e| ImageError::BadHeader(e.to_string()))?;
+    let ImageHeader { format, width, height } = check_image(bytes, limits.max_pixels)?;
     let pixels = width as u64 * height as u64;
-    if pixels > limits.max_pixels {
-        return Err(ImageError::TooManyPixels { width, height, pixels, max_pixels: limits.max_pixels });
-    }
     if width < limits.min_side || height < limits.min_side {
         return Err(ImageError::TooSmall { width, height, min_side: limits.min_side });
-    }
-    if format == ImageFormat::Jpeg && !jpeg_has_eoi(bytes) {
-        return Err(ImageError::TruncatedJpeg);
     }
     let mut reader = ImageReader::with_format(Cursor::new(bytes), format);
     let mut lim = image::Limits::default();
@@ -88,27 +74,6 @@ pub fn decode_image(bytes: &[u8], limits: &ImageLimits) -> Result<UprightImage, 
     }
     let rgb = img.into_rgb8();
     Ok(UprightImage { width: rgb.width(), height: rgb.height(), rgb, exif })
-}
-
-/// A JPEG's entropy-coded data ends with EOI (FF D9). Decoders fill a cut-off scan with grey
-/// instead of failing, so a missing EOI after the first scan is how a truncated upload is
-/// recognised. The marker segments before the scan are walked (not searched) because an EXIF
-/// thumbnail inside APP1 carries its own EOI. Inside scan data FF is always stuffed (FF 00),
-/// so FF D9 there can only be the real marker.
-fn jpeg_has_eoi(bytes: &[u8]) -> bool {
-    let mut i = 2;
-    while i + 4 <= bytes.len() {
-        if bytes[i] != 0xFF {
-            return false;
-        }
-        match bytes[i + 1] {
-            0xFF => i += 1, // fill byte
-            0xD8 | 0x01 | 0xD0..=0xD7 => i += 2,
-            0xDA => return bytes[i..].windows(2).any(|w| w == [0xFF, 0xD9]),
-            _ => i += 2 + u16::from_be_bytes([bytes[i + 2], bytes[i + 3]]) as usize,
-        }
-    }
-    false
 }
 
 /// Network input: RGB in [0, 1], CHW.
@@ -305,15 +270,5 @@ mod tests {
     fn empty_upright_image_does_not_panic() {
         let x = preprocess(&UprightImage::from_rgb(RgbImage::new(0, 0)), 640);
         assert_eq!(x.chw.len(), 3 * x.width as usize * x.height as usize);
-    }
-
-    #[test]
-    fn eoi_detection() {
-        // SOI, APP1 (len 6) holding a thumbnail's EOI, SOS (len 2), scan data, then EOI or not.
-        let head = [0xFF, 0xD8, 0xFF, 0xE1, 0, 6, 0xFF, 0xD9, 0, 0, 0xFF, 0xDA, 0, 2, 7, 0xFF, 0x00, 9];
-        let mut full = head.to_vec();
-        full.extend_from_slice(&[0xFF, 0xD9]);
-        assert!(jpeg_has_eoi(&full));
-        assert!(!jpeg_has_eoi(&head), "the thumbnail's EOI does not count");
     }
 }

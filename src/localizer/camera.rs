@@ -4,19 +4,19 @@
 use super::LocalizeError;
 use crate::features::UprightImage;
 use crate::pose::{Camera, CameraModel};
-use crate::sensor::{check_camera_size, validate::ValidCamera};
+use crate::sensor::check_camera_size;
 
 /// The query's camera for the upright image `img`.
-pub fn query_camera(requested: Option<&ValidCamera>, img: &UprightImage) -> Result<Camera, LocalizeError> {
+pub fn query_camera(requested: Option<&Camera>, img: &UprightImage) -> Result<Camera, LocalizeError> {
     let (w, h) = (img.width, img.height);
     let camera = match requested {
         Some(c) => {
-            let swapped = check_camera_size(c, w, h).map_err(validation)?;
+            let swapped = check_camera_size(c, w, h)?;
+            // `sensor::validate` checked the model, size and parameters already.
             if swapped {
                 swap_axes(c, w, h)?
             } else {
-                Camera::new(c.model, c.width, c.height, c.params.clone())
-                    .map_err(|e| LocalizeError::validation("camera.params", e.to_string(), "the model's parameters in COLMAP order"))?
+                c.clone()
             }
         }
         None => {
@@ -38,7 +38,7 @@ pub fn query_camera(requested: Option<&ValidCamera>, img: &UprightImage) -> Resu
 /// is unknown here, so only cameras whose principal point is the image centre (within 1 px) and
 /// whose distortion is radially symmetric are turned: for them both directions give the same
 /// intrinsics. Anything else is refused rather than guessed.
-fn swap_axes(c: &ValidCamera, w: u32, h: u32) -> Result<Camera, LocalizeError> {
+fn swap_axes(c: &Camera, w: u32, h: u32) -> Result<Camera, LocalizeError> {
     let p = &c.params;
     let centred = |cx: f64, cy: f64| (cx - c.width as f64 / 2.0).abs() <= 1.0 && (cy - c.height as f64 / 2.0).abs() <= 1.0;
     let (cx_new, cy_new) = (w as f64 / 2.0, h as f64 / 2.0);
@@ -62,8 +62,4 @@ fn swap_axes(c: &ValidCamera, w: u32, h: u32) -> Result<Camera, LocalizeError> {
         }
     };
     Camera::new(c.model, w, h, params).map_err(|e| LocalizeError::validation("camera.params", e.to_string(), "valid parameters"))
-}
-
-pub(crate) fn validation(e: crate::sensor::ValidationError) -> LocalizeError {
-    LocalizeError::Validation { field: e.field, problem: e.problem, allowed: e.allowed }
 }

@@ -21,6 +21,12 @@ pub enum LocalizeError {
     Internal(String),
 }
 
+impl From<crate::sensor::ValidationError> for LocalizeError {
+    fn from(e: crate::sensor::ValidationError) -> Self {
+        Self::Validation { field: e.field, problem: e.problem, allowed: e.allowed }
+    }
+}
+
 impl LocalizeError {
     pub fn validation(field: impl Into<String>, problem: impl Into<String>, allowed: impl Into<String>) -> Self {
         Self::Validation { field: field.into(), problem: problem.into(), allowed: allowed.into() }

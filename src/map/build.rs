@@ -20,12 +20,13 @@ use nalgebra::{UnitQuaternion, Vector3};
 use serde::Serialize;
 use sha2::{Digest, Sha256};
 
-use super::bundle::{BundleError, MapCamera, MapContents, MapImage, DESCRIPTOR_DIM};
+use super::bundle::{BundleError, MapContents, MapImage, DESCRIPTOR_DIM};
 use super::colmap::{ColmapError, Reconstruction};
 use super::georef::{self, AlignReport, GeorefError};
 use super::vlad;
 use crate::features::{self, DenseFeatures, FeatureError, FeatureQueue, ImageLimits, QueueConfig, RuntimeConfig, XFeat};
 use crate::geodesy::Geodetic;
+use crate::pose::Camera;
 
 const D: usize = DESCRIPTOR_DIM;
 
@@ -274,11 +275,11 @@ pub fn build_map(cfg: &BuildConfig) -> Result<BuildSummary, BuildError> {
     imgs.sort_by(|a, b| a.name.cmp(&b.name));
     let point_index: BTreeMap<u64, u32> = rec.points.keys().enumerate().map(|(i, &id)| (id, i as u32)).collect();
     let cam_index: BTreeMap<u32, usize> = rec.cameras.keys().enumerate().map(|(i, &id)| (id, i)).collect();
-    let cameras: Vec<MapCamera> = rec
+    let cameras: Vec<Camera> = rec
         .cameras
         .values()
         .map(|c| {
-            Ok(MapCamera {
+            Ok(Camera {
                 model: c.model,
                 width: u32::try_from(c.width).map_err(|_| BuildError::Invalid(format!("camera {} width", c.id)))?,
                 height: u32::try_from(c.height).map_err(|_| BuildError::Invalid(format!("camera {} height", c.id)))?,
@@ -479,7 +480,7 @@ pub fn build_map(cfg: &BuildConfig) -> Result<BuildSummary, BuildError> {
 }
 
 /// Decode → check size → preprocess → queue → sample at the observations.
-fn extract_one(cfg: &BuildConfig, queue: &FeatureQueue, index: usize, name: &str, cam: &MapCamera, obs: &[Obs]) -> Result<Extracted, BuildError> {
+fn extract_one(cfg: &BuildConfig, queue: &FeatureQueue, index: usize, name: &str, cam: &obs: &[Obs]) -> Result<Extracted, BuildError> {
     let path = cfg.images_dir.join(name);
     let bytes = std::fs::read(&path).map_err(|source| BuildError::Io { path: path.clone(), source })?;
     let img = features::decode_image(&bytes, &ImageLimits::default()).map_err(|e| BuildError::Image { path: path.clone(), what: e.to_string() })?;

@@ -25,7 +25,7 @@ use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
 use crate::geodesy::{EnuFrame, Geodetic};
-use crate::pose::camera::CameraModel;
+use crate::pose::camera::{Camera, CameraModel};
 
 pub const FORMAT_NAME: &str = "sensloc-map";
 /// Bumped on any incompatible change; loaders refuse versions newer than theirs.
@@ -86,15 +86,6 @@ pub enum BundleError {
 
 type Result<T> = std::result::Result<T, BundleError>;
 
-/// A camera's intrinsics, COLMAP model and parameter order, in upright-image pixels.
-#[derive(Debug, Clone, PartialEq)]
-pub struct MapCamera {
-    pub model: CameraModel,
-    pub width: u32,
-    pub height: u32,
-    pub params: Vec<f64>,
-}
-
 /// A reference image as stored in the map frame.
 #[derive(Debug, Clone, PartialEq)]
 pub struct MapImage {
@@ -127,7 +118,7 @@ pub struct MapContents {
     pub map_id: String,
     pub name: String,
     pub origin: Geodetic,
-    pub cameras: Vec<MapCamera>,
+    pub cameras: Vec<Camera>,
     pub images: Vec<MapImage>,
     /// CSR image → point indices: points of image i are `point_ids[offsets[i]..offsets[i+1]]`.
     pub image_point_offsets: Vec<u64>,
@@ -455,7 +446,7 @@ impl BundlePaths {
 /// What the checks derive from the files: owned cameras and images, and byte ranges of the
 /// validated arrays within their files.
 struct Checked {
-    cameras: Vec<MapCamera>,
+    cameras: Vec<Camera>,
     images: Vec<MapImage>,
     offsets: Range<usize>,
     point_ids: Range<usize>,
@@ -508,7 +499,7 @@ fn check_arrays(m: &Manifest, paths: &BundlePaths, names_bytes: &[u8], images_mm
         if w == 0 || h == 0 || !pr.iter().all(|v| v.is_finite()) {
             return Err(invalid(format!("camera {i}: size {w}x{h} or parameters {pr:?} invalid")));
         }
-        cameras.push(MapCamera { model, width: w, height: h, params: pr.to_vec() });
+        cameras.push(Camera { model, width: w, height: h, params: pr.to_vec() });
     }
 
     let (icam, qs, ts, cs, axs) = (cast::<u32>(&b[r_icam]), cast::<[f64; 4]>(&b[r_q]), cast::<[f64; 3]>(&b[r_t]), cast::<[f64; 3]>(&b[r_c]), cast::<[f64; 3]>(&b[r_a]));
@@ -632,13 +623,13 @@ impl Map {
     pub fn enu_frame(&self) -> &EnuFrame {
         &self.frame
     }
-    pub fn cameras(&self) -> &[MapCamera] {
+    pub fn cameras(&self) -> &[Camera] {
         &self.arrays.cameras
     }
     pub fn images(&self) -> &[MapImage] {
         &self.arrays.images
     }
-    pub fn camera_of(&self, image: usize) -> &MapCamera {
+    pub fn camera_of(&self, image: usize) -> &Camera {
         &self.arrays.cameras[self.arrays.images[image].camera]
     }
     pub fn num_images(&self) -> usize {
@@ -743,7 +734,7 @@ pub(crate) mod tests {
 
     /// A small, hand-made but complete map.
     pub(crate) fn tiny_contents() -> MapContents {
-        let cam = MapCamera { model: CameraModel::SimpleRadial, width: 640, height: 480, params: vec![500.0, 320.0, 240.0, 0.01] };
+        let cam = Camera { model: CameraModel::SimpleRadial, width: 640, height: 480, params: vec![500.0, 320.0, 240.0, 0.01] };
         let mut images = Vec::new();
         for i in 0..3 {
             let r = UnitQuaternion::from_euler_angles(-std::f64::consts::FRAC_PI_2, 0.0, 0.3 * i as f64);

@@ -193,11 +193,12 @@ pub fn ransac_similarity(src: &[Vector3<f64>], dst: &[Vector3<f64>], up: Option<
     Ok((sim, inl))
 }
 
-/// EXIF GPS of an image file, if any (lat, lon, alt (0 when absent), DOP).
+/// EXIF GPS of an image file, if any: the position (altitude 0 when absent) and its stated
+/// horizontal accuracy ([`crate::features::ExifGps::horizontal_accuracy_m`]).
 pub fn exif_gps(path: &Path) -> Result<Option<(Geodetic, Option<f64>)>, GeorefError> {
     let bytes = std::fs::read(path).map_err(|source| GeorefError::Io { path: path.to_path_buf(), source })?;
     let info = ExifInfo::parse(&bytes);
-    Ok(info.gps.and_then(|g| Geodetic::new(g.latitude_deg, g.longitude_deg, g.altitude_m.unwrap_or(0.0)).ok().map(|p| (p, g.dop))))
+    Ok(info.gps.and_then(|g| g.position().map(|p| (p, g.horizontal_accuracy_m()))))
 }
 
 /// Aligns `rec` to the EXIF GPS of its images (in `images_dir`), in place. The ENU origin is the

@@ -15,4 +15,4 @@ pub mod queries;
 pub mod synth;
 pub mod vlad;
 
-pub use bundle::{LoadOptions, Map, MapCamera, MapImage};
+pub use bundle::{LoadOptions, Map, MapImage};

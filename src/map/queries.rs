@@ -95,8 +95,8 @@ pub fn write_queries(cfg: &QueryConfig) -> Result<Vec<serde_json::Value>, QueryE
             request.insert("map".into(), json!(id));
         }
         request.insert("camera".into(), json!({"model": cam.model.name(), "width": cam.width, "height": cam.height, "params": cam.params}));
-        if let Some((gps, dop)) = georef::exif_gps(&src)? {
-            let acc = dop.filter(|d| d.is_finite() && *d > 0.0).unwrap_or(cfg.default_gps_accuracy_m);
+        if let Some((gps, acc)) = georef::exif_gps(&src)? {
+            let acc = acc.unwrap_or(cfg.default_gps_accuracy_m);
             request.insert("gps".into(), json!({"latitude": gps.latitude, "longitude": gps.longitude, "altitude": gps.altitude, "horizontal_accuracy_m": acc, "vertical_accuracy_m": 1.5 * acc}));
         }
         request.insert("heading".into(), json!({"degrees": heading, "accuracy_deg": cfg.heading_sigma_deg.max(0.1)}));

@@ -8,9 +8,9 @@ use half::f16;
 use nalgebra::{UnitQuaternion, Vector3};
 use rand::{Rng, SeedableRng};
 
-use super::bundle::{MapCamera, MapContents, MapImage, DESCRIPTOR_DIM};
+use super::bundle::{MapContents, MapImage, DESCRIPTOR_DIM};
 use crate::geodesy::Geodetic;
-use crate::pose::camera::CameraModel;
+use crate::pose::camera::{Camera, CameraModel};
 
 #[derive(Debug, Clone)]
 pub struct SynthConfig {
@@ -69,7 +69,7 @@ pub fn generate(cfg: &SynthConfig) -> MapContents {
         map_id: "synthetic".into(),
         name: format!("Synthetic map ({p} points, {n} images)"),
         origin: Geodetic { latitude: 55.7, longitude: 13.2, altitude: 40.0 },
-        cameras: vec![MapCamera { model: CameraModel::SimpleRadial, width: 1024, height: 768, params: vec![740.0, 512.0, 384.0, -0.01] }],
+        cameras: vec![Camera { model: CameraModel::SimpleRadial, width: 1024, height: 768, params: vec![740.0, 512.0, 384.0, -0.01] }],
         images,
         image_point_offsets: offsets,
         image_point_ids: ids,

@@ -1,19 +1,16 @@
 //! `matching`: the direct 2D-3D matcher (SensLoc §3.3). Query coarse XFeat descriptors are
 //! correlated with the sub-map's averaged 3D-point descriptors; dual-softmax, mutual nearest
-//! neighbours and a confidence threshold give cell ↔ point matches, then the keypoint heatmap
-//! refines each matched cell to a sub-pixel position.
+//! neighbours and a confidence threshold give cell ↔ point matches, then each matched cell is
+//! refined to a sub-pixel position ([`Refinement`]).
 
-pub mod bench;
 mod bf16;
 mod int8;
-pub mod calibrate;
 pub mod dual_softmax;
 mod kernels;
 pub mod refine;
 
-pub use calibrate::ConfidenceStats;
 pub use dual_softmax::{match_descriptors, DualSoftmaxParams, Match, MatchResult, PointDescriptors, Product, DESCRIPTOR_DIM};
-pub use refine::{refine_cells, KeypointHeatmap};
+pub use refine::KeypointHeatmap;
 
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum MatchError {
@@ -25,10 +22,9 @@ pub enum MatchError {
     Config(String),
 }
 
-/// Matcher settings. τ and θ must be calibrated on data (`sensloc bench matching` prints the
-/// confidence distribution): with XFeat the dual-softmax is flat, at τ = 0.1 peak probabilities on
-/// the lund data are ≈ 0.005.
+/// Matcher settings; the defaults are the values calibrated for XFeat (README, "Calibration").
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default)]
 pub struct MatcherConfig {
     pub dual_softmax: DualSoftmaxParams,
     /// θ for ordinary captures.
@@ -37,20 +33,43 @@ pub struct MatcherConfig {
     pub low_light_threshold: f32,
     /// Mean Rec.601 luma in [0, 1] below which the image counts as low light.
     pub low_light_brightness: f32,
-    /// Soft-argmax temperature of the fine refinement, on the log-heatmap (see `refine`).
+    /// How a matched cell becomes a pixel.
+    pub refinement: Refinement,
+    /// Soft-argmax temperature of [`Refinement::Heatmap`], on the log-heatmap (see `refine`).
     pub refine_temperature: f32,
 }
+
+/// τ for XFeat. The paper's τ = 0.1 leaves XFeat's dual-softmax so flat that its peak
+/// probability is ≈ 0.008 and the paper's θ = 0.05 keeps no match at all.
+pub const CALIBRATED_TAU: f32 = 0.05;
+/// θ by day: ≈ 200 matches per demo query at 69 % correct.
+pub const CALIBRATED_THETA_DAY: f32 = 0.005;
+/// θ at night: 20 % more matches at a lower precision, as the paper's night threshold does.
+pub const CALIBRATED_THETA_NIGHT: f32 = 0.002;
 
 impl Default for MatcherConfig {
     fn default() -> Self {
         Self {
-            dual_softmax: DualSoftmaxParams::default(),
-            threshold: 0.05,
-            low_light_threshold: 0.005,
+            dual_softmax: DualSoftmaxParams { temperature: CALIBRATED_TAU, ..DualSoftmaxParams::default() },
+            threshold: CALIBRATED_THETA_DAY,
+            low_light_threshold: CALIBRATED_THETA_NIGHT,
             low_light_brightness: 0.15,
+            refinement: Refinement::Descriptor,
             refine_temperature: 0.25,
         }
     }
+}
+
+/// How a matched coarse cell becomes a pixel (README, "Calibration").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Refinement {
+    /// The centre of the 8×8 cell.
+    CellCentre,
+    /// Soft-argmax of XFeat's keypoint heatmap in the cell plus a 1-cell margin.
+    Heatmap,
+    /// Peak of the point descriptor's similarity to the bilinearly sampled dense map, ±1 cell.
+    Descriptor,
 }
 
 impl MatcherConfig {
@@ -83,30 +102,39 @@ pub fn mean_brightness_chw(chw: &[f32]) -> Option<f32> {
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 pub struct Correspondence {
     pub cell: u32,
+    /// Row of the point descriptors given to [`match_and_refine`].
     pub point: u32,
     pub confidence: f32,
     /// Refined keypoint in original-image pixels (distorted; pose undistorts).
     pub xy: [f64; 2],
 }
 
-/// Matching + refinement for one query. `query` is [cells_h·cells_w × 64] row-major, `heatmap`
-/// [cells_h·8 × cells_w·8]; orig px = net px · scale.
+/// Matching + refinement for one query: the dense features against `points` (`n × 64` f32, the
+/// rows that [`PointDescriptors`] packs), θ = `threshold`.
 pub fn match_and_refine(
-    query: &[f32],
-    heatmap: &KeypointHeatmap,
-    scale: [f64; 2],
-    points: &PointDescriptors,
+    features: &crate::features::DenseFeatures,
+    points: &[f32],
     cfg: &MatcherConfig,
     threshold: f32,
-) -> Result<(Vec<Correspondence>, MatchResult), MatchError> {
-    let cells = heatmap.cells_w * heatmap.cells_h;
-    if query.len() != cells * DESCRIPTOR_DIM {
-        return Err(MatchError::Shape(format!("{} query values for {} cells × {DESCRIPTOR_DIM}", query.len(), cells)));
-    }
-    let res = match_descriptors(query, points, &cfg.dual_softmax, threshold)?;
-    let xy = refine_cells(heatmap, res.matches.iter().map(|m| m.cell as usize), cfg.refine_temperature, scale[0], scale[1])?;
-    let corr = res.matches.iter().zip(xy).map(|(m, xy)| Correspondence { cell: m.cell, point: m.point, confidence: m.confidence, xy }).collect();
-    Ok((corr, res))
+) -> Result<Vec<Correspondence>, MatchError> {
+    let f = features;
+    let packed = PointDescriptors::from_f32(points)?;
+    let res = match_descriptors(&f.descriptors, &packed, &cfg.dual_softmax, threshold)?;
+    let heat = KeypointHeatmap::new(&f.heatmap, f.cells_w, f.cells_h)?;
+    res.matches
+        .iter()
+        .map(|m| {
+            let (cell, pt) = (m.cell as usize, m.point as usize);
+            let net = match cfg.refinement {
+                Refinement::CellCentre => refine::cell_centre(cell, f.cells_w),
+                Refinement::Heatmap => heat.soft_argmax(cell, cfg.refine_temperature)?,
+                Refinement::Descriptor => {
+                    refine::refine_by_descriptor(&f.descriptors, f.cells_w, f.cells_h, cell, &points[pt * DESCRIPTOR_DIM..(pt + 1) * DESCRIPTOR_DIM], 4)
+                }
+            };
+            Ok(Correspondence { cell: m.cell, point: m.point, confidence: m.confidence, xy: [net[0] * f.scale_x, net[1] * f.scale_y] })
+        })
+        .collect()
 }
 
 #[cfg(test)]

@@ -1,5 +1,10 @@
-//! Fine refinement: the soft-argmax of the keypoint heatmap inside the matched 8×8 cell plus a
-//! 1-cell margin (a 24×24 window, clipped at the borders) gives the sub-pixel position.
+//! Sub-pixel refinement of a matched coarse cell, two ways (`super::Refinement`):
+//!
+//! - [`refine_by_descriptor`] (the default): the peak of the point descriptor's similarity to the
+//!   bilinearly sampled dense map within ±1 cell. SfM points are not XFeat corners, so this beats
+//!   the heatmap on the demo map (README, "Calibration").
+//! - [`KeypointHeatmap::soft_argmax`]: the soft-argmax of the keypoint heatmap inside the matched
+//!   8×8 cell plus a 1-cell margin (a 24×24 window, clipped at the borders).
 //!
 //! The soft-argmax runs on the log-heatmap (XFeat's heatmap is a softmax output, so ln h are its
 //! logits up to a per-cell constant) with temperature T: w = exp((ln h - ln h_max)/T) = (h/h_max)^(1/T).
@@ -55,7 +60,7 @@ impl<'a> KeypointHeatmap<'a> {
         let (y0, y1) = ((row * CELL).saturating_sub(CELL), ((row + 2) * CELL).min(self.cells_h * CELL));
         let window = |y: usize| &self.data[y * w + x0..y * w + x1];
         let h_max = (y0..y1).flat_map(window).copied().filter(|v| v.is_finite() && *v > 0.0).fold(0.0f32, f32::max);
-        let centre = [(col * CELL) as f64 + 4.0, (row * CELL) as f64 + 4.0];
+        let centre = cell_centre(cell, self.cells_w);
         if h_max <= 0.0 {
             return Ok(centre);
         }
@@ -76,16 +81,9 @@ impl<'a> KeypointHeatmap<'a> {
     }
 }
 
-/// Refined keypoints of `cells` in ORIGINAL-image pixels: x_orig = x_net · scale_x (pixel-centre
-/// convention preserved). Undistortion is left to `pose`.
-pub fn refine_cells(hm: &KeypointHeatmap, cells: impl IntoIterator<Item = usize>, temperature: f32, scale_x: f64, scale_y: f64) -> Result<Vec<[f64; 2]>, MatchError> {
-    if !(scale_x.is_finite() && scale_x > 0.0 && scale_y.is_finite() && scale_y > 0.0) {
-        return Err(MatchError::Config(format!("scale ({scale_x}, {scale_y}) must be finite and > 0")));
-    }
-    cells
-        .into_iter()
-        .map(|c| hm.soft_argmax(c, temperature).map(|[x, y]| [x * scale_x, y * scale_y]))
-        .collect()
+/// The centre of coarse cell `cell` (row-major) in network pixels.
+pub fn cell_centre(cell: usize, cells_w: usize) -> [f64; 2] {
+    [((cell % cells_w) * CELL) as f64 + 4.0, ((cell / cells_w) * CELL) as f64 + 4.0]
 }
 
 /// Descriptor-guided refinement: the map point's descriptor is the average of dense features

@@ -260,9 +260,6 @@ fn soft_argmax_recovers_sub_pixel_peaks() {
         let cell = ((y0 / 8.0) as usize) * cw + (x0 / 8.0) as usize;
         let [x, y] = hm.soft_argmax(cell, t).unwrap();
         assert!((x - x0).hypot(y - y0) < 0.1, "peak ({x0}, {y0}) σ={sigma}: got ({x:.3}, {y:.3})");
-        // Original pixels: scale applies exactly.
-        let o = refine_cells(&hm, [cell], t, 1.6, 1.5).unwrap();
-        assert!((o[0][0] - x * 1.6).abs() < 1e-12 && (o[0][1] - y * 1.5).abs() < 1e-12);
     }
 }
 
@@ -283,30 +280,22 @@ fn soft_argmax_degenerate_windows() {
     assert!(matches!(hm.soft_argmax(6, 0.25), Err(MatchError::Shape(_))));
     assert!(matches!(hm.soft_argmax(0, 0.0), Err(MatchError::Config(_))));
     assert!(matches!(KeypointHeatmap::new(&flat[1..], cw, chh), Err(MatchError::Shape(_))));
-    assert!(matches!(refine_cells(&hm, [0], 0.25, f64::NAN, 1.0), Err(MatchError::Config(_))));
-    assert!(refine_cells(&hm, std::iter::empty(), 0.25, 1.0, 1.0).unwrap().is_empty());
 }
 
 #[test]
 fn match_and_refine_end_to_end() {
     // 2×2 cells; cell 3 matches point 0; its heatmap peak is at (12.4, 11.6) network px.
-    let data = gaussian_heatmap(2, 2, 12.4, 11.6, 1.5);
-    let hm = KeypointHeatmap::new(&data, 2, 2).unwrap();
-    let q = rows(&[&[0.0, 1.0], &[0.0, 0.0, 1.0], &[0.0, 0.0, 0.0, 1.0], &[1.0]]);
-    let pts = PointDescriptors::from_f32(&rows(&[&[1.0]])).unwrap();
-    let (corr, res) = match_and_refine(&q, &hm, [2.0, 2.0], &pts, &MatcherConfig::default(), 0.0).unwrap();
-    assert_eq!(res.num_mutual, 1);
+    let heatmap = gaussian_heatmap(2, 2, 12.4, 11.6, 1.5);
+    let descriptors = rows(&[&[0.0, 1.0], &[0.0, 0.0, 1.0], &[0.0, 0.0, 0.0, 1.0], &[1.0]]);
+    let f = crate::features::DenseFeatures { cells_w: 2, cells_h: 2, descriptors, heatmap, reliability: vec![1.0; 4], scale_x: 2.0, scale_y: 2.0 };
+    let pts = rows(&[&[1.0]]);
+    let heat = MatcherConfig { refinement: Refinement::Heatmap, ..MatcherConfig::default() };
+    let corr = match_and_refine(&f, &pts, &heat, 0.0).unwrap();
+    assert_eq!(corr.len(), 1);
     assert_eq!((corr[0].cell, corr[0].point), (3, 0));
     assert!((corr[0].xy[0] - 24.8).abs() < 0.2 && (corr[0].xy[1] - 23.2).abs() < 0.2, "{:?}", corr[0].xy);
-    assert!(matches!(match_and_refine(&q[..64], &hm, [1.0, 1.0], &pts, &MatcherConfig::default(), 0.0), Err(MatchError::Shape(_))));
-}
-
-#[test]
-fn calibration_stats() {
-    let s = ConfidenceStats::from_confidences(&[0.001, 0.002, 0.01, 0.1, f32::NAN], &[0.005, 0.05]);
-    assert_eq!(s.count, 4);
-    assert_eq!(s.kept_at, vec![(0.005, 2), (0.05, 1)]);
-    assert_eq!((s.min, s.max), (0.001, 0.1));
-    assert!(s.to_string().contains("n=4"));
-    assert_eq!(ConfidenceStats::from_confidences(&[], &[0.1]).to_string(), "no mutual nearest neighbours");
+    // The cell centre of cell 3 is (12, 12) network px; scale 2 → (24, 24).
+    let centre = MatcherConfig { refinement: Refinement::CellCentre, ..MatcherConfig::default() };
+    assert_eq!(match_and_refine(&f, &pts, &centre, 0.0).unwrap()[0].xy, [24.0, 24.0]);
+    assert!(matches!(match_and_refine(&f, &pts[..32], &heat, 0.0), Err(MatchError::Shape(_))));
 }

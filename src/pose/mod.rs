@@ -25,7 +25,6 @@
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
 
 pub mod absolute;
-pub mod bench;
 pub mod camera;
 pub mod p3p;
 pub mod ransac;

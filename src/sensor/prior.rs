@@ -3,6 +3,7 @@
 //!
 //! Accuracies are read as one standard deviation (iOS/Android report roughly 68 % radii).
 
+use crate::pose::rotation::angle_between_deg;
 use nalgebra::{Matrix3, Rotation3, Unit, Vector3};
 
 use super::validate::ValidatedRequest;
@@ -106,10 +107,6 @@ pub fn gravity_from_pitch_roll(pitch_deg: f64, roll_deg: f64) -> Unit<Vector3<f6
     Unit::new_normalize(Vector3::new(r.sin() * p.cos(), r.cos() * p.cos(), -p.sin()))
 }
 
-/// Angle between two directions in degrees, robust near 0 and 180.
-pub fn angle_between_deg(a: &Vector3<f64>, b: &Vector3<f64>) -> f64 {
-    a.cross(b).norm().atan2(a.dot(b)).to_degrees()
-}
 
 /// The prior for one request. Missing sensors leave the matching parts `None`.
 #[derive(Debug, Clone, PartialEq)]

@@ -1,4 +1,4 @@
-//! The request metadata schema (issue 5): one schema for the library, the HTTP JSON,
+//! The request metadata schema: one schema for the library, the HTTP JSON,
 //! `queries.jsonl` and the docs. Every field is optional; validation lives in `validate`.
 
 use serde::{Deserialize, Serialize};

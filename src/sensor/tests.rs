@@ -15,6 +15,18 @@ const EXAMPLE: &str = r#"{
   "capture_time": "2026-12-13T10:00:00Z"
 }"#;
 
+/// Parse errors and validation errors, as a caller that takes raw JSON sees them.
+#[derive(Debug, PartialEq)]
+enum MetadataError {
+    Parse(MetadataParseError),
+    Invalid(ValidationError),
+}
+
+fn parse_and_validate(bytes: &[u8], max_bytes: usize) -> Result<ValidatedRequest, MetadataError> {
+    let meta = RequestMetadata::from_json_bytes(bytes, max_bytes).map_err(MetadataError::Parse)?;
+    validate(&meta).map_err(MetadataError::Invalid)
+}
+
 fn parse(s: &str) -> Result<ValidatedRequest, MetadataError> {
     parse_and_validate(s.as_bytes(), DEFAULT_MAX_METADATA_BYTES)
 }
@@ -60,7 +72,7 @@ fn bad_inputs_name_field_and_range() {
         (r#"{"gps":{"latitude":0,"longitude":0,"vertical_accuracy_m":-3}}"#, "gps.vertical_accuracy_m", "> 0"),
         (r#"{"heading":{"degrees":10,"accuracy_deg":0}}"#, "heading.accuracy_deg", "> 0"),
         (r#"{"heading":{"degrees":400}}"#, "heading.degrees", "[-360, 360]"),
-        // Fuzzing (issue 9): a huge finite σ made the retrieval radius 3σ infinite.
+        // Found by fuzzing: a huge finite σ made the retrieval radius 3σ infinite.
         (r#"{"gps":{"latitude":0,"longitude":0,"horizontal_accuracy_m":1e308}}"#, "gps.horizontal_accuracy_m", "<= 1000000"),
         (r#"{"gps":{"latitude":0,"longitude":0,"vertical_accuracy_m":2e6}}"#, "gps.vertical_accuracy_m", "<= 1000000"),
         (r#"{"heading":{"degrees":10,"accuracy_deg":1e300}}"#, "heading.accuracy_deg", "<= 360"),

@@ -8,7 +8,7 @@ use nalgebra::{Unit, Vector3};
 
 use super::request::{CameraMeta, RequestMetadata};
 use crate::geodesy::Geodetic;
-use crate::pose::camera::CameraModel;
+use crate::pose::camera::{Camera, CameraModel};
 
 /// A typed validation error: which field, what was wrong, what is allowed.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -28,14 +28,6 @@ impl ValidationError {
 /// Largest accepted image side (pixels) in a camera description.
 pub const MAX_CAMERA_SIDE: i64 = 65_535;
 
-#[derive(Debug, Clone, PartialEq)]
-pub struct ValidCamera {
-    pub model: CameraModel,
-    pub width: u32,
-    pub height: u32,
-    pub params: Vec<f64>,
-}
-
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ValidGps {
     /// Altitude is 0 when missing; see `altitude_known`.
@@ -43,6 +35,21 @@ pub struct ValidGps {
     pub altitude_known: bool,
     pub horizontal_accuracy_m: Option<f64>,
     pub vertical_accuracy_m: Option<f64>,
+}
+
+/// Accuracy of an EXIF GPS fix that states none (m, 1σ).
+pub const DEFAULT_EXIF_GPS_ACCURACY_M: f64 = 10.0;
+
+impl ValidGps {
+    /// The image's EXIF GPS as a prior, for a request that sent none.
+    pub fn from_exif(g: &crate::features::ExifGps) -> Option<Self> {
+        Some(Self {
+            position: g.position()?,
+            altitude_known: g.altitude_m.is_some(),
+            horizontal_accuracy_m: Some(g.horizontal_accuracy_m().unwrap_or(DEFAULT_EXIF_GPS_ACCURACY_M)),
+            vertical_accuracy_m: None,
+        })
+    }
 }
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -63,7 +70,7 @@ pub struct ValidGravity {
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct ValidatedRequest {
     pub map: Option<String>,
-    pub camera: Option<ValidCamera>,
+    pub camera: Option<Camera>,
     pub gps: Option<ValidGps>,
     pub heading: Option<ValidHeading>,
     pub gravity: Option<ValidGravity>,
@@ -117,7 +124,7 @@ fn accuracy(field: &str, v: Option<f64>, unit: &str, max: f64) -> Result<Option<
     }
 }
 
-fn validate_camera(c: &CameraMeta) -> Result<ValidCamera, ValidationError> {
+fn validate_camera(c: &CameraMeta) -> Result<Camera, ValidationError> {
     let model = CameraModel::from_name(&c.model).ok_or_else(|| {
         ValidationError::new("camera.model", format!("unknown camera model {:?}", c.model), CameraModel::supported_names())
     })?;
@@ -150,7 +157,7 @@ fn validate_camera(c: &CameraMeta) -> Result<ValidCamera, ValidationError> {
             return Err(ValidationError::new(&format!("camera.params[{i}]"), format!("focal length {f} is not positive"), "> 0 pixels"));
         }
     }
-    Ok(ValidCamera { model, width, height, params: c.params.clone() })
+    Ok(Camera { model, width, height, params: c.params.clone() })
 }
 
 /// Wraps a heading into [0, 360) under the policy in the module docs.
@@ -260,7 +267,7 @@ pub fn check_rfc3339(s: &str) -> Result<(), ValidationError> {
 /// Checks the camera's width/height against the decoded (upright) image, allowing a 90° rotation
 /// (width and height swapped), which happens when a client reports sensor-native dimensions.
 /// Returns true when the sides are swapped.
-pub fn check_camera_size(camera: &ValidCamera, image_width: u32, image_height: u32) -> Result<bool, ValidationError> {
+pub fn check_camera_size(camera: &Camera, image_width: u32, image_height: u32) -> Result<bool, ValidationError> {
     if camera.width == image_width && camera.height == image_height {
         Ok(false)
     } else if camera.width == image_height && camera.height == image_width {

@@ -24,7 +24,7 @@ pub struct ApiKeys {
     keys: Vec<KeyEntry>,
 }
 
-/// Who made a request, for logs and (issue 9) per-key rate limits.
+/// Who made a request, for logs and per-key rate limits.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum Caller {
     Anonymous,

@@ -20,8 +20,6 @@ pub const DEFAULT_MAX_METADATA_BYTES: usize = 64 * 1024;
 pub const DEFAULT_MAX_PIXELS: u64 = 50_000_000;
 pub const DEFAULT_DEADLINE_MS: u64 = 10_000;
 pub const DEFAULT_MAX_DEADLINE_MS: u64 = 60_000;
-/// The old fixed admission limit, kept for comparison (`loadtest/capacity.sh`).
-pub const LEGACY_MAX_IN_FLIGHT: usize = 32;
 
 /// Default admission limit: one localization per CPU plus one ready to start when a core frees
 /// up (at least 3). Admitted requests share the cores, so by Little's law an overloaded server
@@ -158,10 +156,8 @@ pub struct ServerConfig {
 }
 
 impl ServerConfig {
-    /// Defaults with both listeners on ephemeral loopback ports (tests, benches), except the
-    /// admission limit: tests send several requests at once on purpose, so they keep the old 32
-    /// (a test of admission sets its own).
-    pub fn ephemeral(maps_dir: impl Into<PathBuf>) -> Self {
+    /// Defaults with both listeners on ephemeral loopback ports (in-process servers).
+    pub fn loopback(maps_dir: impl Into<PathBuf>) -> Self {
         let any: SocketAddr = ([127, 0, 0, 1], 0).into();
         Self {
             maps_dir: maps_dir.into(),
@@ -169,7 +165,7 @@ impl ServerConfig {
             grpc_addr: any,
             api_keys: ApiKeys::disabled(),
             admin_keys: ApiKeys::disabled(),
-            limits: Limits { max_in_flight: LEGACY_MAX_IN_FLIGHT, ..Limits::default() },
+            limits: Limits::default(),
             drain_timeout: Duration::from_secs_f64(DEFAULT_DRAIN_TIMEOUT_S),
             rate_limit: RateLimitConfig::off(),
             tls: None,

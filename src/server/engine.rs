@@ -1,12 +1,12 @@
 //! The localization core as the transports see it. The server holds one `Arc<dyn Engine>`,
 //! shared by HTTP and gRPC, so that both protocols go through exactly the same pipeline
-//! (and so that issue 9's hot reload can swap the engine atomically).
+//! (and so that a hot reload can swap the engine atomically).
 
 use serde::{Deserialize, Serialize};
 
 pub use crate::localizer::MapLoadFailure;
 use crate::localizer::{LocalizeError, LocalizeResult};
-use crate::sensor::RequestMetadata;
+use crate::sensor::ValidatedRequest;
 
 /// A WGS84 position.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -33,9 +33,10 @@ pub struct MapInfo {
 
 /// What the server needs from the localizer. Implemented by `localizer::Localizer`.
 pub trait Engine: Send + Sync + 'static {
-    /// Blocking and CPU-bound: the server calls it on the blocking pool. Returns
-    /// `Overloaded` at once when the localizer's own queue is full.
-    fn localize(&self, image: &[u8], meta: &RequestMetadata) -> Result<LocalizeResult, LocalizeError>;
+    /// Blocking and CPU-bound: the server calls it on the blocking pool, with the metadata it
+    /// validated before admission. Returns `Overloaded` at once when the localizer's own queue
+    /// is full.
+    fn localize(&self, image: &[u8], req: &ValidatedRequest) -> Result<LocalizeResult, LocalizeError>;
     fn maps(&self) -> Vec<MapInfo>;
     /// Ids of the maps whose coverage intersects the circle.
     fn coverage(&self, latitude: f64, longitude: f64, radius_m: f64) -> Vec<String>;
@@ -81,8 +82,8 @@ impl From<&crate::localizer::MapSummary> for MapInfo {
 }
 
 impl Engine for crate::localizer::Localizer {
-    fn localize(&self, image: &[u8], meta: &RequestMetadata) -> Result<LocalizeResult, LocalizeError> {
-        crate::localizer::Localizer::localize(self, image, meta)
+    fn localize(&self, image: &[u8], req: &ValidatedRequest) -> Result<LocalizeResult, LocalizeError> {
+        crate::localizer::Localizer::localize_validated(self, image, req.clone(), &Default::default())
     }
     fn maps(&self) -> Vec<MapInfo> {
         crate::localizer::Localizer::maps(self).iter().map(MapInfo::from).collect()

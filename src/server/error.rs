@@ -1,7 +1,7 @@
 //! The server's one error type and its one mapping table to HTTP and gRPC.
 //!
 //! Every failure of a request, from either transport, becomes an `ApiError` with an
-//! `ErrorKind`; `TABLE` alone decides the HTTP status and the gRPC code. "Not localized" is not
+//! `ErrorKind`; `ErrorKind::row` alone decides the HTTP status and the gRPC code. "Not localized" is not
 //! an error: it is a 200 / OK answer whose `status` is `NOT_LOCALIZED`.
 
 use axum::http::{header, HeaderValue, StatusCode};
@@ -38,36 +38,52 @@ pub enum ErrorKind {
     Internal,
 }
 
-/// The mapping table (documented in docs/server.md; a test keeps the two equal).
-pub const TABLE: &[(ErrorKind, &str, u16, tonic::Code)] = &[
-    (ErrorKind::Malformed, "malformed", 400, tonic::Code::InvalidArgument),
-    (ErrorKind::Validation, "validation", 422, tonic::Code::InvalidArgument),
-    (ErrorKind::PayloadTooLarge, "payload_too_large", 413, tonic::Code::InvalidArgument),
-    (ErrorKind::UnsupportedMediaType, "unsupported_media_type", 415, tonic::Code::InvalidArgument),
-    (ErrorKind::Unauthenticated, "unauthenticated", 401, tonic::Code::Unauthenticated),
-    (ErrorKind::Forbidden, "forbidden", 403, tonic::Code::PermissionDenied),
-    (ErrorKind::UnknownMap, "unknown_map", 404, tonic::Code::NotFound),
-    (ErrorKind::NotFound, "not_found", 404, tonic::Code::NotFound),
-    (ErrorKind::Overloaded, "overloaded", 429, tonic::Code::ResourceExhausted),
-    (ErrorKind::RateLimited, "rate_limited", 429, tonic::Code::ResourceExhausted),
-    (ErrorKind::DeadlineExceeded, "deadline_exceeded", 504, tonic::Code::DeadlineExceeded),
-    (ErrorKind::Unavailable, "unavailable", 503, tonic::Code::Unavailable),
-    (ErrorKind::Internal, "internal", 500, tonic::Code::Internal),
-];
-
 impl ErrorKind {
-    fn row(self) -> &'static (ErrorKind, &'static str, u16, tonic::Code) {
-        // TABLE lists every variant (checked by a test), so the fallback row is never used.
-        TABLE.iter().find(|r| r.0 == self).unwrap_or(&TABLE[TABLE.len() - 1])
+    /// Every kind, for the documented table (docs/server.md; a test keeps the two equal).
+    pub const ALL: [ErrorKind; 13] = [
+        ErrorKind::Malformed,
+        ErrorKind::Validation,
+        ErrorKind::PayloadTooLarge,
+        ErrorKind::UnsupportedMediaType,
+        ErrorKind::Unauthenticated,
+        ErrorKind::Forbidden,
+        ErrorKind::UnknownMap,
+        ErrorKind::NotFound,
+        ErrorKind::Overloaded,
+        ErrorKind::RateLimited,
+        ErrorKind::DeadlineExceeded,
+        ErrorKind::Unavailable,
+        ErrorKind::Internal,
+    ];
+
+    /// The one mapping: name, HTTP status and gRPC code. A `match`, so that a new kind does not
+    /// compile until it has its row.
+    pub fn row(self) -> (&'static str, u16, tonic::Code) {
+        use tonic::Code;
+        match self {
+            ErrorKind::Malformed => ("malformed", 400, Code::InvalidArgument),
+            ErrorKind::Validation => ("validation", 422, Code::InvalidArgument),
+            ErrorKind::PayloadTooLarge => ("payload_too_large", 413, Code::InvalidArgument),
+            ErrorKind::UnsupportedMediaType => ("unsupported_media_type", 415, Code::InvalidArgument),
+            ErrorKind::Unauthenticated => ("unauthenticated", 401, Code::Unauthenticated),
+            ErrorKind::Forbidden => ("forbidden", 403, Code::PermissionDenied),
+            ErrorKind::UnknownMap => ("unknown_map", 404, Code::NotFound),
+            ErrorKind::NotFound => ("not_found", 404, Code::NotFound),
+            ErrorKind::Overloaded => ("overloaded", 429, Code::ResourceExhausted),
+            ErrorKind::RateLimited => ("rate_limited", 429, Code::ResourceExhausted),
+            ErrorKind::DeadlineExceeded => ("deadline_exceeded", 504, Code::DeadlineExceeded),
+            ErrorKind::Unavailable => ("unavailable", 503, Code::Unavailable),
+            ErrorKind::Internal => ("internal", 500, Code::Internal),
+        }
     }
     pub fn name(self) -> &'static str {
-        self.row().1
+        self.row().0
     }
     pub fn http_status(self) -> StatusCode {
-        StatusCode::from_u16(self.row().2).unwrap_or(StatusCode::INTERNAL_SERVER_ERROR)
+        StatusCode::from_u16(self.row().1).unwrap_or(StatusCode::INTERNAL_SERVER_ERROR)
     }
     pub fn grpc_code(self) -> tonic::Code {
-        self.row().3
+        self.row().2
     }
 }
 
@@ -176,6 +192,18 @@ impl From<ValidationError> for ApiError {
     }
 }
 
+impl From<crate::features::ImageError> for ApiError {
+    fn from(e: crate::features::ImageError) -> Self {
+        use crate::features::{ImageError, ALLOWED_IMAGES};
+        match &e {
+            ImageError::TooManyPixels { max_pixels, .. } => {
+                ApiError::new(ErrorKind::PayloadTooLarge, e.to_string()).with_field("image", format!("<= {max_pixels} pixels"))
+            }
+            _ => ApiError::invalid("image", e.to_string(), ALLOWED_IMAGES),
+        }
+    }
+}
+
 impl From<MetadataParseError> for ApiError {
     fn from(e: MetadataParseError) -> Self {
         match &e {
@@ -267,32 +295,40 @@ impl IntoResponse for ApiError {
 mod tests {
     use super::*;
 
-    const ALL: [ErrorKind; 13] = [
-        ErrorKind::Malformed,
-        ErrorKind::Validation,
-        ErrorKind::PayloadTooLarge,
-        ErrorKind::UnsupportedMediaType,
-        ErrorKind::Unauthenticated,
-        ErrorKind::Forbidden,
-        ErrorKind::UnknownMap,
-        ErrorKind::NotFound,
-        ErrorKind::Overloaded,
-        ErrorKind::RateLimited,
-        ErrorKind::DeadlineExceeded,
-        ErrorKind::Unavailable,
-        ErrorKind::Internal,
-    ];
 
-    #[test]
-    fn table_covers_every_kind_once() {
-        for k in ALL {
-            assert_eq!(TABLE.iter().filter(|r| r.0 == k).count(), 1, "{k:?}");
+    /// An exhaustive match: a new kind does not compile here until it is also in `ALL`.
+    fn ordinal(k: ErrorKind) -> usize {
+        use ErrorKind::*;
+        match k {
+            Malformed => 0,
+            Validation => 1,
+            PayloadTooLarge => 2,
+            UnsupportedMediaType => 3,
+            Unauthenticated => 4,
+            Forbidden => 5,
+            UnknownMap => 6,
+            NotFound => 7,
+            Overloaded => 8,
+            RateLimited => 9,
+            DeadlineExceeded => 10,
+            Unavailable => 11,
+            Internal => 12,
         }
-        assert_eq!(TABLE.len(), ALL.len());
     }
 
     #[test]
-    fn issue_table_rows() {
+    fn all_lists_every_kind_once() {
+        assert_eq!(ErrorKind::ALL.map(ordinal), std::array::from_fn(|i| i));
+    }
+
+    #[test]
+    fn kinds_have_distinct_names() {
+        let names: std::collections::BTreeSet<_> = ErrorKind::ALL.iter().map(|k| k.name()).collect();
+        assert_eq!(names.len(), ErrorKind::ALL.len());
+    }
+
+    #[test]
+    fn table_rows() {
         assert_eq!(ErrorKind::Unauthenticated.http_status(), 401);
         assert_eq!(ErrorKind::UnknownMap.http_status(), 404);
         assert_eq!(ErrorKind::UnknownMap.grpc_code(), tonic::Code::NotFound);
@@ -333,8 +369,8 @@ mod tests {
     #[test]
     fn documented_table_matches_code() {
         let doc = include_str!("../../docs/server.md");
-        for (_, name, http, grpc) in TABLE {
-            let row = format!("| `{name}` | {http} | {} |", grpc_code_name(*grpc));
+        for (name, http, grpc) in ErrorKind::ALL.map(ErrorKind::row) {
+            let row = format!("| `{name}` | {http} | {} |", grpc_code_name(grpc));
             assert!(doc.contains(&row), "docs/server.md lacks the row {row}");
         }
     }

@@ -7,7 +7,6 @@
 //! requests within a bound, exit.
 
 pub mod auth;
-pub mod bench;
 pub mod codec;
 pub mod config;
 pub mod convert;
@@ -17,7 +16,6 @@ pub mod engine;
 pub mod error;
 pub mod grpc;
 pub mod http;
-pub mod image_check;
 pub mod metrics;
 pub mod openapi;
 pub mod panic;
@@ -211,8 +209,8 @@ impl Core {
                 _ => meta.map = Some(id.to_string()),
             }
         }
-        image_check::check_image(&image, self.limits.max_pixels)?;
-        crate::sensor::validate(&meta)?;
+        crate::features::check_image(&image, self.limits.max_pixels)?;
+        let req = crate::sensor::validate(&meta)?;
         deadline.check()?;
         let permit = self.admission.clone().try_acquire_owned().map_err(|_| {
             ApiError::overloaded(format!("{} localizations already in flight; retry later", self.limits.max_in_flight))
@@ -224,7 +222,7 @@ impl Core {
             // deadline fired first: admission counts real CPU work, not waiting clients.
             let _permit = permit;
             let _gauge = gauge;
-            engine.localize(&image, &meta)
+            engine.localize(&image, &req)
         });
         let result = match tokio::time::timeout_at(deadline.at, job).await {
             Err(_) => return Err(ApiError::deadline(deadline.elapsed_ms())),

@@ -2,15 +2,25 @@
 //! test binary, and an in-process server on loopback.
 #![allow(dead_code)] // each test binary uses its own subset
 
+pub mod faults;
+
 use std::path::PathBuf;
 use std::sync::{Arc, OnceLock};
 use std::time::Duration;
 
-use sensloc::server::bench::DemoQuery;
+use sensloc::client::DemoQuery;
 use sensloc::server::{self, Engine, RunningServer, ServerConfig};
 
-/// The multipart content type of `server::bench::multipart_body`.
+/// The multipart content type of `client::multipart_body`.
 pub const MP: &str = "multipart/form-data; boundary=sensloc-bench-boundary-7c1f";
+
+/// Loopback defaults with room for 32 requests in flight: these tests send several requests at
+/// once on purpose (a test of admission sets its own limit).
+pub fn server_config(maps: impl Into<PathBuf>) -> ServerConfig {
+    let mut cfg = ServerConfig::loopback(maps);
+    cfg.limits.max_in_flight = 32;
+    cfg
+}
 
 pub fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
@@ -30,7 +40,7 @@ pub fn engine() -> Arc<dyn Engine> {
 
 pub fn queries() -> &'static [DemoQuery] {
     static Q: OnceLock<Vec<DemoQuery>> = OnceLock::new();
-    Q.get_or_init(|| server::bench::load_queries(&maps_dir().join("queries/queries.jsonl")).expect("demo queries"))
+    Q.get_or_init(|| sensloc::client::load_queries(&maps_dir().join("queries/queries.jsonl")).expect("demo queries"))
 }
 
 /// A real server on loopback over the shared engine, once it reports ready.

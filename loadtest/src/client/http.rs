@@ -3,7 +3,7 @@
 use std::collections::BTreeMap;
 
 use futures_util::future::BoxFuture;
-use sensloc::server::bench::MULTIPART_BOUNDARY;
+use sensloc::client::MULTIPART_BOUNDARY;
 
 use super::{Outcome, Sender, StatusClass, Workload};
 

@@ -9,7 +9,7 @@ use std::path::Path;
 
 use bytes::Bytes;
 use futures_util::future::BoxFuture;
-use sensloc::server::bench::{load_queries, multipart_body};
+use sensloc::client::{load_queries, multipart_body};
 use sensloc::server::convert;
 use sensloc::server::proto::v1 as pb;
 

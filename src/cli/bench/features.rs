@@ -5,10 +5,11 @@ use std::process::Command;
 use std::time::Instant;
 
 use anyhow::{bail, Context};
+use crate::stats::median;
 use serde::Serialize;
 
-use super::preprocess::preprocess_exact;
-use super::{decode_image, ImageLimits, NetInput, RuntimeConfig, XFeat};
+use crate::features::preprocess::preprocess_exact;
+use crate::features::{decode_image, ImageLimits, NetInput, RuntimeConfig, XFeat};
 
 pub struct BenchOptions {
     pub images: PathBuf,
@@ -22,7 +23,7 @@ pub struct BenchOptions {
     pub threads: Vec<usize>,
     pub batches: Vec<usize>,
     pub sizes: Vec<(u32, u32)>,
-    pub target: super::ExecutionTarget,
+    pub target: crate::features::ExecutionTarget,
     pub spinning: bool,
     /// Back-to-back python/sensloc rounds for the headline ratio.
     pub pairs: usize,
@@ -66,19 +67,7 @@ struct Check {
     pass: bool,
 }
 
-fn median(v: &mut [f64]) -> f64 {
-    v.sort_by(f64::total_cmp);
-    let n = v.len();
-    if n == 0 {
-        f64::NAN
-    } else if n % 2 == 1 {
-        v[n / 2]
-    } else {
-        0.5 * (v[n / 2 - 1] + v[n / 2])
-    }
-}
-
-fn load_images(dir: &Path) -> anyhow::Result<Vec<super::UprightImage>> {
+fn load_images(dir: &Path) -> anyhow::Result<Vec<crate::features::UprightImage>> {
     let mut paths: Vec<PathBuf> = std::fs::read_dir(dir)
         .with_context(|| format!("reading image folder {}", dir.display()))?
         .filter_map(|e| e.ok().map(|e| e.path()))
@@ -165,7 +154,7 @@ pub fn run(o: &BenchOptions) -> anyhow::Result<()> {
                 }
             }
             for (bi, &batch) in o.batches.iter().enumerate() {
-                records.push(Record { width: w, height: h, batch, threads, ms_per_image: median(&mut ms[bi]) });
+                records.push(Record { width: w, height: h, batch, threads, ms_per_image: median(&ms[bi]) });
                 bar.inc(1);
             }
         }
@@ -186,7 +175,7 @@ pub fn run(o: &BenchOptions) -> anyhow::Result<()> {
                 net.run(&[&inputs[k % inputs.len()]])?;
                 ms.push(t.elapsed().as_secs_f64() * 1e3);
             }
-            let ours = median(&mut ms);
+            let ours = median(&ms);
             pairs.push(Pair { python_ms: py, sensloc_ms: ours, ratio: ours / py });
         }
     }
@@ -209,7 +198,7 @@ pub fn run(o: &BenchOptions) -> anyhow::Result<()> {
         println!("paired 640x640 2 threads batch 1: python {:.2} ms, sensloc {:.2} ms, ratio {:.3}", p.python_ms, p.sensloc_ms, p.ratio);
     }
     if !pairs.is_empty() {
-        let r = median(&mut pairs.iter().map(|p| p.ratio).collect::<Vec<_>>());
+        let r = median(&pairs.iter().map(|p| p.ratio).collect::<Vec<_>>());
         checks.push(Check { name: format!("640x640 2 threads batch 1: sensloc / python (median of {} pairs)", pairs.len()), value: r, target: 1.1, pass: r <= 1.1 });
     }
     if let Some(ms) = find(640, 480, 1, 2) {

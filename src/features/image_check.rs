@@ -5,9 +5,10 @@
 
 use image::ImageFormat;
 
-use super::error::{ApiError, ErrorKind};
+use super::error::ImageError;
 
-const ALLOWED: &str = "a complete JPEG or PNG file";
+/// What every accepted image must be (for error messages).
+pub const ALLOWED_IMAGES: &str = "a complete JPEG or PNG file";
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct ImageHeader {
@@ -16,16 +17,16 @@ pub struct ImageHeader {
     pub height: u32,
 }
 
-pub fn check_image(bytes: &[u8], max_pixels: u64) -> Result<ImageHeader, ApiError> {
+/// The format, the size from the header, the pixel limit, and a complete container; no pixel
+/// is decoded.
+pub fn check_image(bytes: &[u8], max_pixels: u64) -> Result<ImageHeader, ImageError> {
     if bytes.is_empty() {
-        return Err(ApiError::invalid("image", "the image is empty (0 bytes)", ALLOWED));
+        return Err(ImageError::Empty);
     }
     let format = match image::guess_format(bytes) {
         Ok(f @ (ImageFormat::Jpeg | ImageFormat::Png)) => f,
-        Ok(other) => {
-            return Err(ApiError::invalid("image", format!("{other:?} images are not supported"), ALLOWED));
-        }
-        Err(_) => return Err(ApiError::invalid("image", "not a JPEG or PNG file (unrecognised signature)", ALLOWED)),
+        Ok(other) => return Err(ImageError::UnsupportedFormat(format!("{other:?}"))),
+        Err(_) => return Err(ImageError::UnknownFormat),
     };
     // Our own header parse: the decoders' header readers want more than the header (png reads
     // up to the first IDAT), and a header-only bomb must still get the pixel-limit answer.
@@ -34,24 +35,16 @@ pub fn check_image(bytes: &[u8], max_pixels: u64) -> Result<ImageHeader, ApiErro
         _ => png_structure(bytes),
     };
     let Some((width, height)) = dims else {
-        return Err(ApiError::invalid("image", structure.err().unwrap_or_else(|| format!("no {format:?} size header")), ALLOWED));
+        return Err(ImageError::Malformed(structure.err().unwrap_or_else(|| format!("no {format:?} size header"))));
     };
     if width == 0 || height == 0 {
-        return Err(ApiError::invalid("image", format!("{width}x{height} has no pixels"), ALLOWED));
+        return Err(ImageError::NoPixels { width, height });
     }
     let pixels = u64::from(width) * u64::from(height);
     if pixels > max_pixels {
-        return Err(ApiError::new(
-            ErrorKind::PayloadTooLarge,
-            format!(
-                "image is {width}x{height} = {:.1} MP; at most {:.1} MP are allowed",
-                pixels as f64 / 1e6,
-                max_pixels as f64 / 1e6
-            ),
-        )
-        .with_field("image", format!("<= {max_pixels} pixels")));
+        return Err(ImageError::TooManyPixels { width, height, pixels, max_pixels });
     }
-    structure.map_err(|p| ApiError::invalid("image", p, ALLOWED))?;
+    structure.map_err(ImageError::Malformed)?;
     Ok(ImageHeader { format, width, height })
 }
 
@@ -203,30 +196,41 @@ mod tests {
 
     #[test]
     fn empty_and_foreign_bytes() {
-        let e = check_image(b"", 1).unwrap_err();
-        assert!(e.message.contains("empty"), "{}", e.message);
+        assert!(matches!(check_image(b"", 1), Err(ImageError::Empty)));
         let e = check_image(b"hello, I am not an image", 1).unwrap_err();
-        assert!(e.message.contains("not a JPEG or PNG"), "{}", e.message);
+        assert!(e.to_string().contains("not a JPEG or PNG"), "{e}");
         let e = check_image(b"GIF89a\x01\x00\x01\x00\x00\x00\x00", 100).unwrap_err();
-        assert!(e.message.contains("Gif"), "{}", e.message);
+        assert!(e.to_string().contains("Gif"), "{e}");
     }
 
     #[test]
     fn truncated_files_are_refused() {
         let j = jpeg(64, 48);
         for cut in [j.len() - 2, j.len() / 2, 200] {
-            let e = check_image(&j[..cut], 50_000_000).unwrap_err();
-            assert!(e.message.contains("truncated") || e.message.contains("header"), "cut {cut}: {}", e.message);
+            let e = check_image(&j[..cut], 50_000_000).unwrap_err().to_string();
+            assert!(e.contains("truncated") || e.contains("header"), "cut {cut}: {e}");
         }
         let p = png(64, 48);
-        let e = check_image(&p[..p.len() - 5], 50_000_000).unwrap_err();
-        assert!(e.message.contains("truncated PNG"), "{}", e.message);
+        let e = check_image(&p[..p.len() - 5], 50_000_000).unwrap_err().to_string();
+        assert!(e.contains("truncated PNG"), "{e}");
+    }
+
+    #[test]
+    fn thumbnail_eoi_does_not_end_the_file() {
+        let j = jpeg(64, 48);
+        // An APP1 segment holding a thumbnail's end-of-image marker, right after SOI.
+        let mut with_app1 = j[..2].to_vec();
+        with_app1.extend_from_slice(&[0xFF, 0xE1, 0, 6, 0xFF, 0xD9, 0, 0]);
+        with_app1.extend_from_slice(&j[2..]);
+        assert!(check_image(&with_app1, 50_000_000).is_ok());
+        let cut = &with_app1[..with_app1.len() - 40];
+        assert!(check_image(cut, 50_000_000).unwrap_err().to_string().contains("truncated"));
     }
 
     #[test]
     fn huge_header_is_refused_before_decoding() {
         let e = check_image(&png_header(30_000, 30_000), 50_000_000).unwrap_err();
-        assert_eq!(e.kind, ErrorKind::PayloadTooLarge);
-        assert!(e.message.contains("30000x30000 = 900.0 MP"), "{}", e.message);
+        assert!(matches!(e, ImageError::TooManyPixels { pixels: 900_000_000, .. }));
+        assert!(e.to_string().contains("30000x30000 = 900.0 MP"), "{e}");
     }
 }

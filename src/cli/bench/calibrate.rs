@@ -7,7 +7,8 @@ use std::path::PathBuf;
 use nalgebra::Vector2;
 
 use crate::eval::read_queries;
-use crate::localizer::{Localizer, LocalizerConfig, Observed, QueryOptions, Refinement};
+use crate::localizer::{Localizer, LocalizerConfig, Observed, QueryOptions};
+use crate::matching::{MatcherConfig, Refinement};
 
 #[derive(clap::Args)]
 pub struct CalibrateArgs {
@@ -34,23 +35,20 @@ pub fn run(a: CalibrateArgs) -> anyhow::Result<()> {
     let mut refine_err: Vec<Vec<f64>> = vec![Vec::new(); methods.len()];
     let mut peak: Vec<Vec<f32>> = vec![Vec::new(); a.tau.len()];
     let base = LocalizerConfig::default();
-    let mut locs = Vec::new();
-    for m in methods {
-        locs.push(Localizer::from_maps_dir(&a.map, LocalizerConfig { refine: m, ..base.clone() })?);
-    }
+    let loc = Localizer::from_maps_dir(&a.map, base.clone())?;
     for q in queries.iter().filter(|q| q.gt.is_some()) {
         let gt = q.gt.expect("filtered");
         let bytes = std::fs::read(&q.image_path)?;
-        let Observed::Ready(obs) = locs[0].observe(&bytes, &q.record.request, &QueryOptions::default())? else { continue };
-        let (submap, _) = locs[0].retrieve(&obs, &QueryOptions::default());
+        let Observed::Ready(obs) = loc.observe(&bytes, crate::sensor::validate(&q.record.request)?, &QueryOptions::default())? else { continue };
+        let (submap, _) = loc.retrieve(&obs, &QueryOptions::default());
         let truth = |x: &nalgebra::Vector3<f64>| obs.camera.project(&(gt.rotation * x + gt.translation));
         let close = |p: &Vector2<f64>, x: &nalgebra::Vector3<f64>| truth(x).is_some_and(|t| (t - p).norm() <= a.correct_px);
         for (ti, &tau) in a.tau.iter().enumerate() {
             let mut mc = base.matcher;
             mc.dual_softmax.temperature = tau;
             // θ = 0 keeps every mutual pair; count each θ from the confidences.
-            let (p2, p3, conf) = locs[2].correspond(&obs, &submap, &mc, 0.0)?;
-            for (&c, (p, x)) in conf.iter().zip(p2.iter().zip(&p3)) {
+            let c = loc.correspond(&obs, &submap, &mc, 0.0)?;
+            for (&c, (p, x)) in c.confidence.iter().zip(c.points2d.iter().zip(&c.points3d)) {
                 peak[ti].push(c);
                 for (hi, &th) in a.theta.iter().enumerate() {
                     if c >= th {
@@ -61,9 +59,9 @@ pub fn run(a: CalibrateArgs) -> anyhow::Result<()> {
             }
         }
         let theta = base.matcher.threshold;
-        for (mi, loc) in locs.iter().enumerate() {
-            let (p2, p3, _) = loc.correspond(&obs, &submap, &base.matcher, theta)?;
-            for (p, x) in p2.iter().zip(&p3) {
+        for (mi, &refinement) in methods.iter().enumerate() {
+            let c = loc.correspond(&obs, &submap, &MatcherConfig { refinement, ..base.matcher }, theta)?;
+            for (p, x) in c.points2d.iter().zip(&c.points3d) {
                 if let Some(t) = truth(x) {
                     if (t - p).norm() < 24.0 {
                         refine_err[mi].push((t - p).norm());

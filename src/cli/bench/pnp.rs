@@ -7,10 +7,11 @@ use std::time::Instant;
 
 use anyhow::{anyhow, bail, Context, Result};
 use nalgebra::{Matrix3, Vector2, Vector3};
+use crate::stats::median;
 use serde::{Deserialize, Serialize};
 
-use super::rotation::rotation_angle_deg;
-use super::{estimate_absolute_pose, AbsolutePoseOptions, Camera, CameraModel, PoseMode};
+use crate::pose::rotation::rotation_angle_deg;
+use crate::pose::{estimate_absolute_pose, AbsolutePoseOptions, Camera, CameraModel, PoseMode};
 
 /// Success criterion of the issue: rotation error < 1° and position error < 0.25 m.
 pub const SUCCESS_ROT_DEG: f64 = 1.0;
@@ -148,19 +149,6 @@ pub struct PnpBenchConfig {
     pub seed: u64,
 }
 
-fn median(v: &mut [f64]) -> f64 {
-    if v.is_empty() {
-        return f64::NAN;
-    }
-    v.sort_by(|a, b| a.total_cmp(b));
-    let m = v.len();
-    if m % 2 == 1 {
-        v[m / 2]
-    } else {
-        0.5 * (v[m / 2 - 1] + v[m / 2])
-    }
-}
-
 /// Runs the benchmark (single-threaded) and returns one record per problem and mode.
 pub fn run_pnp_bench(cfg: &PnpBenchConfig) -> Result<Vec<PnpRecord>> {
     let mp = cfg.problems.join("manifest.json");
@@ -197,7 +185,7 @@ pub fn run_pnp_bench(cfg: &PnpBenchConfig) -> Result<Vec<PnpRecord>> {
                 times.push(t0.elapsed().as_secs_f64() * 1e3);
                 result.get_or_insert(r);
             }
-            let ms = median(&mut times);
+            let ms = median(&times);
             let rec = match result {
                 Some(Ok(r)) => {
                     let rot = rotation_angle_deg(&r.pose.rotation_matrix(), &p.r_gt);
@@ -271,9 +259,9 @@ pub fn format_table(records: &[PnpRecord], modes: &[PoseMode]) -> String {
             "| {n} | {:.2} | {mode} | {} | {:.3} | {succ:.0} | {:.4} | {:.4} | {trials:.0} | {rej:.0} |\n",
             *o as f64 / 100.0,
             rs.len(),
-            median(&mut ms),
-            median(&mut rot),
-            median(&mut pos)
+            median(&ms),
+            median(&rot),
+            median(&pos)
         );
     }
     s

@@ -9,8 +9,9 @@ use std::time::Instant;
 use anyhow::{bail, Context};
 use rand::{Rng, SeedableRng};
 
-use super::calibrate::{ConfidenceStats, THRESHOLD_GRID};
-use super::{match_descriptors, DualSoftmaxParams, PointDescriptors, Product, DESCRIPTOR_DIM};
+use crate::stats::percentile;
+use super::confidence::{ConfidenceStats, THRESHOLD_GRID};
+use crate::matching::{match_descriptors, DualSoftmaxParams, PointDescriptors, Product, DESCRIPTOR_DIM};
 
 #[derive(Debug, clap::Args)]
 pub struct MatchingBenchArgs {
@@ -78,10 +79,6 @@ fn unit_rows(rng: &mut impl Rng, n: usize) -> Vec<f32> {
         r.iter_mut().for_each(|v| *v /= s);
     }
     d
-}
-
-fn percentile(sorted: &[f64], p: f64) -> f64 {
-    sorted[((sorted.len() - 1) as f64 * p).round() as usize]
 }
 
 pub fn run(a: MatchingBenchArgs) -> anyhow::Result<()> {

@@ -1,24 +1,32 @@
-//! `sensloc bench ...`: commands that print figures.
+//! `sensloc bench ...`: commands that print figures, one file each.
+
+pub mod calibrate;
+pub mod confidence;
+pub mod features;
+pub mod localize;
+pub mod matching;
+pub mod pnp;
+pub mod server;
 
 use std::path::PathBuf;
 
-use crate::pose::bench::{format_table, run_pnp_bench, PnpBenchConfig};
 use crate::pose::PoseMode;
+use pnp::{format_table, run_pnp_bench, PnpBenchConfig};
 
 #[derive(clap::Subcommand)]
 pub enum BenchCommand {
     /// Warm end-to-end localization latency per stage (p50/p90/p99) over repeated runs.
-    Localize(crate::cli::localize::BenchLocalizeArgs),
+    Localize(localize::BenchLocalizeArgs),
     /// Calibrate τ, θ and the sub-pixel refinement against the demo queries' ground truth.
-    Calibrate(crate::cli::calibrate::CalibrateArgs),
+    Calibrate(calibrate::CalibrateArgs),
     /// Absolute pose (PnP) LO-RANSAC on problems written by gen_pnp.py (single-threaded).
     Pnp(PnpArgs),
     /// Map load time and resident memory per point (`sensloc map synth` makes a large map).
     MapLoad(crate::cli::map::MapLoadArgs),
     /// Direct 2D-3D matcher: dual-softmax + MNN timing and confidence statistics.
-    Matching(crate::matching::bench::MatchingBenchArgs),
+    Matching(matching::MatchingBenchArgs),
     /// Server overhead per route beyond the localizer, and multipart/JSON/gRPC agreement.
-    Server(crate::server::bench::ServerBenchArgs),
+    Server(server::ServerBenchArgs),
     /// XFeat ms per image at 640x640, 640x480 and 1024x768, batch 1/4/8, 1 and 2 intra-op
     /// threads, on real images, beside Python onnxruntime on the original model at 640x640.
     Features(FeaturesArgs),
@@ -29,13 +37,13 @@ pub struct FeaturesArgs {
     /// Write the records as JSON ({"records": [{"width","height","batch","threads","ms_per_image"}], ...}).
     #[arg(long)]
     json: Option<PathBuf>,
-    #[arg(long, default_value = "../shared/data/lund/images")]
+    #[arg(long, default_value = "data/lund/images")]
     images: PathBuf,
     /// Model to time (default: models/xfeat/xfeat_dynamic.onnx of this checkout).
     #[arg(long)]
     model: Option<PathBuf>,
     /// Original fixed-size export for the Python reference.
-    #[arg(long, default_value = "../shared/models/xfeat/xfeat.onnx")]
+    #[arg(long, default_value = "models/xfeat/xfeat.onnx")]
     original: PathBuf,
     #[arg(long, default_value = ".venv/bin/python")]
     python: PathBuf,
@@ -91,8 +99,8 @@ pub struct PnpArgs {
 
 pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
     match cmd {
-        BenchCommand::Localize(a) => crate::cli::localize::bench(a),
-        BenchCommand::Calibrate(a) => crate::cli::calibrate::run(a),
+        BenchCommand::Localize(a) => localize::bench(a),
+        BenchCommand::Calibrate(a) => calibrate::run(a),
         BenchCommand::Pnp(a) => {
             let modes: Vec<PoseMode> = if a.mode == "all" {
                 PoseMode::ALL.to_vec()
@@ -120,13 +128,13 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
             Ok(())
         }
         BenchCommand::MapLoad(a) => crate::cli::map::run_load_bench(a),
-        BenchCommand::Matching(a) => crate::matching::bench::run(a),
-        BenchCommand::Server(a) => crate::server::bench::run(a),
-        BenchCommand::Features(a) => features(a),
+        BenchCommand::Matching(a) => matching::run(a),
+        BenchCommand::Server(a) => server::run(a),
+        BenchCommand::Features(a) => run_features(a),
     }
 }
 
-fn features(a: FeaturesArgs) -> anyhow::Result<()> {
+fn run_features(a: FeaturesArgs) -> anyhow::Result<()> {
     let sizes = a
         .sizes
         .iter()
@@ -145,7 +153,7 @@ fn features(a: FeaturesArgs) -> anyhow::Result<()> {
         Some(m) => m,
         None => crate::features::xfeat::default_model_path()?,
     };
-    crate::features::bench::run(&crate::features::bench::BenchOptions {
+    features::run(&features::BenchOptions {
         images: a.images,
         model,
         original: a.original,

@@ -48,3 +48,18 @@ impl fmt::Display for ConfidenceStats {
         write!(f, "kept at {}", kept.join(", "))
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::ConfidenceStats;
+
+    #[test]
+    fn calibration_stats() {
+        let s = ConfidenceStats::from_confidences(&[0.001, 0.002, 0.01, 0.1, f32::NAN], &[0.005, 0.05]);
+        assert_eq!(s.count, 4);
+        assert_eq!(s.kept_at, vec![(0.005, 2), (0.05, 1)]);
+        assert_eq!((s.min, s.max), (0.001, 0.1));
+        assert!(s.to_string().contains("n=4"));
+        assert_eq!(ConfidenceStats::from_confidences(&[], &[0.1]).to_string(), "no mutual nearest neighbours");
+    }
+}

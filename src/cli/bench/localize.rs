@@ -1,0 +1,59 @@
+//! `sensloc bench localize`: per-stage latency of warm end-to-end localization over repeated runs.
+
+use std::path::PathBuf;
+
+use crate::cli::localize::AblationArgs;
+use crate::eval::read_queries;
+use crate::localizer::{Localizer, LocalizerConfig};
+use crate::pose::CamFromWorld;
+use crate::sensor::RequestMetadata;
+
+#[derive(clap::Args)]
+pub struct BenchLocalizeArgs {
+    #[arg(long, default_value = "maps/lund")]
+    pub map: PathBuf,
+    /// Default <map>/queries/queries.jsonl.
+    #[arg(long)]
+    pub queries: Option<PathBuf>,
+    /// Timed passes over the queries (after one warm-up pass).
+    #[arg(long, default_value_t = 10)]
+    pub repeats: usize,
+    #[command(flatten)]
+    pub ablation: AblationArgs,
+}
+
+/// Per-stage p50/p90/p99 of warm end-to-end localization, sequential requests.
+pub fn bench(a: BenchLocalizeArgs) -> anyhow::Result<()> {
+    let loc = Localizer::from_maps_dir(&a.map, LocalizerConfig::default())?;
+    let path = a.queries.clone().unwrap_or_else(|| a.map.join("queries/queries.jsonl"));
+    let (queries, _) = read_queries(&path)?;
+    let ablation = a.ablation.ablation();
+    let inputs: Vec<(Vec<u8>, RequestMetadata, Option<CamFromWorld>)> = queries
+        .iter()
+        .map(|q| Ok((std::fs::read(&q.image_path)?, ablation.request(&q.record.request)?, q.gt)))
+        .collect::<anyhow::Result<_>>()?;
+    for (img, m, gt) in &inputs {
+        ablation.localize(&loc, img, m, gt.as_ref())?;
+    }
+    let mut stages: std::collections::BTreeMap<String, Vec<f64>> = Default::default();
+    let bar = indicatif::ProgressBar::new((a.repeats * inputs.len()) as u64);
+    for _ in 0..a.repeats {
+        for (img, m, gt) in &inputs {
+            let r = ablation.localize(&loc, img, m, gt.as_ref())?;
+            for (k, v) in r.timing_ms {
+                stages.entry(k).or_default().push(v);
+            }
+            bar.inc(1);
+        }
+    }
+    bar.finish_and_clear();
+    let n = stages.get("total").map_or(0, Vec::len);
+    println!("{n} warm runs over {} queries, sequential, {} intra-op threads\n", inputs.len(), loc.config().intra_threads);
+    println!("| stage | p50 ms | p90 ms | p99 ms |");
+    println!("|---|---|---|---|");
+    for (k, v) in stages {
+        let q = |p: f64| crate::stats::percentile(&v, p);
+        println!("| {k} | {:.1} | {:.1} | {:.1} |", q(0.5), q(0.9), q(0.99));
+    }
+    Ok(())
+}

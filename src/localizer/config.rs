@@ -1,0 +1,106 @@
+//! Every knob of the pipeline, with the calibrated defaults, and the per-query switches that
+//! evaluation uses (the server always runs the defaults).
+
+use std::path::PathBuf;
+
+use serde::{Deserialize, Serialize};
+
+use super::decision::DecisionConfig;
+use crate::features;
+use crate::matching::MatcherConfig;
+use crate::pose::PoseMode;
+use crate::sensor::PriorConfig;
+
+/// How much lower the feature network's threads run than the request threads (nice steps): on
+/// a saturated CPU, parsing, admission and 429s must not wait behind a convolution. Measured on
+/// the 2-core machine at 2× capacity: 94.4 % of the 429s within 10 ms at 0, 98.2 % at 10
+/// (`loadtest/capacity.sh`, docs/capacity.md).
+pub const INFERENCE_NICE: i32 = 10;
+
+/// Query network long side. The map is built at 640; querying at 800 (800×600 for lund's
+/// 1024×768) halves the worst demo error (0.89 → 0.41 m on query 21, README "Calibration"),
+/// since a coarse cell shrinks from 12.8 to 10.2 original pixels.
+pub const QUERY_LONG_SIDE: u32 = 800;
+
+/// Every knob of the pipeline; defaults are the calibrated values (README, "Calibration").
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(default)]
+pub struct LocalizerConfig {
+    pub prior: PriorConfig,
+    /// Retrieval: references kept after ranking, and the sub-map's point cap.
+    pub top_k: usize,
+    pub max_points: usize,
+    pub matcher: MatcherConfig,
+    /// None: up2p when gravity is known, else p3p.
+    pub pose_mode: Option<PoseMode>,
+    /// RANSAC inlier threshold in pixels for a 1024-pixel long side; scaled with the image.
+    pub reproj_threshold_px: f64,
+    pub ransac_seed: u64,
+    pub decision: DecisionConfig,
+    /// Network input long side.
+    pub long_side: u32,
+    pub max_pixels: u64,
+    pub queue_capacity: usize,
+    pub max_batch: usize,
+    pub max_wait_ms: f64,
+    pub intra_threads: usize,
+    /// The feature model; None finds `models/xfeat/xfeat_dynamic.onnx`.
+    pub model: Option<PathBuf>,
+    pub verify_map_checksums: bool,
+}
+
+impl Default for LocalizerConfig {
+    fn default() -> Self {
+        Self {
+            prior: PriorConfig::default(),
+            top_k: 10,
+            max_points: 8000,
+            matcher: MatcherConfig::default(),
+            pose_mode: None,
+            reproj_threshold_px: 12.0,
+            ransac_seed: 0,
+            decision: DecisionConfig::default(),
+            long_side: QUERY_LONG_SIDE,
+            max_pixels: features::preprocess::DEFAULT_MAX_PIXELS,
+            queue_capacity: 64,
+            max_batch: 8,
+            max_wait_ms: 2.0,
+            intra_threads: 2,
+            model: None,
+            verify_map_checksums: true,
+        }
+    }
+}
+
+/// Which sensor prior gates the references before VLAD ranking (the paper's Tables 2 and 4).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub enum Gate {
+    /// Rank every reference image by VLAD alone.
+    #[serde(rename = "none")]
+    None,
+    /// Principal-axis gate only (heading), no radius.
+    #[serde(rename = "axis")]
+    Axis,
+    /// GPS radius only, no axis gate.
+    #[serde(rename = "gps")]
+    Gps,
+    /// Both: the system's default.
+    #[default]
+    #[serde(rename = "axis+gps")]
+    AxisGps,
+}
+
+/// Per-query switches for evaluation and ablations; the server uses the defaults.
+#[derive(Debug, Clone, Default)]
+pub struct QueryOptions {
+    /// Ignore the image's EXIF GPS when the request has none (to simulate "no GPS").
+    pub no_exif_gps: bool,
+    pub pose_mode: Option<PoseMode>,
+    pub theta: Option<f32>,
+    pub top_k: Option<usize>,
+    /// RANSAC threshold (px at a 1024-pixel long side).
+    pub reproj_threshold_px: Option<f64>,
+    pub gate: Gate,
+    /// Use exactly these reference images (indices into the map) instead of gating and ranking.
+    pub references: Option<Vec<usize>>,
+}
