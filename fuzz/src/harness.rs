@@ -16,7 +16,8 @@ use sensloc::localizer::camera::query_camera;
 use sensloc::map::{bundle, colmap};
 use sensloc::sensor::{self, PriorConfig, RequestMetadata, SensorPrior, ValidatedRequest};
 use sensloc::server::proto::v1 as pb;
-use sensloc::server::{convert, http, image_check, ApiError, ErrorKind, Limits};
+use sensloc::features::check_image;
+use sensloc::server::{convert, http, ApiError, ErrorKind, Limits};
 
 /// Pixel limit of the header check: the server default.
 pub const CHECK_MAX_PIXELS: u64 = sensloc::features::preprocess::DEFAULT_MAX_PIXELS;
@@ -61,9 +62,9 @@ fn assert_not_internal(e: &ApiError, what: &str) {
 /// (a) Image bytes: the server's header check, the EXIF reader, the decoder with its limits,
 /// the EXIF camera and the network resize.
 pub fn image(data: &[u8]) {
-    let header = image_check::check_image(data, CHECK_MAX_PIXELS);
+    let header = check_image(data, CHECK_MAX_PIXELS);
     if let Err(e) = &header {
-        assert_not_internal(e, "check_image");
+        assert_not_internal(&ApiError::from(e.clone()), "check_image");
     }
     let exif = ExifInfo::parse(data);
     assert!((1..=8).contains(&exif.orientation), "orientation {} out of 1..=8", exif.orientation);
@@ -141,7 +142,7 @@ pub fn metadata_json(data: &[u8]) {
     }
     match convert::json_body(data, limits.max_metadata_bytes) {
         Ok((image, meta)) => {
-            let _ = image_check::check_image(&image, CHECK_MAX_PIXELS);
+            let _ = check_image(&image, CHECK_MAX_PIXELS);
             validate_metadata(&meta, 768, 1024);
         }
         Err(e) => assert_not_internal(&e, "json_body"),
@@ -157,7 +158,7 @@ pub fn proto_request(data: &[u8]) {
     assert_eq!(again.encode_to_vec(), req.encode_to_vec(), "proto round trip");
     match convert::proto_request(req) {
         Ok((image, meta)) => {
-            let _ = image_check::check_image(&image, CHECK_MAX_PIXELS);
+            let _ = check_image(&image, CHECK_MAX_PIXELS);
             validate_metadata(&meta, 1024, 768);
             // The client-side conversion back must accept what the server accepted.
             if sensor::validate(&meta).is_ok() {
@@ -194,7 +195,7 @@ pub fn multipart(data: &[u8]) {
     let parsed = runtime().block_on(http::parse_multipart(&ctype, Bytes::copy_from_slice(body), limits.max_body_bytes, limits.max_metadata_bytes));
     match parsed {
         Ok((image, meta)) => {
-            let _ = image_check::check_image(&image, CHECK_MAX_PIXELS);
+            let _ = check_image(&image, CHECK_MAX_PIXELS);
             validate_metadata(&meta, 1024, 768);
         }
         Err(e) => assert_not_internal(&e, "parse_multipart"),

@@ -13,12 +13,8 @@ use crate::stats::percentile;
 
 #[derive(clap::Args)]
 pub struct EvalArgs {
-    /// Map bundle folder (or a folder of bundles).
-    #[arg(long, default_value = "maps/lund")]
-    pub map: PathBuf,
-    /// The queries file (default <map>/queries/queries.jsonl).
-    #[arg(long)]
-    pub queries: Option<PathBuf>,
+    #[command(flatten)]
+    pub input: crate::cli::MapQueries,
     /// Write the report as JSON (schema in docs/eval.md).
     #[arg(long)]
     pub json: Option<PathBuf>,
@@ -58,7 +54,7 @@ pub struct EvalArgs {
 }
 
 pub fn run(a: EvalArgs) -> anyhow::Result<()> {
-    let queries = a.queries.clone().unwrap_or_else(|| a.map.join("queries/queries.jsonl"));
+    let queries = a.input.queries_path();
     let o = EvalOptions { ablation: a.ablation.ablation(), degrade: a.degrade.clone(), seed: a.seed, strict: a.strict, progress: true };
     if let Some(dir) = &a.export_degraded {
         let (qs, bad) = read_queries(&queries)?;
@@ -75,7 +71,7 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
     let report = match &a.from {
         Some(p) => EvalReport::read(p)?,
         None => {
-            let loc = Localizer::from_maps_dir(&a.map, LocalizerConfig::default())?;
+            let loc = Localizer::from_maps_dir(&a.input.map, LocalizerConfig::default())?;
             loc.warm_up()?;
             if a.ablate {
                 let rows = ablate::run_grid(&loc, &queries, &o)?;

@@ -14,20 +14,16 @@ use crate::sensor::{RequestMetadata, DEFAULT_MAX_METADATA_BYTES};
 
 #[derive(clap::Args)]
 pub struct LocalizeArgs {
-    /// Map bundle folder (or a folder of bundles).
-    #[arg(long, default_value = "maps/lund")]
-    pub map: PathBuf,
+    #[command(flatten)]
+    pub input: crate::cli::MapQueries,
     /// Query image (JPEG or PNG).
     pub image: Option<PathBuf>,
     /// Request metadata JSON (the schema in the README).
     #[arg(long)]
     pub meta: Option<PathBuf>,
-    /// Localize every query of <map>/queries/queries.jsonl and compare with its ground truth.
+    /// Localize every query of the queries file and compare with its ground truth.
     #[arg(long)]
     pub demo: bool,
-    /// Queries file for --demo (default <map>/queries/queries.jsonl).
-    #[arg(long)]
-    pub queries: Option<PathBuf>,
     #[command(flatten)]
     pub ablation: AblationArgs,
 }
@@ -69,9 +65,9 @@ impl AblationArgs {
 }
 
 pub fn run(a: LocalizeArgs) -> anyhow::Result<()> {
-    let loc = Localizer::from_maps_dir(&a.map, LocalizerConfig::default())?;
+    let loc = Localizer::from_maps_dir(&a.input.map, LocalizerConfig::default())?;
     if a.demo {
-        let queries = a.queries.clone().unwrap_or_else(|| a.map.join("queries/queries.jsonl"));
+        let queries = a.input.queries_path();
         return demo(&loc, &queries, &a.ablation.ablation());
     }
     let image = a.image.as_ref().context("give an IMAGE to localize, or --demo")?;

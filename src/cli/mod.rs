@@ -7,6 +7,23 @@ pub mod localize;
 pub mod map;
 pub mod serve;
 
+/// `--map` and `--queries`, for the commands that run a queries file against a map.
+#[derive(clap::Args, Clone)]
+pub struct MapQueries {
+    /// Map bundle folder (or a folder of bundles).
+    #[arg(long, default_value = "maps/lund")]
+    pub map: std::path::PathBuf,
+    /// The queries file [default: <map>/queries/queries.jsonl].
+    #[arg(long)]
+    pub queries: Option<std::path::PathBuf>,
+}
+
+impl MapQueries {
+    pub fn queries_path(&self) -> std::path::PathBuf {
+        self.queries.clone().unwrap_or_else(|| self.map.join("queries/queries.jsonl"))
+    }
+}
+
 /// Logs go to stderr so that stdout stays machine-readable; `RUST_LOG` filters them.
 pub fn init_tracing() {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()

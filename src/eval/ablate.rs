@@ -4,8 +4,6 @@
 
 use std::path::Path;
 
-use serde::{Deserialize, Serialize};
-
 use crate::localizer::{Gate, LocalizeError, LocalizeResult, Localizer, Observation, Observed, QueryOptions};
 use crate::map::Map;
 use crate::pose::{self, CamFromWorld, PoseMode};
@@ -16,41 +14,19 @@ use super::queries::drop_sensors;
 use super::run::{evaluate, EvalOptions};
 
 /// Which references retrieval uses: a sensor gate before VLAD ranking, or the ground-truth
-/// covisibility oracle.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+/// covisibility oracle (`gt`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum RetrievalMode {
-    #[serde(rename = "none")]
-    None,
-    #[serde(rename = "axis")]
-    Axis,
-    #[serde(rename = "gps")]
-    Gps,
-    #[serde(rename = "axis+gps")]
-    AxisGps,
+    Gated(Gate),
     /// The references that see the most map points inside the query's ground-truth view.
-    #[serde(rename = "gt")]
     Gt,
 }
 
 impl RetrievalMode {
-    pub const ALL: [RetrievalMode; 5] = [Self::None, Self::Axis, Self::Gps, Self::AxisGps, Self::Gt];
-
     pub fn name(self) -> &'static str {
         match self {
-            Self::None => "none",
-            Self::Axis => "axis",
-            Self::Gps => "gps",
-            Self::AxisGps => "axis+gps",
+            Self::Gated(g) => g.name(),
             Self::Gt => "gt",
-        }
-    }
-
-    fn gate(self) -> Gate {
-        match self {
-            Self::None => Gate::None,
-            Self::Axis => Gate::Axis,
-            Self::Gps => Gate::Gps,
-            Self::AxisGps | Self::Gt => Gate::AxisGps,
         }
     }
 }
@@ -58,10 +34,14 @@ impl RetrievalMode {
 impl std::str::FromStr for RetrievalMode {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {
-        Self::ALL
-            .into_iter()
-            .find(|m| m.name() == s)
-            .ok_or_else(|| format!("unknown retrieval mode '{s}'; allowed: none, axis, gps, axis+gps, gt"))
+        match s {
+            "gt" => Ok(Self::Gt),
+            _ => Gate::ALL
+                .into_iter()
+                .find(|g| g.name() == s)
+                .map(Self::Gated)
+                .ok_or_else(|| format!("unknown retrieval mode '{s}'; allowed: none, axis, gps, axis+gps, gt")),
+        }
     }
 }
 
@@ -95,7 +75,10 @@ impl Ablation {
             theta: self.theta,
             top_k: self.topk,
             reproj_threshold_px: self.threshold_px,
-            gate: self.retrieval.map_or(Gate::AxisGps, RetrievalMode::gate),
+            gate: match self.retrieval {
+                Some(RetrievalMode::Gated(g)) => g,
+                Some(RetrievalMode::Gt) | None => Gate::default(),
+            },
             references: None,
         }
     }
@@ -147,9 +130,9 @@ pub fn standard_grid() -> Vec<(String, Ablation)> {
     let drop = |s: &[&str]| with(&|a| a.drop = s.iter().map(|x| x.to_string()).collect());
     vec![
         ("default (axis+gps, up2p)".into(), base.clone()),
-        ("--retrieval none".into(), with(&|a| a.retrieval = Some(RetrievalMode::None))),
-        ("--retrieval gps".into(), with(&|a| a.retrieval = Some(RetrievalMode::Gps))),
-        ("--retrieval axis".into(), with(&|a| a.retrieval = Some(RetrievalMode::Axis))),
+        ("--retrieval none".into(), with(&|a| a.retrieval = Some(RetrievalMode::Gated(Gate::None)))),
+        ("--retrieval gps".into(), with(&|a| a.retrieval = Some(RetrievalMode::Gated(Gate::Gps)))),
+        ("--retrieval axis".into(), with(&|a| a.retrieval = Some(RetrievalMode::Gated(Gate::Axis)))),
         ("--retrieval gt".into(), with(&|a| a.retrieval = Some(RetrievalMode::Gt))),
         ("--ransac p3p".into(), with(&|a| a.ransac = Some(PoseMode::P3p))),
         ("--ransac p3p+gravity".into(), with(&|a| a.ransac = Some(PoseMode::P3pGravity))),

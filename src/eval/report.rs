@@ -34,6 +34,11 @@ fn localized_cell(c: &ConditionSummary) -> String {
     format!("{} ({p:.1} %)", c.localized)
 }
 
+/// n, localized, the recalls and the median errors of one condition, as table cells.
+fn summary_cells(c: &ConditionSummary) -> String {
+    format!("{} | {} | {} | {} | {}", c.n, localized_cell(c), recall_cells(c), num(c.median_t_err_m, 3), num(c.median_r_err_deg, 2))
+}
+
 /// One markdown table per condition (recall, medians, and the p50/p90 of every stage).
 pub fn condition_tables(r: &EvalReport) -> String {
     let mut s = String::new();
@@ -41,15 +46,7 @@ pub fn condition_tables(r: &EvalReport) -> String {
         let _ = writeln!(s, "**{name}**\n");
         let _ = writeln!(s, "| n | localized | {} | median t (m) | median R (°) |", recall_header());
         let _ = writeln!(s, "|---|---|---|---|---|---|---|");
-        let _ = writeln!(
-            s,
-            "| {} | {} | {} | {} | {} |\n",
-            c.n,
-            localized_cell(c),
-            recall_cells(c),
-            num(c.median_t_err_m, 3),
-            num(c.median_r_err_deg, 2)
-        );
+        let _ = writeln!(s, "| {} |\n", summary_cells(c));
         let stages = ordered_stages(c);
         let _ = writeln!(s, "| ms | {} |", stages.join(" | "));
         let _ = writeln!(s, "|---|{}", "---|".repeat(stages.len()));
@@ -82,15 +79,7 @@ pub fn grid_table(rows: &[(String, EvalReport, f64)]) -> String {
     for (name, r, grav) in rows {
         for (cond, c) in &r.conditions {
             let total = c.timing_ms.get("total").map_or("-".into(), |p| format!("{:.0}", p.p50));
-            let _ = writeln!(
-                s,
-                "| {name} | {cond} | {} | {} | {} | {} | {} | {grav:.0} | {total} |",
-                c.n,
-                localized_cell(c),
-                recall_cells(c),
-                num(c.median_t_err_m, 3),
-                num(c.median_r_err_deg, 2)
-            );
+            let _ = writeln!(s, "| {name} | {cond} | {} | {grav:.0} | {total} |", summary_cells(c));
         }
         if !r.errors.is_empty() {
             let _ = writeln!(s, "| {name} | ({} errors) | | | | | | | | | |", r.errors.len());

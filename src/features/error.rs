@@ -2,7 +2,7 @@
 use std::path::PathBuf;
 
 /// Why an image was refused before it reached the network.
-#[derive(Debug, thiserror::Error)]
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum ImageError {
     #[error("the image is empty (0 bytes)")]
     Empty,

@@ -1,9 +1,9 @@
 //! Learned local features: XFeat through ONNX Runtime.
 //!
-//! `decode_image` → `preprocess` → `XFeat::run` (or the batching `FeatureQueue`) → `DenseFeatures`
-//! (coarse 1/8-scale descriptors for direct 2D-3D matching, the keypoint heatmap and reliability),
-//! and `keypoints::detect` for sparse sub-pixel keypoints. Every coordinate handed out is in the
-//! ORIGINAL upright image's pixels, COLMAP convention (pixel centres at +0.5).
+//! `check_image` → `decode_image` → `preprocess` → `XFeat::run` (or the batching `FeatureQueue`)
+//! → `DenseFeatures` (coarse 1/8-scale descriptors for direct 2D-3D matching, the keypoint heatmap
+//! and reliability). Every coordinate handed out is in the ORIGINAL upright image's pixels,
+//! COLMAP convention (pixel centres at +0.5).
 //!
 //! Runtime: ONNX Runtime {`runtime::ORT_VERSION`} loaded at run time (`bash scripts/setup.sh`
 //! installs it into third_party/onnxruntime/; `ORT_DYLIB_PATH` overrides).
@@ -18,15 +18,12 @@
 //! and `XFeat::execution_target()` reports `Cpu`. GPU check:
 //! `cargo test --release --features cuda --test features_cuda -- --nocapture`.
 
-
 pub mod dense;
 pub mod error;
 pub mod exif;
 pub mod image_check;
 pub mod preprocess;
 pub mod queue;
-
-
 pub mod runtime;
 pub mod xfeat;
 

@@ -90,6 +90,19 @@ pub enum Gate {
     AxisGps,
 }
 
+impl Gate {
+    pub const ALL: [Gate; 4] = [Gate::None, Gate::Axis, Gate::Gps, Gate::AxisGps];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Gate::None => "none",
+            Gate::Axis => "axis",
+            Gate::Gps => "gps",
+            Gate::AxisGps => "axis+gps",
+        }
+    }
+}
+
 /// Per-query switches for evaluation and ablations; the server uses the defaults.
 #[derive(Debug, Clone, Default)]
 pub struct QueryOptions {

@@ -350,21 +350,8 @@ impl Localizer {
 }
 
 fn not_localized(map: Option<&LoadedMap>, reason: Reason, timing: BTreeMap<String, f64>, t_start: Instant, req: &ValidatedRequest) -> LocalizeResult {
-    LocalizeResult {
-        status: Status::NotLocalized,
-        reason: Some(reason),
-        map: map.map(|m| m.map.id().to_string()).unwrap_or_default(),
-        map_version: map.map(|m| m.version.clone()).unwrap_or_default(),
-        map_generation: 0,
-        cam_from_world: None,
-        world_from_cam: None,
-        geo: None,
-        accuracy: None,
-        inliers: InlierStats::default(),
-        retrieval: RetrievalInfo::default(),
-        timing_ms: finish(timing, t_start),
-        capture_time: req.capture_time.clone(),
-    }
+    let (id, version) = map.map_or(("", ""), |m| (m.map.id(), m.version.as_str()));
+    LocalizeResult { timing_ms: finish(timing, t_start), capture_time: req.capture_time.clone(), ..LocalizeResult::not_localized(reason, id, version) }
 }
 
 fn lap(timing: &mut BTreeMap<String, f64>, name: &str, t: Instant) {

@@ -108,6 +108,27 @@ pub struct LocalizeResult {
     pub capture_time: Option<String>,
 }
 
+impl LocalizeResult {
+    /// NOT_LOCALIZED for `reason` on `map` (empty: no map), with nothing else filled in.
+    pub fn not_localized(reason: Reason, map: &str, map_version: &str) -> Self {
+        Self {
+            status: Status::NotLocalized,
+            reason: Some(reason),
+            map: map.to_string(),
+            map_version: map_version.to_string(),
+            map_generation: 0,
+            cam_from_world: None,
+            world_from_cam: None,
+            geo: None,
+            accuracy: None,
+            inliers: InlierStats::default(),
+            retrieval: RetrievalInfo::default(),
+            timing_ms: BTreeMap::new(),
+            capture_time: None,
+        }
+    }
+}
+
 fn is_zero(v: &u64) -> bool {
     *v == 0
 }

@@ -259,6 +259,56 @@ impl AbsolutePoseProblem<'_> {
         (fx2 * ex * ex + fy2 * ey * ey, pz > Z_EPS)
     }
 
+    /// For each cap c, Σ min(e², c) over all points (e² = f32::MAX behind the camera), in blocks
+    /// of 128 with 8 accumulator lanes (so that the loop vectorizes); `None` as soon as `stop`
+    /// holds for the running totals.
+    #[inline(always)]
+    fn truncated_sums<const K: usize>(&self, m: &RtPose, caps: [f32; K], stop: impl Fn(&[f64; K]) -> bool) -> Option<[f64; K]> {
+        let (r, t) = self.model_f32(m);
+        let (fx2, fy2) = ((self.fx * self.fx) as f32, (self.fy * self.fy) as f32);
+        let e2_at = |x: f32, y: f32, z: f32, u: f32, v: f32| {
+            let (e2, ok) = Self::err2(&r, &t, fx2, fy2, x, y, z, u, v);
+            if ok { e2 } else { f32::MAX }
+        };
+        const BLOCK: usize = 128;
+        let n = self.sx.len();
+        let mut totals = [0.0f64; K];
+        let mut start = 0;
+        while start < n {
+            let end = (start + BLOCK).min(n);
+            let (xs, _) = self.sx[start..end].as_chunks::<8>();
+            let (ys, _) = self.sy[start..end].as_chunks::<8>();
+            let (zs, _) = self.sz[start..end].as_chunks::<8>();
+            let (us, _) = self.su[start..end].as_chunks::<8>();
+            let (vs, _) = self.sv[start..end].as_chunks::<8>();
+            let mut acc = [[0.0f32; 8]; K];
+            for c in 0..xs.len() {
+                let (x, y, z, u, v) = (&xs[c], &ys[c], &zs[c], &us[c], &vs[c]);
+                for k in 0..8 {
+                    let e2 = e2_at(x[k], y[k], z[k], u[k], v[k]);
+                    for (a, cap) in acc.iter_mut().zip(caps) {
+                        a[k] += e2.min(cap);
+                    }
+                }
+            }
+            let mut block = acc.map(|a| a.iter().sum::<f32>());
+            for i in start + xs.len() * 8..end {
+                let e2 = e2_at(self.sx[i], self.sy[i], self.sz[i], self.su[i], self.sv[i]);
+                for (b, cap) in block.iter_mut().zip(caps) {
+                    *b += e2.min(cap);
+                }
+            }
+            for (tot, b) in totals.iter_mut().zip(block) {
+                *tot += b as f64;
+            }
+            if stop(&totals) {
+                return None;
+            }
+            start = end;
+        }
+        Some(totals)
+    }
+
     fn inlier_indices(&self, m: &RtPose, out: &mut Vec<usize>) {
         self.inlier_indices_at(m, self.thr2, out)
     }
@@ -323,86 +373,14 @@ impl RansacProblem for AbsolutePoseProblem<'_> {
     }
 
     fn score(&self, m: &RtPose, bound: f64) -> Option<f64> {
-        let (r, t) = self.model_f32(m);
-        let (fx2, fy2, thr2) = ((self.fx * self.fx) as f32, (self.fy * self.fy) as f32, self.thr2 as f32);
-        const BLOCK: usize = 128;
-        let n = self.sx.len();
-        let mut total = 0.0f64;
-        let mut start = 0;
-        while start < n {
-            let end = (start + BLOCK).min(n);
-            let (xs, _) = self.sx[start..end].as_chunks::<8>();
-            let (ys, _) = self.sy[start..end].as_chunks::<8>();
-            let (zs, _) = self.sz[start..end].as_chunks::<8>();
-            let (us, _) = self.su[start..end].as_chunks::<8>();
-            let (vs, _) = self.sv[start..end].as_chunks::<8>();
-            let mut acc = [0.0f32; 8];
-            for c in 0..xs.len() {
-                let (x, y, z, u, v) = (&xs[c], &ys[c], &zs[c], &us[c], &vs[c]);
-                for k in 0..8 {
-                    let (e2, ok) = Self::err2(&r, &t, fx2, fy2, x[k], y[k], z[k], u[k], v[k]);
-                    acc[k] += if ok { e2.min(thr2) } else { thr2 };
-                }
-            }
-            let mut block: f32 = acc.iter().sum();
-            for i in start + xs.len() * 8..end {
-                let (e2, ok) = Self::err2(&r, &t, fx2, fy2, self.sx[i], self.sy[i], self.sz[i], self.su[i], self.sv[i]);
-                block += if ok { e2.min(thr2) } else { thr2 };
-            }
-            total += block as f64;
-            if total > bound {
-                return None;
-            }
-            start = end;
-        }
-        Some(total)
+        self.truncated_sums(m, [self.thr2 as f32], |t| t[0] > bound).map(|t| t[0])
     }
 
     fn score_pair(&self, m: &RtPose, bound: f64, bound_wide: f64) -> Option<(f64, f64)> {
         if self.score_thr2 <= self.thr2 {
             return self.score(m, bound).map(|s| (s, s));
         }
-        let (r, t) = self.model_f32(m);
-        let (fx2, fy2, thr2) = ((self.fx * self.fx) as f32, (self.fy * self.fy) as f32, self.thr2 as f32);
-        let wthr2 = self.score_thr2 as f32;
-        const BLOCK: usize = 128;
-        let n = self.sx.len();
-        let (mut total, mut total_w) = (0.0f64, 0.0f64);
-        let mut start = 0;
-        while start < n {
-            let end = (start + BLOCK).min(n);
-            let (xs, _) = self.sx[start..end].as_chunks::<8>();
-            let (ys, _) = self.sy[start..end].as_chunks::<8>();
-            let (zs, _) = self.sz[start..end].as_chunks::<8>();
-            let (us, _) = self.su[start..end].as_chunks::<8>();
-            let (vs, _) = self.sv[start..end].as_chunks::<8>();
-            let mut acc = [0.0f32; 8];
-            let mut acc_w = [0.0f32; 8];
-            for c in 0..xs.len() {
-                let (x, y, z, u, v) = (&xs[c], &ys[c], &zs[c], &us[c], &vs[c]);
-                for k in 0..8 {
-                    let (e2, ok) = Self::err2(&r, &t, fx2, fy2, x[k], y[k], z[k], u[k], v[k]);
-                    let e2 = if ok { e2 } else { f32::MAX };
-                    acc[k] += e2.min(thr2);
-                    acc_w[k] += e2.min(wthr2);
-                }
-            }
-            let mut block: f32 = acc.iter().sum();
-            let mut block_w: f32 = acc_w.iter().sum();
-            for i in start + xs.len() * 8..end {
-                let (e2, ok) = Self::err2(&r, &t, fx2, fy2, self.sx[i], self.sy[i], self.sz[i], self.su[i], self.sv[i]);
-                let e2 = if ok { e2 } else { f32::MAX };
-                block += e2.min(thr2);
-                block_w += e2.min(wthr2);
-            }
-            total += block as f64;
-            total_w += block_w as f64;
-            if total > bound && total_w > bound_wide {
-                return None;
-            }
-            start = end;
-        }
-        Some((total, total_w))
+        self.truncated_sums(m, [self.thr2 as f32, self.score_thr2 as f32], |t| t[0] > bound && t[1] > bound_wide).map(|t| (t[0], t[1]))
     }
 
     fn count_inliers(&self, m: &RtPose) -> usize {

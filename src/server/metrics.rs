@@ -172,21 +172,10 @@ mod tests {
     use crate::localizer::{InlierStats, Reason, RetrievalInfo};
 
     fn result(status: Status, reason: Option<Reason>) -> LocalizeResult {
-        LocalizeResult {
-            status,
-            reason,
-            map: "lund".into(),
-            map_version: "abc".into(),
-            map_generation: 0,
-            cam_from_world: None,
-            world_from_cam: None,
-            geo: None,
-            accuracy: None,
-            inliers: InlierStats::default(),
-            retrieval: RetrievalInfo::default(),
-            timing_ms: [("features".to_string(), 40.0), ("total".to_string(), 90.0)].into_iter().collect(),
-            capture_time: None,
-        }
+        let mut r = LocalizeResult::not_localized(Reason::NoCandidates, "lund", "abc");
+        (r.status, r.reason) = (status, reason);
+        r.timing_ms = [("features".to_string(), 40.0), ("total".to_string(), 90.0)].into_iter().collect();
+        r
     }
 
     #[test]

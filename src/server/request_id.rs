@@ -63,6 +63,17 @@ fn log_done(status: u16, ms: f64, err: Option<&ApiError>) {
     }
 }
 
+/// Runs the request with its deadline attached, or answers a bad deadline header with `refuse`.
+async fn with_deadline(core: &Core, mut req: Request, next: Next, refuse: impl FnOnce(ApiError) -> Response) -> Response {
+    match Deadline::from_headers(req.headers(), &core.limits) {
+        Ok(d) => {
+            req.extensions_mut().insert(d);
+            next.run(req).await
+        }
+        Err(e) => refuse(e),
+    }
+}
+
 /// HTTP: id, span, deadline, access log, `sensloc_requests_total{protocol="http"}`.
 pub async fn http_layer(State(core): State<Arc<Core>>, mut req: Request, next: Next) -> Response {
     let id = assign(&mut req);
@@ -70,13 +81,7 @@ pub async fn http_layer(State(core): State<Arc<Core>>, mut req: Request, next: N
     let span = tracing::info_span!("http", request_id = %id, method = %req.method(), route = %route);
     async move {
         let t0 = std::time::Instant::now();
-        let mut resp = match Deadline::from_headers(req.headers(), &core.limits) {
-            Ok(d) => {
-                req.extensions_mut().insert(d);
-                next.run(req).await
-            }
-            Err(e) => e.into_response(),
-        };
+        let mut resp = with_deadline(&core, req, next, |e| e.into_response()).await;
         let secs = t0.elapsed().as_secs_f64();
         let status = resp.status().as_u16();
         core.metrics.observe_request("http", &route, status.to_string().as_str(), secs);
@@ -96,13 +101,7 @@ pub async fn grpc_layer(State(core): State<Arc<Core>>, mut req: Request, next: N
     let span = tracing::info_span!("grpc", request_id = %id, method = %req.uri().path());
     async move {
         let t0 = std::time::Instant::now();
-        let mut resp = match Deadline::from_headers(req.headers(), &core.limits) {
-            Ok(d) => {
-                req.extensions_mut().insert(d);
-                next.run(req).await
-            }
-            Err(e) => e.to_grpc().into_http(),
-        };
+        let mut resp = with_deadline(&core, req, next, |e| e.to_grpc().into_http()).await;
         tracing::debug!(ms = t0.elapsed().as_secs_f64() * 1e3, "call done");
         echo(&mut resp, &id);
         resp

@@ -12,11 +12,8 @@ use crate::matching::{MatcherConfig, Refinement};
 
 #[derive(clap::Args)]
 pub struct CalibrateArgs {
-    #[arg(long, default_value = "maps/lund")]
-    pub map: PathBuf,
-    /// Default <map>/queries/queries.jsonl.
-    #[arg(long)]
-    pub queries: Option<PathBuf>,
+    #[command(flatten)]
+    pub input: crate::cli::MapQueries,
     #[arg(long, value_delimiter = ',', default_value = "0.1,0.05,0.03,0.02")]
     pub tau: Vec<f32>,
     #[arg(long, value_delimiter = ',', default_value = "0.0005,0.001,0.002,0.005,0.01,0.02,0.05")]
@@ -27,7 +24,7 @@ pub struct CalibrateArgs {
 }
 
 pub fn run(a: CalibrateArgs) -> anyhow::Result<()> {
-    let queries_path = a.queries.clone().unwrap_or_else(|| a.map.join("queries/queries.jsonl"));
+    let queries_path = a.input.queries_path();
     let (queries, _) = read_queries(&queries_path)?;
     let methods = [Refinement::CellCentre, Refinement::Heatmap, Refinement::Descriptor];
     // (tau, theta) → (matches, correct); (method) → refinement errors at the default τ, θ.
@@ -35,7 +32,7 @@ pub fn run(a: CalibrateArgs) -> anyhow::Result<()> {
     let mut refine_err: Vec<Vec<f64>> = vec![Vec::new(); methods.len()];
     let mut peak: Vec<Vec<f32>> = vec![Vec::new(); a.tau.len()];
     let base = LocalizerConfig::default();
-    let loc = Localizer::from_maps_dir(&a.map, base.clone())?;
+    let loc = Localizer::from_maps_dir(&a.input.map, base.clone())?;
     for q in queries.iter().filter(|q| q.gt.is_some()) {
         let gt = q.gt.expect("filtered");
         let bytes = std::fs::read(&q.image_path)?;

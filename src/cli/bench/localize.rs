@@ -10,11 +10,8 @@ use crate::sensor::RequestMetadata;
 
 #[derive(clap::Args)]
 pub struct BenchLocalizeArgs {
-    #[arg(long, default_value = "maps/lund")]
-    pub map: PathBuf,
-    /// Default <map>/queries/queries.jsonl.
-    #[arg(long)]
-    pub queries: Option<PathBuf>,
+    #[command(flatten)]
+    pub input: crate::cli::MapQueries,
     /// Timed passes over the queries (after one warm-up pass).
     #[arg(long, default_value_t = 10)]
     pub repeats: usize,
@@ -24,8 +21,8 @@ pub struct BenchLocalizeArgs {
 
 /// Per-stage p50/p90/p99 of warm end-to-end localization, sequential requests.
 pub fn bench(a: BenchLocalizeArgs) -> anyhow::Result<()> {
-    let loc = Localizer::from_maps_dir(&a.map, LocalizerConfig::default())?;
-    let path = a.queries.clone().unwrap_or_else(|| a.map.join("queries/queries.jsonl"));
+    let loc = Localizer::from_maps_dir(&a.input.map, LocalizerConfig::default())?;
+    let path = a.input.queries_path();
     let (queries, _) = read_queries(&path)?;
     let ablation = a.ablation.ablation();
     let inputs: Vec<(Vec<u8>, RequestMetadata, Option<CamFromWorld>)> = queries
