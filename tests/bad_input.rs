@@ -9,7 +9,7 @@ use base64::Engine as _;
 use prost::bytes::BufMut as _;
 use sensloc::client::{json_body, multipart_parts, Client, MULTIPART_BOUNDARY};
 use sensloc::server::proto::v1 as pb;
-use sensloc::server::{self, convert, RunningServer, ServerConfig};
+use sensloc::server::{self, convert, RunningServer};
 use tonic::Code;
 
 mod common;

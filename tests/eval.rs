@@ -5,9 +5,10 @@ use std::collections::BTreeMap;
 use std::path::Path;
 use std::sync::OnceLock;
 
-use sensloc::cli::localize::AblationArgs;
+use sensloc::eval::ablate::{Ablation, RetrievalMode};
 use sensloc::eval::degrade::{darken, Degradation};
-use sensloc::eval::metrics::{percentile, recall, EvalReport, QueryOutcome};
+use sensloc::eval::metrics::{recall, EvalReport, QueryOutcome};
+use sensloc::stats::percentile;
 use sensloc::eval::retrieval::recall_precision;
 use sensloc::eval::{evaluate, EvalOptions, EvalRun};
 use sensloc::localizer::{Localizer, LocalizerConfig};
@@ -21,14 +22,14 @@ fn localizer() -> &'static Localizer {
     L.get_or_init(|| Localizer::from_maps_dir(MAP.as_ref(), LocalizerConfig::default()).expect("demo map loads"))
 }
 
-fn eval_with(ablation: AblationArgs) -> EvalRun {
+fn eval_with(ablation: Ablation) -> EvalRun {
     evaluate(localizer(), QUERIES.as_ref(), &EvalOptions { ablation, ..Default::default() }).unwrap()
 }
 
 /// The default run, shared by the tests that only read it.
 fn default_run() -> &'static EvalRun {
     static R: OnceLock<EvalRun> = OnceLock::new();
-    R.get_or_init(|| eval_with(AblationArgs::default()))
+    R.get_or_init(|| eval_with(Ablation::default()))
 }
 
 fn outcome(cond: &str, status: &str, t: Option<f64>, r: Option<f64>, has_gt: bool) -> QueryOutcome {
@@ -153,13 +154,13 @@ fn assert_json_close(a: &serde_json::Value, b: &serde_json::Value, at: &str) {
 
 #[test]
 fn drop_gravity_means_no_gravity_rejections() {
-    let run = eval_with(AblationArgs { drop: vec!["gravity".into()], ..Default::default() });
+    let run = eval_with(Ablation { drop: vec!["gravity".into()], ..Default::default() });
     assert!(run.results.iter().all(|r| r.inliers.gravity_rejected == 0));
     // With gravity, P3P + the gravity check does reject hypotheses.
-    let run = eval_with(AblationArgs { ransac: Some(PoseMode::P3pGravity), ..Default::default() });
+    let run = eval_with(Ablation { ransac: Some(PoseMode::P3pGravity), ..Default::default() });
     assert!(run.results.iter().map(|r| r.inliers.gravity_rejected).sum::<usize>() > 0);
     // Plain P3P ignores gravity.
-    let run = eval_with(AblationArgs { ransac: Some(PoseMode::P3p), ..Default::default() });
+    let run = eval_with(Ablation { ransac: Some(PoseMode::P3p), ..Default::default() });
     assert!(run.results.iter().all(|r| r.inliers.gravity_rejected == 0));
 }
 
@@ -172,7 +173,7 @@ fn flipped_heading_queries(dir: &Path) -> std::path::PathBuf {
     write_queries(dir, &[v.to_string()])
 }
 
-fn eval_file(path: &Path, ablation: AblationArgs) -> EvalRun {
+fn eval_file(path: &Path, ablation: Ablation) -> EvalRun {
     evaluate(localizer(), path, &EvalOptions { ablation, ..Default::default() }).unwrap()
 }
 
@@ -180,7 +181,7 @@ fn eval_file(path: &Path, ablation: AblationArgs) -> EvalRun {
 fn retrieval_modes_gate_what_they_name() {
     let default = &default_run().results;
     let n_images = 24;
-    let mode = |m: &str| AblationArgs { retrieval: Some(m.into()), ..Default::default() };
+    let mode = |m: &str| Ablation { retrieval: Some(m.parse().unwrap()), ..Default::default() };
     let none = eval_with(mode("none")).results;
     assert!(none.iter().all(|r| r.retrieval.gate == "UNGATED" && r.retrieval.num_gated == n_images));
     // GPS only: the radius decides (it excludes some references of the demo map).
@@ -193,7 +194,7 @@ fn retrieval_modes_gate_what_they_name() {
     // A compass pointing the wrong way: the axis gate empties, GPS alone does not care.
     let d = tempfile::tempdir().unwrap();
     let flipped = flipped_heading_queries(d.path());
-    let both = &eval_file(&flipped, AblationArgs::default()).results[0].retrieval;
+    let both = &eval_file(&flipped, Ablation::default()).results[0].retrieval;
     assert_ne!(both.gate, "GATED", "{both:?}");
     let gps = &eval_file(&flipped, mode("gps")).results[0].retrieval;
     assert_eq!((gps.gate.as_str(), gps.num_gated), ("GATED", gps.num_in_radius));
@@ -201,27 +202,27 @@ fn retrieval_modes_gate_what_they_name() {
     assert!(axis.gate != "GATED" && axis.num_in_radius == n_images, "{axis:?}");
 
     let gt = eval_with(mode("gt"));
-    assert!(gt.results.iter().all(|r| r.retrieval.gate == "GT_COVISIBILITY" && !r.retrieval.reference_ids.is_empty()));
+    assert!(gt.results.iter().all(|r| r.retrieval.gate == "GIVEN" && !r.retrieval.reference_ids.is_empty()));
     assert!(gt.report.conditions["day"].recall["0.5m_5deg"].unwrap() >= 80.0);
 }
 
 #[test]
 fn topk_theta_and_sensor_drops_change_what_they_name() {
     let default = &default_run().results;
-    let top3 = eval_with(AblationArgs { topk: Some(3), ..Default::default() }).results;
+    let top3 = eval_with(Ablation { topk: Some(3), ..Default::default() }).results;
     assert!(top3.iter().all(|r| r.retrieval.reference_ids.len() <= 3));
     assert!(default.iter().any(|r| r.retrieval.reference_ids.len() > 3));
-    let strict = eval_with(AblationArgs { theta: Some(0.05), ..Default::default() }).results;
+    let strict = eval_with(Ablation { theta: Some(0.05), ..Default::default() }).results;
     for (s, d) in strict.iter().zip(default) {
         assert!(s.inliers.num_matches < d.inliers.num_matches, "θ = 0.05 keeps fewer matches");
     }
-    let no_gps = eval_with(AblationArgs { drop: vec!["gps".into()], ..Default::default() }).results;
+    let no_gps = eval_with(Ablation { drop: vec!["gps".into()], ..Default::default() }).results;
     assert!(no_gps.iter().all(|r| r.retrieval.num_in_radius == 24));
     assert!(default.iter().all(|r| r.retrieval.num_in_radius < 24));
     // Without the (wrong) compass the gate is the radius alone again.
     let d = tempfile::tempdir().unwrap();
     let flipped = flipped_heading_queries(d.path());
-    let no_heading = &eval_file(&flipped, AblationArgs { drop: vec!["heading".into()], ..Default::default() }).results[0].retrieval;
+    let no_heading = &eval_file(&flipped, Ablation { drop: vec!["heading".into()], ..Default::default() }).results[0].retrieval;
     assert_eq!((no_heading.gate.as_str(), no_heading.num_gated), ("GATED", no_heading.num_in_radius));
 }
 
@@ -254,9 +255,12 @@ fn bad_lines_are_reported_skipped_and_fatal_with_strict() {
     let err = evaluate(localizer(), &path, &EvalOptions { strict: true, ..Default::default() }).err().unwrap().to_string();
     assert!(err.contains("line 2"), "{err}");
 
-    // An unknown ablation value is reported per query with its line, or fatal with --strict.
+    // An unknown sensor to drop is reported per query with its line, or fatal with --strict; an
+    // unknown retrieval mode is refused when the flag is parsed, before anything runs.
+    let e = "oracle".parse::<RetrievalMode>().unwrap_err();
+    assert!(e.contains("allowed: none, axis, gps, axis+gps, gt"), "{e}");
     let path = write_queries(d.path(), &[good]);
-    for ablation in [AblationArgs { drop: vec!["compass".into()], ..Default::default() }, AblationArgs { retrieval: Some("oracle".into()), ..Default::default() }] {
+    for ablation in [Ablation { drop: vec!["compass".into()], ..Default::default() }] {
         let run = evaluate(localizer(), &path, &EvalOptions { ablation: ablation.clone(), ..Default::default() }).unwrap();
         assert!(run.report.queries.is_empty());
         assert_eq!(run.report.errors.len(), 1);

@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 use image::{ImageFormat, RgbImage};
 use sensloc::features::{
-    decode_image, detect_keypoints, preprocess, FocalSource, ImageError, ImageLimits, KeypointConfig, RuntimeConfig, UprightImage, XFeat,
+    decode_image, preprocess, FocalSource, ImageError, ImageLimits, RuntimeConfig, UprightImage, XFeat,
 };
 
 fn shared(p: &str) -> Vec<u8> {
@@ -74,7 +74,7 @@ fn png_header_only(w: u32, h: u32) -> Vec<u8> {
 fn bad_inputs_get_typed_errors() {
     let lim = ImageLimits::default();
     let jpeg = shared("lund/images/01.jpg");
-    assert!(matches!(decode_image(&jpeg[..jpeg.len() / 2], &lim), Err(ImageError::TruncatedJpeg)));
+    assert!(matches!(decode_image(&jpeg[..jpeg.len() / 2], &lim), Err(ImageError::Malformed(m)) if m.contains("truncated JPEG")));
     assert!(matches!(decode_image(b"definitely not an image", &lim), Err(ImageError::UnknownFormat)));
     assert!(matches!(decode_image(b"", &lim), Err(ImageError::Empty)));
     let one = png(&image::DynamicImage::ImageRgb8(RgbImage::new(1, 1)));
@@ -139,11 +139,11 @@ fn exif_gps_and_focal_fields() {
 }
 
 #[test]
-fn exif_rotated_image_gives_upright_keypoints() {
+fn exif_rotated_image_gives_upright_features() {
     let jpeg = shared("lund/images/05.jpg");
     let stored = decode_image(&jpeg, &ImageLimits::default()).unwrap();
     let mut net = XFeat::load(PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("models/xfeat/xfeat_dynamic.onnx"), &RuntimeConfig::default()).unwrap();
-    let cfg = KeypointConfig { top_k: 300, ..Default::default() };
+    let unrotated = net.run(&[&preprocess(&stored, 640)]).unwrap().remove(0);
     // Orientation 6 = "rotate 90° clockwise to display"; 8 = counter-clockwise.
     for (tag, rotated) in [(6u16, image::imageops::rotate90(&stored.rgb)), (8, image::imageops::rotate270(&stored.rgb))] {
         let tagged = decode_image(&with_orientation(&jpeg, tag), &ImageLimits::default()).unwrap();
@@ -153,16 +153,13 @@ fn exif_rotated_image_gives_upright_keypoints() {
         let run = |img: &UprightImage, net: &mut XFeat| {
             let x = preprocess(img, 640);
             assert_eq!((x.width, x.height), (480, 640));
-            detect_keypoints(&net.run(&[&x]).unwrap()[0], &cfg)
+            net.run(&[&x]).unwrap().remove(0)
         };
-        let a = run(&tagged, &mut net);
-        let b = run(&physical, &mut net);
-        assert!(a.len() >= 200, "{} keypoints", a.len());
-        let matched = a
-            .iter()
-            .filter(|k| b.iter().any(|q| (k.xy[0] - q.xy[0]).hypot(k.xy[1] - q.xy[1]) <= 1.0))
-            .count();
-        assert!(matched as f64 >= 0.95 * a.len() as f64, "orientation {tag}: {matched}/{} within 1 px", a.len());
-        assert!(a.iter().all(|k| k.xy[0] >= 0.0 && k.xy[0] <= 768.0 && k.xy[1] >= 0.0 && k.xy[1] <= 1024.0));
+        let (a, b) = (run(&tagged, &mut net), run(&physical, &mut net));
+        assert_eq!((a.cells_w, a.cells_h), (60, 80));
+        let d = a.descriptors.iter().zip(&b.descriptors).map(|(p, q)| (p - q).abs()).fold(0.0f32, f32::max);
+        assert!(d < 1e-4, "orientation {tag}: upright features differ from the rotated pixels' by {d}");
+        // And they are not the stored (landscape) image's features.
+        assert_ne!((unrotated.cells_w, unrotated.cells_h), (a.cells_w, a.cells_h));
     }
 }

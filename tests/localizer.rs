@@ -2,7 +2,8 @@
 
 use std::sync::OnceLock;
 
-use sensloc::cli::localize::{run_queries, AblationArgs, DemoRow};
+use sensloc::eval::ablate::Ablation;
+use sensloc::eval::demo::{run_queries, DemoRow};
 use sensloc::eval::read_queries;
 use sensloc::localizer::{LocalizeError, Localizer, LocalizerConfig, Reason, Status};
 use sensloc::sensor::{RequestMetadata, DEFAULT_MAX_METADATA_BYTES};
@@ -19,7 +20,7 @@ fn run(drop: &[&str]) -> Vec<DemoRow> {
     let (queries, bad) = read_queries(QUERIES.as_ref()).unwrap();
     assert!(bad.is_empty(), "{bad:?}");
     assert_eq!(queries.len(), 5);
-    let ablation = AblationArgs { drop: drop.iter().map(|s| s.to_string()).collect(), ..Default::default() };
+    let ablation = Ablation { drop: drop.iter().map(|s| s.to_string()).collect(), ..Default::default() };
     run_queries(localizer(), &queries, &ablation).unwrap()
 }
 

@@ -9,7 +9,7 @@ use sensloc::client::{multipart_body, Client};
 use sensloc::server::proto::v1 as pb;
 use sensloc::server::rate_limit::RateLimitConfig;
 use sensloc::server::tls::TlsFiles;
-use sensloc::server::{self, ServerConfig};
+use sensloc::server;
 
 mod common;
 use common::{maps_dir, queries, start_with, MP};

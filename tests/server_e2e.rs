@@ -13,7 +13,7 @@ use std::time::{Duration, Instant};
 
 use sensloc::client::{json_body, multipart_body, multipart_parts, Answer, Client, DemoQuery, MULTIPART_BOUNDARY};
 use sensloc::server::proto::v1 as pb;
-use sensloc::server::{self, convert, RunningServer, ServerConfig};
+use sensloc::server::{self, convert, RunningServer};
 
 mod common;
 use common::{engine, maps_dir, queries, root, serve_command, start_with, MP};

@@ -135,7 +135,7 @@ fn overhead(loc: &Localizer, queries: &std::path::Path, o: &EvalOptions, n: usiz
         inside.push(100.0 * (r.wall_ms - r.localize_ms) / r.localize_ms);
         let t = Instant::now();
         for p in &inputs {
-            loc.localize_with(&p.image, &p.meta, &p.opts)?;
+            o.ablation.localize(loc, &p.image, &p.meta, p.gt.as_ref())?;
         }
         bare.push(t.elapsed().as_secs_f64() * 1e3);
     }

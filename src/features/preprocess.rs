@@ -7,7 +7,7 @@
 use std::io::Cursor;
 
 use image::metadata::Orientation;
-use image::{DynamicImage, ImageFormat, ImageReader, RgbImage};
+use image::{DynamicImage, ImageReader, RgbImage};
 
 use super::error::{FeatureError, ImageError};
 use super::image_check::{check_image, ImageHeader};

@@ -480,7 +480,7 @@ pub fn build_map(cfg: &BuildConfig) -> Result<BuildSummary, BuildError> {
 }
 
 /// Decode → check size → preprocess → queue → sample at the observations.
-fn extract_one(cfg: &BuildConfig, queue: &FeatureQueue, index: usize, name: &str, cam: &obs: &[Obs]) -> Result<Extracted, BuildError> {
+fn extract_one(cfg: &BuildConfig, queue: &FeatureQueue, index: usize, name: &str, cam: &Camera, obs: &[Obs]) -> Result<Extracted, BuildError> {
     let path = cfg.images_dir.join(name);
     let bytes = std::fs::read(&path).map_err(|source| BuildError::Io { path: path.clone(), source })?;
     let img = features::decode_image(&bytes, &ImageLimits::default()).map_err(|e| BuildError::Image { path: path.clone(), what: e.to_string() })?;

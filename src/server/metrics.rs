@@ -169,7 +169,7 @@ impl Metrics {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::localizer::{InlierStats, Reason, RetrievalInfo};
+    use crate::localizer::Reason;
 
     fn result(status: Status, reason: Option<Reason>) -> LocalizeResult {
         let mut r = LocalizeResult::not_localized(Reason::NoCandidates, "lund", "abc");

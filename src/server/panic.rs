@@ -6,17 +6,11 @@
 //! [`catch_layer`] on both listeners: 500 with the usual error body over HTTP, a trailers-only
 //! INTERNAL over gRPC, counted the same way.
 
-use std::sync::atomic::{AtomicUsize, Ordering};
-use std::sync::Arc;
-
 use axum::http::{header, HeaderValue, StatusCode};
 use axum::response::IntoResponse as _;
 use prometheus::{IntCounter, Registry};
 use tower_http::catch_panic::{CatchPanicLayer, ResponseForPanic};
 
-use super::{Engine, MapInfo, MapLoadFailure};
-use crate::localizer::{LocalizeError, LocalizeResult};
-use crate::sensor::RequestMetadata;
 
 /// `sensloc_panics_total`: panics caught in request pipelines (and reload tasks).
 pub fn panics_counter(registry: &Registry) -> Result<IntCounter, prometheus::Error> {

@@ -2,8 +2,6 @@
 //! a `gt` pose, each match's 3-D point is projected with the true pose; a match is correct when
 //! its refined pixel lies within `--correct-px` of that projection.
 
-use std::path::PathBuf;
-
 use nalgebra::Vector2;
 
 use crate::eval::read_queries;

@@ -1,7 +1,5 @@
 //! `sensloc bench localize`: per-stage latency of warm end-to-end localization over repeated runs.
 
-use std::path::PathBuf;
-
 use crate::cli::localize::AblationArgs;
 use crate::eval::read_queries;
 use crate::localizer::{Localizer, LocalizerConfig};

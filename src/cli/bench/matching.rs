@@ -167,7 +167,7 @@ pub fn run(a: MatchingBenchArgs) -> anyhow::Result<()> {
     let mut prod = Vec::with_capacity(times.len());
     for _ in 0..times.len() {
         let t = Instant::now();
-        std::hint::black_box(super::dual_softmax::correlation_only(&query, &points, &params)?);
+        std::hint::black_box(crate::matching::dual_softmax::correlation_only(&query, &points, &params)?);
         prod.push(t.elapsed().as_secs_f64() * 1e3);
     }
     prod.sort_by(f64::total_cmp);

@@ -248,9 +248,9 @@ pub fn format_table(records: &[PnpRecord], modes: &[PoseMode]) -> String {
     );
     for ((n, o, mi), rs) in &cells {
         let mode = modes.get(*mi).map_or("?", |m| m.name());
-        let mut ms: Vec<f64> = rs.iter().map(|r| r.ms).collect();
-        let mut rot: Vec<f64> = rs.iter().map(|r| r.rot_err_deg.unwrap_or(f64::INFINITY)).collect();
-        let mut pos: Vec<f64> = rs.iter().map(|r| r.pos_err_m.unwrap_or(f64::INFINITY)).collect();
+        let ms: Vec<f64> = rs.iter().map(|r| r.ms).collect();
+        let rot: Vec<f64> = rs.iter().map(|r| r.rot_err_deg.unwrap_or(f64::INFINITY)).collect();
+        let pos: Vec<f64> = rs.iter().map(|r| r.pos_err_m.unwrap_or(f64::INFINITY)).collect();
         let k = rs.len() as f64;
         let succ = 100.0 * rs.iter().filter(|r| r.success).count() as f64 / k;
         let trials = rs.iter().map(|r| r.trials as f64).sum::<f64>() / k;
