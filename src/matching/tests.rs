@@ -227,11 +227,14 @@ fn degenerate_and_bad_inputs() {
 
 #[test]
 fn threshold_selection() {
+    // The defaults are the calibrated XFeat values, not the paper's (τ = 0.1, θ = 0.05 keep nothing).
     let cfg = MatcherConfig::default();
-    assert_eq!(cfg.threshold_for(false, None), 0.05);
-    assert_eq!(cfg.threshold_for(true, None), 0.005);
-    assert_eq!(cfg.threshold_for(false, Some(0.05)), 0.005);
-    assert_eq!(cfg.threshold_for(false, Some(0.5)), 0.05);
+    assert_eq!(cfg.dual_softmax.temperature, CALIBRATED_TAU);
+    assert_eq!(cfg.refinement, Refinement::Descriptor);
+    assert_eq!(cfg.threshold_for(false, None), CALIBRATED_THETA_DAY);
+    assert_eq!(cfg.threshold_for(true, None), CALIBRATED_THETA_NIGHT);
+    assert_eq!(cfg.threshold_for(false, Some(0.05)), CALIBRATED_THETA_NIGHT);
+    assert_eq!(cfg.threshold_for(false, Some(0.5)), CALIBRATED_THETA_DAY);
     let dark = vec![0.05f32; 3 * 16];
     assert!((mean_brightness_chw(&dark).unwrap() - 0.05).abs() < 1e-6);
     assert_eq!(mean_brightness_chw(&[0.1; 4]), None);
