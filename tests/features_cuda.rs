@@ -12,7 +12,7 @@ use sensloc::features::{decode_image, preprocess, ExecutionTarget, ImageLimits, 
 fn cuda_matches_cpu_or_falls_back() {
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
     let model = root.join("models/xfeat/xfeat_dynamic.onnx");
-    let img = decode_image(&std::fs::read(root.join("../shared/data/lund/images/01.jpg")).unwrap(), &ImageLimits::default()).unwrap();
+    let img = decode_image(&std::fs::read(root.join("data/lund/images/01.jpg")).unwrap(), &ImageLimits::default()).unwrap();
     let x = preprocess(&img, 640);
     let mut cpu = XFeat::load(&model, &RuntimeConfig::default()).unwrap();
     let mut gpu = XFeat::load(&model, &RuntimeConfig { target: ExecutionTarget::Cuda { device_id: 0 }, ..Default::default() }).unwrap();

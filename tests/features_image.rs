@@ -7,8 +7,8 @@ use sensloc::features::{
     decode_image, detect_keypoints, preprocess, FocalSource, ImageError, ImageLimits, KeypointConfig, RuntimeConfig, UprightImage, XFeat,
 };
 
-fn shared(p: &str) -> Vec<u8> {
-    std::fs::read(PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data").join(p)).expect("shared data")
+fn data(p: &str) -> Vec<u8> {
+    std::fs::read(PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("data").join(p)).expect("data/ file")
 }
 
 fn png(img: &image::DynamicImage) -> Vec<u8> {
@@ -73,7 +73,7 @@ fn png_header_only(w: u32, h: u32) -> Vec<u8> {
 #[test]
 fn bad_inputs_get_typed_errors() {
     let lim = ImageLimits::default();
-    let jpeg = shared("lund/images/01.jpg");
+    let jpeg = data("lund/images/01.jpg");
     assert!(matches!(decode_image(&jpeg[..jpeg.len() / 2], &lim), Err(ImageError::TruncatedJpeg)));
     assert!(matches!(decode_image(b"definitely not an image", &lim), Err(ImageError::UnknownFormat)));
     assert!(matches!(decode_image(b"", &lim), Err(ImageError::Empty)));
@@ -98,7 +98,7 @@ fn bad_inputs_get_typed_errors() {
 #[test]
 fn sixteen_bit_and_grayscale_png_are_converted() {
     let lim = ImageLimits::default();
-    let base = decode_image(&shared("lund/images/02.jpg"), &lim).unwrap();
+    let base = decode_image(&data("lund/images/02.jpg"), &lim).unwrap();
     let dy = image::DynamicImage::ImageRgb8(base.rgb.clone());
     let d16 = decode_image(&png(&image::DynamicImage::ImageRgb16(dy.to_rgb16())), &lim).unwrap();
     assert_eq!((d16.width, d16.height), (1024, 768));
@@ -111,7 +111,7 @@ fn sixteen_bit_and_grayscale_png_are_converted() {
 
 #[test]
 fn garbage_orientation_is_ignored_with_a_warning() {
-    let jpeg = with_orientation(&shared("lund/images/03.jpg"), 42);
+    let jpeg = with_orientation(&data("lund/images/03.jpg"), 42);
     let img = decode_image(&jpeg, &ImageLimits::default()).unwrap();
     assert_eq!((img.width, img.height), (1024, 768));
     assert_eq!(img.exif.orientation, 1);
@@ -121,7 +121,7 @@ fn garbage_orientation_is_ignored_with_a_warning() {
 
 #[test]
 fn exif_gps_and_focal_fields() {
-    let lund = decode_image(&shared("lund/images/01.jpg"), &ImageLimits::default()).unwrap();
+    let lund = decode_image(&data("lund/images/01.jpg"), &ImageLimits::default()).unwrap();
     let g = lund.exif.gps.clone().expect("lund has GPS");
     assert!((g.latitude_deg - 55.698166666666665).abs() < 1e-6 && (g.longitude_deg - 13.195388888888889).abs() < 1e-6, "{g:?}");
     assert!((g.altitude_m.unwrap() - 37.0).abs() < 1e-6);
@@ -129,7 +129,7 @@ fn exif_gps_and_focal_fields() {
     let (f, src) = lund.exif.focal_px(lund.width, lund.height).unwrap();
     assert_eq!(src, FocalSource::Equivalent35mm);
     assert!((f - 35.0 / 36.0 * 1024.0).abs() < 1e-6);
-    let berlin = decode_image(&shared("berlin/images/01.jpg"), &ImageLimits::default()).unwrap();
+    let berlin = decode_image(&data("berlin/images/01.jpg"), &ImageLimits::default()).unwrap();
     let g = berlin.exif.gps.clone().expect("berlin has GPS");
     assert!((g.latitude_deg - 52.519).abs() < 0.01 && (g.longitude_deg - 13.401).abs() < 0.01, "{g:?}");
     assert!((g.dop.unwrap() - 5.0).abs() < 1e-9);
@@ -140,7 +140,7 @@ fn exif_gps_and_focal_fields() {
 
 #[test]
 fn exif_rotated_image_gives_upright_keypoints() {
-    let jpeg = shared("lund/images/05.jpg");
+    let jpeg = data("lund/images/05.jpg");
     let stored = decode_image(&jpeg, &ImageLimits::default()).unwrap();
     let mut net = XFeat::load(PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("models/xfeat/xfeat_dynamic.onnx"), &RuntimeConfig::default()).unwrap();
     let cfg = KeypointConfig { top_k: 300, ..Default::default() };

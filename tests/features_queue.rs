@@ -10,7 +10,7 @@ fn root() -> PathBuf {
 }
 
 fn input(i: usize, long_side: u32) -> NetInput {
-    let p = root().join(format!("../shared/data/lund/images/{i:02}.jpg"));
+    let p = root().join(format!("data/lund/images/{i:02}.jpg"));
     preprocess(&decode_image(&std::fs::read(p).unwrap(), &ImageLimits::default()).unwrap(), long_side)
 }
 

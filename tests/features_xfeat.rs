@@ -9,7 +9,7 @@ fn root() -> PathBuf {
 }
 
 fn lund(i: usize) -> sensloc::features::UprightImage {
-    let p = root().join(format!("../shared/data/lund/images/{i:02}.jpg"));
+    let p = root().join(format!("data/lund/images/{i:02}.jpg"));
     decode_image(&std::fs::read(&p).expect("lund image"), &ImageLimits::default()).expect("decode")
 }
 
@@ -69,7 +69,7 @@ fn batch_of_four_equals_four_single_runs() {
 
 #[test]
 fn dynamic_model_equals_original_at_640x640() {
-    let orig_path = root().join("../shared/models/xfeat/xfeat.onnx");
+    let orig_path = root().join("models/xfeat/xfeat.onnx");
     let mut orig = XFeat::load(&orig_path, &RuntimeConfig::default()).expect("original model");
     let mut dynamic = model();
     let x = preprocess_exact(&lund(7), 640, 640).unwrap();

@@ -502,7 +502,7 @@ mod tests {
     use crate::map::bundle::{LoadOptions, Map};
 
     fn lund() -> PathBuf {
-        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data/lund")
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("data/lund")
     }
 
     fn lund_origin() -> Georef {

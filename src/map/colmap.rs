@@ -692,7 +692,7 @@ mod tests {
     use super::*;
 
     fn lund_dir() -> PathBuf {
-        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data/lund/colmap")
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("data/lund/colmap")
     }
 
     fn lund() -> Reconstruction {

@@ -308,7 +308,7 @@ mod tests {
     /// the original frame.
     #[test]
     fn align_lund_back_to_gps() {
-        let base = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data/lund");
+        let base = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("data/lund");
         let orig = Reconstruction::read(&base.join("colmap")).unwrap();
         let mut rec = orig.clone();
         random_sim(11).apply_to(&mut rec);
