@@ -20,7 +20,7 @@ extract, match, pose, total (ms). Writes the `sensloc eval --json` schema.
 
 Usage:
   .venv/bin/python bench/colmap_baseline.py --queries maps/lund/queries/queries.jsonl \
-      --model ../shared/data/lund/colmap --images ../shared/data/lund/images \
+      --model data/lund/colmap --images data/lund/images \
       --origin 55.698166666666665,13.195388888888889,37.0 --out baseline.json [--no-prior]
 """
 import argparse
@@ -129,8 +129,8 @@ def summarize(qs):
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--queries", default="maps/lund/queries/queries.jsonl")
-    ap.add_argument("--model", default="../shared/data/lund/colmap")
-    ap.add_argument("--images", default="../shared/data/lund/images")
+    ap.add_argument("--model", default="data/lund/colmap")
+    ap.add_argument("--images", default="data/lund/images")
     ap.add_argument("--origin", default="55.698166666666665,13.195388888888889,37.0", help="lat,lon,alt of the model's ENU origin")
     ap.add_argument("--holdout", default="03.jpg,09.jpg,15.jpg,21.jpg,27.jpg")
     ap.add_argument("--no-prior", action="store_true", help="match against every reference, not the GPS-gated ones")

@@ -65,8 +65,8 @@ for q in queries:
     mirrored = os.path.join(tmp, "mirror.jpg")
     ImageOps.mirror(Image.open(img)).save(mirrored, quality=95)
     rows.append(("mirrored", q["id"], run(mirrored, q["request"], ["--drop", "gps"]), None))
-for name in sorted(os.listdir("../shared/data/berlin/images")):
-    img = os.path.join("../shared/data/berlin/images", name)
+for name in sorted(os.listdir("data/berlin/images")):
+    img = os.path.join("data/berlin/images", name)
     rows.append(("other city (Berlin), map forced", name, run(img, {"map": "lund"}, ["--drop", "gps"]), None))
 
 print("| case | query | status | reason | inliers/matches | pred. horiz. m | true t err m | true R err deg |")

@@ -1,6 +1,6 @@
 #!/usr/bin/env python3
 """Writes the seed corpora of the fuzz targets into fuzz/seeds/<target>/ from real files:
-the demo map (maps/lund), its query images (downsized, truncated), ../shared/data/berlin (EXIF),
+the demo map (maps/lund), its query images (downsized, truncated), data/berlin (EXIF), data/lund/colmap,
 queries.jsonl, and tiny synthetic COLMAP models and map bundles. Run from the repository root:
 
     .venv/bin/python fuzz/make_seeds.py [--sensloc target/release/sensloc]
@@ -49,7 +49,7 @@ def with_app1(small_jpeg, app1):
 
 def images():
     queries = sorted((ROOT / "maps/lund/queries").glob("*.jpg"))
-    berlin = sorted((ROOT.parent / "shared/data/berlin/images").glob("*.jpg"))
+    berlin = sorted((ROOT / "data/berlin/images").glob("*.jpg"))
     for q in queries[:3]:
         img = cv2.imread(str(q))
         for w in (48, 96):
@@ -233,7 +233,7 @@ def colmap_seeds():
         put("colmap", f"txt_{k}", bytes([3 + k]) + t)
     put("colmap", "bin_model", bytes([6]) + SEP.join(bins))
     put("colmap", "txt_model", bytes([7]) + SEP.join(txts))
-    real = ROOT.parent / "shared/data/lund/colmap"
+    real = ROOT / "data/lund/colmap"
     put("colmap", "lund_cameras_bin", bytes([0]) + (real / "cameras.bin").read_bytes())
     # The first image record of the real images.bin, with the count set to 1.
     raw = (real / "images.bin").read_bytes()

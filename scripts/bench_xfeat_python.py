@@ -3,8 +3,8 @@
 
 Prints one JSON object per line: {"width","height","batch","threads","ms_per_image"} (median of
 --reps timed session runs after one warm-up, on real images resized with OpenCV INTER_AREA).
-  .venv/bin/python scripts/bench_xfeat_python.py --model ../shared/models/xfeat/xfeat.onnx \
-      --images ../shared/data/lund/images --size 640x640 --threads 1,2 --reps 16
+  .venv/bin/python scripts/bench_xfeat_python.py --model models/xfeat/xfeat.onnx \
+      --images data/lund/images --size 640x640 --threads 1,2 --reps 16
 """
 import argparse
 import glob

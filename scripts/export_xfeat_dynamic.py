@@ -16,8 +16,8 @@ full-resolution 4-channel tensor (ONNX Runtime pads it to 16 channels in its blo
 the memory traffic, which made large batches slower per image than batch 1).
 
 Usage:
-  .venv/bin/python scripts/export_xfeat_dynamic.py [--src ../shared/models/xfeat/xfeat.onnx]
-      [--dst models/xfeat/xfeat_dynamic.onnx] [--images ../shared/data/lund/images] [--check-only]
+  .venv/bin/python scripts/export_xfeat_dynamic.py [--src models/xfeat/xfeat.onnx]
+      [--dst models/xfeat/xfeat_dynamic.onnx] [--images data/lund/images] [--check-only]
 It writes the model, then proves max|d| <= 1e-4 against the original at 640x640 on real images,
 and that a batch of 4 equals 4 single runs at 640x480.
 """
@@ -190,9 +190,9 @@ def check(src, dst, images):
 def main():
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     ap = argparse.ArgumentParser()
-    ap.add_argument("--src", default=os.path.join(root, "../shared/models/xfeat/xfeat.onnx"))
+    ap.add_argument("--src", default=os.path.join(root, "models/xfeat/xfeat.onnx"))
     ap.add_argument("--dst", default=os.path.join(root, "models/xfeat/xfeat_dynamic.onnx"))
-    ap.add_argument("--images", default=os.path.join(root, "../shared/data/lund/images"))
+    ap.add_argument("--images", default=os.path.join(root, "data/lund/images"))
     ap.add_argument("--check-only", action="store_true")
     ap.add_argument("--no-s2d-stem", action="store_true", help="keep the original first two convolutions")
     args = ap.parse_args()

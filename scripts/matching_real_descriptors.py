@@ -2,7 +2,7 @@
 
 A proxy until the map builder exists: the query is one lund image's 80x60 = 4800 cells; the
 "points" are the most reliable cells of neighbouring images (single-view cell descriptors, not the
-averaged 3D-point descriptors of a real sub-map). Reads ../shared (development only).
+averaged 3D-point descriptors of a real sub-map). Reads data/lund and models/xfeat/xfeat.onnx.
 
 usage: .venv/bin/python scripts/matching_real_descriptors.py OUT_DIR [QUERY_INDEX] [NUM_POINTS]
 """
@@ -11,7 +11,7 @@ import numpy as np
 import cv2
 import onnxruntime as ort
 
-root = os.path.join(os.path.dirname(__file__), "..", "..", "shared")
+root = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
 out_dir = sys.argv[1]
 qi = int(sys.argv[2]) if len(sys.argv) > 2 else 10
 num_points = int(sys.argv[3]) if len(sys.argv) > 3 else 8000
