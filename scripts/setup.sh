@@ -25,9 +25,16 @@ if [ "${1:-}" = "--gpu" ]; then
   echo "onnxruntime-gpu ${ORT_VERSION}: export ORT_DYLIB_PATH=$PWD/third_party/onnxruntime-gpu/libonnxruntime.so"
 fi
 if [ "${1:-}" = "--dev" ]; then
-  .venv/bin/pip install -q --disable-pip-version-check "onnx==1.20.1" "pillow==12.0.0" \
-    -r ../shared/bench/pnp/requirements.txt 2>/dev/null \
-  || .venv/bin/pip install -q --disable-pip-version-check "onnx==1.20.1"
+  dev=("onnx==1.20.1" "pillow==12.0.0")
+  # The peer PnP benchmark (bench/pnp_compare.sh) is optional and not part of the project.
+  peers=../shared/bench/pnp/requirements.txt
+  if [ ! -f "$peers" ]; then
+    echo "setup.sh --dev: $peers (optional peer PnP benchmark) not present; installing without it" >&2
+    .venv/bin/pip install -q --disable-pip-version-check "${dev[@]}"
+  elif ! .venv/bin/pip install -q --disable-pip-version-check "${dev[@]}" -r "$peers"; then
+    echo "setup.sh --dev: the peer benchmark's requirements ($peers) did not install; installing without them" >&2
+    .venv/bin/pip install -q --disable-pip-version-check "${dev[@]}"
+  fi
 fi
 lib=$(.venv/bin/python -c 'import onnxruntime, os, glob; d=os.path.join(os.path.dirname(onnxruntime.__file__), "capi"); print(sorted(glob.glob(os.path.join(d, "libonnxruntime.so*")))[0])')
 mkdir -p third_party/onnxruntime
