@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Rebuilds the embedded demo map maps/lund/ from data/lund (SENSLOC_LUND overrides), bit for bit.
 #   bash scripts/build_demo_map.sh            (needs the ONNX Runtime from scripts/setup.sh)
+# Env: SENSLOC_LUND (source folder, default data/lund), SENSLOC_BIN (a built sensloc; default: build one).
 # Frames 03 09 15 21 27 are held out as queries (maps/lund/queries/) and never enter the map.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -9,8 +10,8 @@ OUT=maps/lund
 ORIGIN=55.698166666666665,13.195388888888889,37.0   # GPS of 01.jpg: the frame of the COLMAP model
 SEED=7
 
-cargo build --release --quiet
-BIN=${CARGO_TARGET_DIR:-target}/release/sensloc
+if [ -n "${SENSLOC_BIN:-}" ]; then BIN=$SENSLOC_BIN   # a sensloc already built from this tree
+else cargo build --release --quiet; BIN=${CARGO_TARGET_DIR:-target}/release/sensloc; fi
 mkdir -p "$OUT/queries"
 printf '%s\n' '# Held-out demo queries (never in the map)' 03.jpg 09.jpg 15.jpg 21.jpg 27.jpg > "$OUT/queries/holdout.txt"
 
