@@ -501,6 +501,8 @@ async fn body_over_the_limit_is_413() {
     let mut cfg = ServerConfig::ephemeral(maps_dir());
     let max_image = queries().iter().map(|q| q.image.len()).max().unwrap();
     cfg.limits.max_body_bytes = max_image * 2;
+    // The gRPC limit is the image limit plus room for the metadata.
+    let max_message = cfg.limits.max_body_bytes + cfg.limits.max_metadata_bytes;
     let srv = start_with(cfg).await;
     let c = Client::connect(srv.http_addr, srv.grpc_addr).await.unwrap();
     let q = &queries()[0];
@@ -510,10 +512,11 @@ async fn body_over_the_limit_is_413() {
     assert!(error_message(&v).contains("body"), "{v}");
     let (s, v) = c.post("/v1/localize", "application/json", json_body(&huge, &q.request_json)).await.unwrap();
     assert_eq!(s, 413, "{v}");
-    // gRPC: tonic refuses the oversized message.
+    // gRPC: the server's tonic refuses the oversized message before decoding it, at the configured limit.
     let mut g = c.grpc.clone();
     let e = g.localize(pb::LocalizeRequest { image: huge.into(), ..Default::default() }).await.unwrap_err();
-    assert_ne!(e.code(), tonic::Code::Ok);
+    assert_eq!(e.code(), tonic::Code::OutOfRange, "{e}");
+    assert!(e.message().contains("message length too large") && e.message().contains(&format!("the limit is: {max_message} bytes")), "{e}");
     assert_still_serves(&c).await;
     srv.shutdown().await;
 }
