@@ -1,7 +1,7 @@
 //! The batching queue with the real model on real lund images.
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use sensloc::features::{decode_image, preprocess, BatchInfo, FeatureError, FeatureQueue, ImageLimits, NetInput, QueueConfig, QueueObserver, RuntimeConfig, XFeat};
 
@@ -42,11 +42,29 @@ impl QueueObserver for Recorder {
 fn overloaded_when_full_then_recovers() {
     let q = FeatureQueue::start(model(), QueueConfig { max_batch: 1, capacity: 2, ..Default::default() }).unwrap();
     let x = input(1, 640);
+    let t0 = Instant::now();
     let a = q.submit(x.clone()).unwrap();
     let b = q.submit(x.clone()).unwrap();
+    let submit_ms = t0.elapsed().as_secs_f64() * 1e3;
     let e = q.submit(x.clone()).err().expect("third request must be refused");
     assert!(matches!(e, FeatureError::Overloaded { capacity: 2 }), "{e}");
-    assert!(a.wait().is_ok() && b.wait().is_ok());
+    let (ra, rb) = (a.wait().unwrap(), b.wait().unwrap());
+    let wall_ms = t0.elapsed().as_secs_f64() * 1e3;
+    // queue_ms runs from submission to the start of the request's own session run. With
+    // max_batch 1, b's run starts after a's has ended, so b waited at least a's wait and run,
+    // less the time between the two submissions; and neither waited longer than the whole
+    // exchange less its own run. Both bounds follow from the clocks alone, however slow the machine.
+    assert_eq!((ra.batch_size, rb.batch_size), (1, 1));
+    assert!(
+        rb.queue_ms >= ra.queue_ms + ra.inference_ms - submit_ms - 1e-3,
+        "the second request's queue_ms {:.2} is less than the first's wait {:.2} + run {:.2} ms - {submit_ms:.2} ms between the submissions",
+        rb.queue_ms,
+        ra.queue_ms,
+        ra.inference_ms
+    );
+    for (what, r) in [("first", &ra), ("second", &rb)] {
+        assert!(r.queue_ms >= 0.0 && r.queue_ms + r.inference_ms <= wall_ms + 1e-3, "{what} request: queue {:.2} + run {:.2} ms > {wall_ms:.2} ms from submission to answer", r.queue_ms, r.inference_ms);
+    }
     // Permits are released once results are delivered.
     for _ in 0..100 {
         if q.in_flight() == 0 {
@@ -54,9 +72,11 @@ fn overloaded_when_full_then_recovers() {
         }
         std::thread::sleep(Duration::from_millis(5));
     }
+    let t1 = Instant::now();
     let r = q.extract(x).unwrap();
+    let wall_ms = t1.elapsed().as_secs_f64() * 1e3;
     assert_eq!(r.batch_size, 1);
-    assert!(r.inference_ms > 0.0 && r.queue_ms >= 0.0);
+    assert!(r.inference_ms > 0.0 && r.queue_ms + r.inference_ms <= wall_ms + 1e-3, "lone request: queue {:.2} + run {:.2} ms > {wall_ms:.2} ms", r.queue_ms, r.inference_ms);
     // Bad input is refused before admission.
     let mut bad = input(2, 320);
     bad.chw.pop();
@@ -142,6 +162,9 @@ fn async_ticket_and_shutdown() {
     let q = FeatureQueue::start(model(), QueueConfig::default()).unwrap();
     let r = block_on(q.submit(input(8, 320)).unwrap()).unwrap();
     assert_eq!(r.features.cells_w, 40);
+    // A lone request waits max_wait for batch-mates before its run starts, and queue_ms counts that wait.
+    let max_wait_ms = QueueConfig::default().max_wait.as_secs_f64() * 1e3;
+    assert!(r.queue_ms >= max_wait_ms - 1e-3, "a lone request's queue_ms {:.3} is under max_wait {max_wait_ms} ms", r.queue_ms);
     // Dropping the last handle lets admitted work finish.
     let t = q.submit(input(9, 320)).unwrap();
     drop(q);
