@@ -3,8 +3,8 @@
 use std::sync::OnceLock;
 
 use sensloc::cli::localize::{run_queries, AblationArgs, DemoRow};
-use sensloc::eval::read_queries;
-use sensloc::localizer::{LocalizeError, Localizer, LocalizerConfig, Reason, Status};
+use sensloc::eval::{pose_error, read_queries};
+use sensloc::localizer::{DecisionConfig, LocalizeError, LocalizeResult, Localizer, LocalizerConfig, QueryOptions, Reason, Status};
 use sensloc::sensor::{RequestMetadata, DEFAULT_MAX_METADATA_BYTES};
 
 const MAP: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/maps/lund");
@@ -24,10 +24,45 @@ fn run(drop: &[&str]) -> Vec<DemoRow> {
 }
 
 fn assert_all_within(rows: &[DemoRow], what: &str) {
+    let d = DecisionConfig::default();
     for r in rows {
         let (t, rot) = r.errors.unwrap_or((f64::INFINITY, f64::INFINITY));
         assert!(r.status == Status::Localized && t <= 0.5 && rot <= 2.0, "{what}: {} → {:?} {} t={t:.3} m r={rot:.2}°", r.id, r.status, r.reason);
+        assert!(
+            r.inliers >= d.min_inliers && r.inliers as f64 >= d.min_inlier_ratio * r.matches as f64,
+            "{what}: {} LOCALIZED with {} inliers of {} matches (rule: ≥ {} and ≥ {} of the matches)",
+            r.id,
+            r.inliers,
+            r.matches,
+            d.min_inliers,
+            d.min_inlier_ratio
+        );
     }
+}
+
+/// What LOCALIZED promises (`localizer::decision::judge` with the default thresholds): at least
+/// `min_inliers` RANSAC inliers and `min_inlier_ratio` of the matches, a predicted accuracy within
+/// every limit, and a pose.
+fn assert_meets_decision_rule(r: &LocalizeResult, what: &str) {
+    let d = DecisionConfig::default();
+    let s = &r.inliers;
+    assert!(s.num_inliers >= d.min_inliers, "{what}: LOCALIZED with {} inliers, under the minimum {}", s.num_inliers, d.min_inliers);
+    assert!(
+        s.num_inliers <= s.num_matches && s.num_inliers as f64 >= d.min_inlier_ratio * s.num_matches as f64,
+        "{what}: LOCALIZED with {} inliers of {} matches, under the minimum ratio {}",
+        s.num_inliers,
+        s.num_matches,
+        d.min_inlier_ratio
+    );
+    let a = r.accuracy.unwrap_or_else(|| panic!("{what}: LOCALIZED without a predicted accuracy"));
+    assert!(
+        a.horizontal_m <= d.max_horizontal_m && a.vertical_m <= d.max_vertical_m && a.heading_deg <= d.max_heading_deg,
+        "{what}: LOCALIZED with predicted accuracy {a:?}, outside the limits {} m / {} m / {}°",
+        d.max_horizontal_m,
+        d.max_vertical_m,
+        d.max_heading_deg
+    );
+    assert!(r.cam_from_world.is_some() && r.world_from_cam.is_some() && r.geo.is_some(), "{what}: LOCALIZED without a pose");
 }
 
 #[test]
@@ -43,6 +78,41 @@ fn demo_queries_without_gravity() {
 #[test]
 fn demo_queries_without_gps() {
     assert_all_within(&run(&["gps"]), "no GPS");
+}
+
+/// Every LOCALIZED answer meets the decision rule and is within the rule's accuracy limits of
+/// the truth, also when a tighter RANSAC threshold and a stricter matching threshold push the
+/// inliers down to the rule's limits (on the demo queries these settings give, among others,
+/// 37 inliers of 50 matches and 41 of 142, both refused, next to 42 of 111 and 47 of 50,
+/// accepted). A refused answer carries no pose.
+#[test]
+fn every_localized_result_meets_the_decision_rule() {
+    let (queries, _) = read_queries(QUERIES.as_ref()).unwrap();
+    let mut refused_poses = 0;
+    for q in &queries {
+        let img = std::fs::read(&q.image_path).unwrap();
+        for (threshold, theta) in [(None, None), (Some(3.0), None), (None, Some(0.05)), (Some(3.0), Some(0.05))] {
+            let what = format!("{} (RANSAC threshold {threshold:?} px, θ {theta:?})", q.record.id);
+            let opts = QueryOptions { reproj_threshold_px: threshold, theta, ..Default::default() };
+            let r = localizer().localize_with(&img, &q.record.request, &opts).unwrap();
+            let s = &r.inliers;
+            eprintln!("{what}: {:?} {:?}, {} / {} inliers, accuracy {:?}", r.status, r.reason, s.num_inliers, s.num_matches, r.accuracy);
+            if r.status == Status::Localized {
+                assert_meets_decision_rule(&r, &what);
+                let p = r.cam_from_world.unwrap();
+                let est = sensloc::pose::CamFromWorld::from_wxyz(p.rotation_wxyz, p.translation).unwrap();
+                let (t, rot) = pose_error(&est, &q.gt.expect("demo queries have ground truth"));
+                // Measured: at most 0.43 m and 0.9° at these settings.
+                let d = DecisionConfig::default();
+                assert!(t <= d.max_horizontal_m && rot <= d.max_heading_deg, "{what}: LOCALIZED {t:.3} m / {rot:.2}° from the truth");
+            } else {
+                assert!(r.cam_from_world.is_none() && r.world_from_cam.is_none() && r.geo.is_none(), "{what}: refused ({:?}) but a pose was returned", r.reason);
+                // A pose that RANSAC found (it has a predicted accuracy) and the rule refused.
+                refused_poses += usize::from(r.accuracy.is_some());
+            }
+        }
+    }
+    assert!(refused_poses > 0, "no pose was refused: these settings no longer reach the decision rule's limits");
 }
 
 fn query(i: usize) -> (Vec<u8>, RequestMetadata) {
@@ -70,7 +140,7 @@ fn localized_result_carries_geo_accuracy_and_stats() {
     assert!((geo.latitude - 55.6985).abs() < 0.001 && (geo.longitude - 13.195).abs() < 0.001, "{geo:?}");
     let acc = r.accuracy.unwrap();
     assert!(acc.horizontal_m > 0.0 && acc.horizontal_m < 0.5, "{acc:?}");
-    assert!(r.inliers.num_inliers >= 15 && r.inliers.num_inliers <= r.inliers.num_matches);
+    assert_meets_decision_rule(&r, "query 1");
     assert!(r.retrieval.num_gated >= 1 && !r.retrieval.reference_ids.is_empty());
     for stage in ["decode", "inference", "retrieval", "matching", "pose", "total"] {
         assert!(r.timing_ms.contains_key(stage), "missing stage {stage}");
