@@ -1,4 +1,4 @@
-//! The table-driven bad-input suite (issue 9, item 2): hostile or broken requests against the
+//! The table-driven bad-input suite: hostile or broken requests against the
 //! real server on loopback over the demo map, over HTTP multipart, HTTP JSON and gRPC (unary,
 //! raw protobuf bytes, streams). Every case must get a 4xx (or the matching gRPC code), an error
 //! message naming what was wrong, and the server must answer the next good request.
@@ -377,6 +377,38 @@ async fn send(c: &Client, grpc_addr: std::net::SocketAddr, req: Req) -> (Want, S
     }
 }
 
+/// The number of cases in [`cases`], as README.md and SECURITY.md state it.
+const CASES: usize = 88;
+
+/// Every "N cases" that README.md and SECURITY.md say of this suite (a mention within a few
+/// words after `bad-input` or `bad_input`, line breaks included).
+fn documented_case_counts(text: &str) -> Vec<usize> {
+    let words: Vec<&str> = text.split_whitespace().collect();
+    let mut counts = Vec::new();
+    for (i, w) in words.iter().enumerate().skip(1) {
+        if !w.starts_with("cases") {
+            continue;
+        }
+        let Ok(n) = words[i - 1].trim_start_matches('(').parse::<usize>() else { continue };
+        if words[i.saturating_sub(16)..i].iter().any(|w| w.contains("bad-input") || w.contains("bad_input")) {
+            counts.push(n);
+        }
+    }
+    counts
+}
+
+#[test]
+fn the_documented_case_count_is_the_real_one() {
+    let n = cases().len();
+    assert_eq!(n, CASES, "the table has {n} cases: update CASES and the count in README.md and SECURITY.md");
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    for doc in ["README.md", "SECURITY.md"] {
+        let counts = documented_case_counts(&std::fs::read_to_string(root.join(doc)).unwrap());
+        assert!(!counts.is_empty(), "{doc} no longer says how many cases the bad-input suite has");
+        assert!(counts.iter().all(|&c| c == n), "{doc} says the bad-input suite has {counts:?} cases; it has {n}");
+    }
+}
+
 /// A good request over the same transport must succeed after every case.
 async fn still_serves(c: &Client, grpc_transport: bool) {
     let q = &queries()[0];
@@ -397,7 +429,7 @@ async fn every_bad_input_gets_a_clear_4xx_and_the_server_keeps_serving() {
     let t0 = Instant::now();
     let cases = cases();
     let n = cases.len();
-    assert!(n >= 30, "only {n} cases");
+    assert_eq!(n, CASES, "the table has {n} cases: update CASES and the count in README.md and SECURITY.md");
     let mut failures = Vec::new();
     for Case { name, req, want, needle } in cases {
         let t = Instant::now();
