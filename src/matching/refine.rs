@@ -147,3 +147,113 @@ pub fn refine_by_descriptor(
     // Cell coordinate u is the column of cell centres: net x = 8 (u + 0.5).
     [(u + 0.5) * CELL as f64, (v + 0.5) * CELL as f64]
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    const D: usize = crate::matching::DESCRIPTOR_DIM;
+    const STEPS: usize = 4; // what the localizer uses
+
+    /// A [cells_h × cells_w × D] map of random unit descriptors.
+    fn dense_map(cells_w: usize, cells_h: usize, seed: u64) -> Vec<f32> {
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(seed);
+        let mut d: Vec<f32> = (0..cells_w * cells_h * D).map(|_| rng.random::<f32>() - 0.5).collect();
+        for row in d.chunks_mut(D) {
+            let n = row.iter().map(|x| x * x).sum::<f32>().sqrt();
+            row.iter_mut().for_each(|x| *x /= n);
+        }
+        d
+    }
+
+    /// The unit descriptor bilinearly interpolated between the cell centres at cell coordinates
+    /// (u, v): cell (col, row) has its centre at (col, row), i.e. network pixel 8·(col + 0.5).
+    fn sample(dense: &[f32], cells_w: usize, u: f64, v: f64) -> Vec<f32> {
+        let (c0, r0) = (u.floor() as usize, v.floor() as usize);
+        let (fu, fv) = ((u - c0 as f64) as f32, (v - r0 as f64) as f32);
+        let at = |r: usize, c: usize| &dense[(r * cells_w + c) * D..(r * cells_w + c + 1) * D];
+        let mut s = vec![0f32; D];
+        for (r, c, w) in [(r0, c0, (1.0 - fu) * (1.0 - fv)), (r0, c0 + 1, fu * (1.0 - fv)), (r0 + 1, c0, (1.0 - fu) * fv), (r0 + 1, c0 + 1, fu * fv)] {
+            if w == 0.0 {
+                continue; // also keeps (c0 + 1, r0 + 1) in range on the last column / row
+            }
+            s.iter_mut().zip(at(r, c)).for_each(|(a, b)| *a += w * b);
+        }
+        let n = s.iter().map(|x| x * x).sum::<f32>().sqrt();
+        s.iter_mut().for_each(|x| *x /= n);
+        s
+    }
+
+    fn net_px(u: f64, v: f64) -> [f64; 2] {
+        [(u + 0.5) * CELL as f64, (v + 0.5) * CELL as f64]
+    }
+
+    #[test]
+    fn recovers_a_sub_cell_position() {
+        let (cw, ch) = (12, 10);
+        let (col, row) = (5usize, 4usize);
+        let cell = row * cw + col;
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(1);
+        let mut errors = Vec::new();
+        for k in 0..64 {
+            let dense = dense_map(cw, ch, 100 + k);
+            let (du, dv) = (rng.random_range(-0.9..0.9), rng.random_range(-0.9..0.9));
+            let (u, v) = (col as f64 + du, row as f64 + dv);
+            let got = refine_by_descriptor(&dense, cw, ch, cell, &sample(&dense, cw, u, v), STEPS);
+            let want = net_px(u, v);
+            let err = (got[0] - want[0]).hypot(got[1] - want[1]);
+            // The best grid sample is about half a step (1 px) from the peak per axis and the
+            // parabola moves it by at most half a step: far under a cell's half (4 px).
+            assert!(err < 2.0, "offset ({du:.3}, {dv:.3}) cells: got {got:?}, want {want:?} ({err:.3} px off)");
+            errors.push(err);
+        }
+        // The similarity is not a parabola across cell borders, so single points can be ~1 px
+        // off, but on average the refinement must beat the grid alone (≈ 0.8 px here).
+        let mean = errors.iter().sum::<f64>() / errors.len() as f64;
+        assert!(mean < 0.5, "mean error {mean:.3} px over {} positions", errors.len());
+    }
+
+    #[test]
+    fn a_peak_on_the_border_of_the_search_window() {
+        let (cw, ch) = (12, 10);
+        let dense = dense_map(cw, ch, 2);
+        let (col, row) = (5usize, 4usize);
+        let cell = row * cw + col;
+        let (c, r) = (col as f64, row as f64);
+        // On the window's corners the best sample has no neighbour beyond it: no parabola, the
+        // sample itself, exactly.
+        for (u, v) in [(c + 1.0, r - 1.0), (c - 1.0, r + 1.0), (c + 1.0, r + 1.0), (c - 1.0, r - 1.0)] {
+            let got = refine_by_descriptor(&dense, cw, ch, cell, &sample(&dense, cw, u, v), STEPS);
+            let want = net_px(u, v);
+            assert!((got[0] - want[0]).abs() < 1e-9 && (got[1] - want[1]).abs() < 1e-9, "corner ({u}, {v}): got {got:?}, want {want:?}");
+        }
+        // On one edge: exact across it, refined along it.
+        let (u, v) = (c + 1.0, r + 0.3);
+        let got = refine_by_descriptor(&dense, cw, ch, cell, &sample(&dense, cw, u, v), STEPS);
+        let want = net_px(u, v);
+        assert!((got[0] - want[0]).abs() < 1e-9 && (got[1] - want[1]).abs() < 1.0, "edge ({u}, {v}): got {got:?}, want {want:?}");
+    }
+
+    #[test]
+    fn the_result_stays_within_the_search_window() {
+        let (cw, ch) = (12, 10);
+        let dense = dense_map(cw, ch, 3);
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(4);
+        // Peaks far outside the ±1-cell window (descriptors of distant cells) and random points,
+        // around interior cells and the image's corner and edge cells.
+        for cell in [0, cw - 1, (ch - 1) * cw, ch * cw - 1, 3 * cw + 6, 5 * cw, 2 * cw + cw - 1] {
+            let (col, row) = ((cell % cw) as f64, (cell / cw) as f64);
+            let far = ((cell + 5 * cw + 6) % (cw * ch)) * D;
+            let random: Vec<f32> = (0..D).map(|_| rng.random::<f32>() - 0.5).collect();
+            for point in [&dense[far..far + D], &random[..]] {
+                let [x, y] = refine_by_descriptor(&dense, cw, ch, cell, point, STEPS);
+                let [cx, cy] = net_px(col, row);
+                assert!(
+                    (x - cx).abs() <= CELL as f64 + 1e-9 && (y - cy).abs() <= CELL as f64 + 1e-9,
+                    "cell {cell}: ({x}, {y}) is more than a cell from the centre ({cx}, {cy})"
+                );
+            }
+        }
+    }
+}
