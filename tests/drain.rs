@@ -1,4 +1,4 @@
-//! Issue 9, item 4: SIGTERM in the middle of a load, against the real `sensloc serve` binary.
+//! SIGTERM in the middle of a load, against the real `sensloc serve` binary.
 //! Requests in flight finish; new connections are refused at once; open gRPC streams are told
 //! to close (the stream ends with UNAVAILABLE, and the HTTP/2 connection gets a GOAWAY); the
 //! process exits 0 within the drain timeout.

@@ -1,4 +1,4 @@
-//! Issue 9, items 5 and 7: map integrity at start-up, hot reload under load, the admin keys,
+//! Map integrity at start-up, hot reload under load, the admin keys,
 //! and panic safety. Real servers on loopback over real (and really corrupted) copies of the
 //! demo bundle `maps/lund`, with the real XFeat model.
 
