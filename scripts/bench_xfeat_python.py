@@ -13,9 +13,9 @@ import os
 import statistics
 import time
 
-import cv2
 import numpy as np
 import onnxruntime as ort
+from PIL import Image
 
 
 def main():
@@ -32,7 +32,8 @@ def main():
         raise SystemExit(f"no .jpg in {a.images}")
     xs = []
     for p in paths[: a.reps]:
-        rgb = cv2.cvtColor(cv2.resize(cv2.imread(p), (w, h), interpolation=cv2.INTER_AREA), cv2.COLOR_BGR2RGB)
+        # Box filter, as OpenCV's INTER_AREA; the timing is of the network, not the resize.
+        rgb = np.asarray(Image.open(p).convert("RGB").resize((w, h), Image.Resampling.BOX))
         xs.append(np.ascontiguousarray(rgb.transpose(2, 0, 1)[None].astype(np.float32) / 255.0))
     for t in (int(v) for v in a.threads.split(",")):
         so = ort.SessionOptions()

@@ -267,7 +267,7 @@ fn cases() -> Vec<Case> {
         case("gRPC message over the limit", grpc(proto(|r| r.image = over_body.clone().into())), G(Code::OutOfRange), "too large"),
         case("gRPC bytes that are not protobuf", Req::GrpcRaw(vec![0xFF; 64]), G(Code::InvalidArgument), "malformed protobuf message"),
         case("gRPC truncated protobuf", Req::GrpcRaw({ use prost::Message as _; let b = good_proto().encode_to_vec(); b[..b.len() / 3].to_vec() }), G(Code::InvalidArgument), "malformed protobuf message"),
-        case("gRPC stream: camera changed on frame 1", Req::GrpcStream(vec![good_proto(), good_proto()]), G(Code::InvalidArgument), "first frame"),
+        case("gRPC stream: camera changed on frame 1", Req::GrpcStream(vec![good_proto(), proto(|r| r.camera.as_mut().unwrap().params[0] += 10.0)]), G(Code::InvalidArgument), "differs from the stream's"),
         case("gRPC stream: NaN latitude on frame 0", Req::GrpcStream(vec![proto(|r| r.gps.as_mut().unwrap().latitude = f64::NAN)]), G(Code::InvalidArgument), "not a finite number"),
     ]
 }

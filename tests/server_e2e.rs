@@ -168,8 +168,9 @@ async fn streaming_five_frames_in_order_reusing_the_pose_prior() {
             req.image = without_exif(&q.image).into();
             req.gps = None;
         }
-        if i > 0 {
-            // Map, camera and condition only on the first frame (the demo queries share one camera).
+        // Every frame repeats the stream's map, camera and condition, as generated clients do
+        // (the demo queries share one camera); only frame 2 leaves them out.
+        if i == 2 {
             req.camera = None;
             req.map = None;
             req.condition = None;
@@ -204,7 +205,8 @@ async fn streaming_five_frames_in_order_reusing_the_pose_prior() {
     // A later frame that tries to change the camera gets a per-frame error; the stream goes on.
     let q = &qs[0];
     let a = convert::metadata_to_proto(q.image.clone(), &q.request).unwrap();
-    let b = a.clone();
+    let mut b = a.clone();
+    b.camera.as_mut().unwrap().params[0] += 10.0;
     let third = pb::LocalizeRequest { image: q.image.clone(), ..Default::default() };
     let results: Vec<pb::StreamResult> = {
         use futures_util::StreamExt;
@@ -215,7 +217,7 @@ async fn streaming_five_frames_in_order_reusing_the_pose_prior() {
     match results[1].outcome.as_ref().unwrap() {
         pb::stream_result::Outcome::Error(e) => {
             assert_eq!(e.code, "INVALID_ARGUMENT");
-            assert!(e.message.contains("first frame"), "{e:?}");
+            assert!(e.message.contains("differs from the stream's"), "{e:?}");
         }
         other => panic!("frame 1 should be refused: {other:?}"),
     }

@@ -42,8 +42,9 @@ pub struct Args {
     /// Open loop: requests per second.
     #[arg(long, default_value_t = 10.0)]
     pub rate: f64,
-    /// Seconds per run (per step with --ramp).
-    #[arg(long, default_value_t = 10.0)]
+    /// Duration of a run (per step with --ramp): seconds (`20`, `2.5`) or a humantime span
+    /// (`20s`, `1m`, `1m30s`, `500ms`), as oha, wrk and hey take it.
+    #[arg(long, default_value = "10", value_parser = parse_seconds)]
     pub duration: f64,
     /// Closed loop: requests outstanding.
     #[arg(long, default_value_t = 4)]
@@ -87,6 +88,17 @@ pub enum ArgError {
     OutOfRange { name: &'static str, value: String, allowed: String },
     #[error("--target is required (http://HOST:PORT or grpc://HOST:PORT)")]
     NoTarget,
+}
+
+/// Bare seconds, or a humantime duration.
+fn parse_seconds(s: &str) -> Result<f64, String> {
+    let s = s.trim();
+    if let Ok(v) = s.parse::<f64>() {
+        return Ok(v);
+    }
+    humantime::parse_duration(s)
+        .map(|d| d.as_secs_f64())
+        .map_err(|e| format!("{s:?} is not a duration ({e}); allowed: seconds (20, 2.5) or a span such as 20s, 1m, 1m30s, 500ms"))
 }
 
 fn range(name: &'static str, v: f64, lo_exclusive: f64, hi: f64) -> Result<f64, ArgError> {
@@ -171,6 +183,16 @@ mod tests {
         let mut v = vec!["sensloc-loadtest", "--queries", "q.jsonl", "--target", "http://127.0.0.1:8080"];
         v.extend_from_slice(extra);
         Args::try_parse_from(v).unwrap()
+    }
+
+    #[test]
+    fn duration_takes_seconds_and_humantime() {
+        for (given, secs) in [("20", 20.0), ("2.5", 2.5), ("20s", 20.0), ("1m", 60.0), ("1m30s", 90.0), ("500ms", 0.5)] {
+            assert_eq!(args(&["--duration", given]).duration, secs, "{given}");
+        }
+        let mut v = vec!["sensloc-loadtest", "--queries", "q", "--target", "http://127.0.0.1:1", "--duration", "soon"];
+        let e = Args::try_parse_from(v.drain(..)).err().unwrap().to_string();
+        assert!(e.contains("allowed: seconds"), "{e}");
     }
 
     #[test]

@@ -235,7 +235,8 @@ pub fn proto_map(m: &MapInfo) -> pb::MapInfo {
 /// (τ_t = 20 m) dominates anyway.
 pub const POSE_PRIOR_ACCURACY_M: f64 = 5.0;
 
-/// Per-stream state of `LocalizeStream`: the first frame's map/camera/condition are kept, and a
+/// Per-stream state of `LocalizeStream`: the first frame's map/camera/condition are kept (later
+/// frames may repeat them, as clients that fill every message do, but not change them), and a
 /// frame without GPS gets the last localized position (else the last GPS seen) as its prior.
 #[derive(Debug, Default, Clone)]
 pub struct StreamContext {
@@ -246,30 +247,36 @@ pub struct StreamContext {
     last_gps: Option<GpsMeta>,
 }
 
+/// A later frame's stream-wide field: absent, or equal to the stream's value.
+fn same_as_stream<T: PartialEq + std::fmt::Debug>(field: &str, frame: u32, sent: Option<&T>, stream: Option<&T>) -> Result<(), ApiError> {
+    match sent {
+        Some(v) if Some(v) != stream => Err(ValidationError::new(
+            field,
+            format!("{v:?} on frame {frame} of a stream differs from the stream's {}", stream.map_or("(none)".to_string(), |s| format!("{s:?}"))),
+            "the value of the stream's first frame, or omit it; open a new stream to change it",
+        )
+        .into()),
+        _ => Ok(()),
+    }
+}
+
 impl StreamContext {
-    /// The metadata to localize this frame with. Metadata that only the first frame may carry
-    /// (map, camera, condition) is rejected on later frames, so a client cannot believe it
-    /// changed the camera mid-stream.
+    /// The metadata to localize this frame with. The stream-wide metadata (map, camera,
+    /// condition) is set by the first frame; a later frame may omit it or repeat the same value,
+    /// and a different value is refused, so a client cannot believe it changed the camera
+    /// mid-stream.
     pub fn frame_metadata(&mut self, mut meta: RequestMetadata) -> Result<RequestMetadata, ApiError> {
         let first = self.frames == 0;
+        let frame = self.frames;
         self.frames += 1;
         if first {
             self.map = meta.map.clone();
             self.camera = meta.camera.clone();
             self.condition = meta.condition.clone();
         } else {
-            for (field, present) in
-                [("map", meta.map.is_some()), ("camera", meta.camera.is_some()), ("condition", meta.condition.is_some())]
-            {
-                if present {
-                    return Err(ValidationError::new(
-                        field,
-                        format!("`{field}` sent on frame {} of a stream", self.frames - 1),
-                        "only on the first frame of a stream; it applies to every later frame",
-                    )
-                    .into());
-                }
-            }
+            same_as_stream("map", frame, meta.map.as_ref(), self.map.as_ref())?;
+            same_as_stream("camera", frame, meta.camera.as_ref(), self.camera.as_ref())?;
+            same_as_stream("condition", frame, meta.condition.as_ref(), self.condition.as_ref())?;
             meta.map = self.map.clone();
             meta.camera = self.camera.clone();
             meta.condition = self.condition.clone();
@@ -417,10 +424,14 @@ mod tests {
         let own = GpsMeta { latitude: 56.0, longitude: 14.0, altitude: None, horizontal_accuracy_m: None, vertical_accuracy_m: None };
         let m2 = ctx.frame_metadata(RequestMetadata { gps: Some(own.clone()), ..Default::default() }).unwrap();
         assert_eq!(m2.gps, Some(own));
-        // Camera on a later frame is refused.
+        // The stream's own values may be repeated on every frame; a different one is refused.
+        let again = RequestMetadata { map: Some("lund".into()), condition: Some("night".into()), ..Default::default() };
+        assert_eq!(ctx.frame_metadata(again).unwrap().map.as_deref(), Some("lund"));
         let e = ctx.frame_metadata(RequestMetadata { map: Some("other".into()), ..Default::default() }).unwrap_err();
         assert_eq!(e.kind, ErrorKind::Validation);
-        assert!(e.message.contains("only on the first frame"), "{}", e.message);
+        assert!(e.message.contains("\"other\" on frame 4 of a stream differs from the stream's \"lund\""), "{}", e.message);
+        let e = ctx.frame_metadata(RequestMetadata { condition: Some("day".into()), ..Default::default() }).unwrap_err();
+        assert_eq!(e.field.as_deref(), Some("condition"));
     }
 
     #[test]

@@ -156,6 +156,17 @@ fn query(name: &str, required: bool, description: &str) -> utoipa::openapi::path
         .build()
 }
 
+/// The `{id}` path parameter: a map id (`sensloc map build --id`).
+fn map_id() -> utoipa::openapi::path::Parameter {
+    ParameterBuilder::new()
+        .name("id")
+        .parameter_in(ParameterIn::Path)
+        .required(Required::True)
+        .description(Some("a map id, as GET /v1/maps lists them"))
+        .schema(Some(ObjectBuilder::new().schema_type(Type::String).pattern(Some("^[a-z0-9_-]{1,64}$"))))
+        .build()
+}
+
 fn build() -> Result<String, Box<dyn std::error::Error>> {
     let fds = descriptor_set()?;
     let msgs = messages(&fds);
@@ -177,9 +188,7 @@ fn build() -> Result<String, Box<dyn std::error::Error>> {
             "/v1/maps/{id}/localize",
             PathItem::new(
                 HttpMethod::Post,
-                localize_operation("localize_in_map", "Localize one frame in the given map").parameter(
-                    ParameterBuilder::new().name("id").parameter_in(ParameterIn::Path).required(Required::True).build(),
-                ),
+                localize_operation("localize_in_map", "Localize one frame in the given map").parameter(map_id()),
             ),
         )
         .path(
@@ -196,7 +205,7 @@ fn build() -> Result<String, Box<dyn std::error::Error>> {
                 OperationBuilder::new()
                     .operation_id(Some("get_map"))
                     .tag("maps")
-                    .parameter(ParameterBuilder::new().name("id").parameter_in(ParameterIn::Path).required(Required::True).build())
+                    .parameter(map_id())
                     .response("200", ok("one map", "MapInfo"))
                     .response("404", err("unknown map")),
             ),
@@ -283,6 +292,23 @@ fetch('/openapi.json').then(r=>r.json()).then(d=>{
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// OpenAPI requires a `schema` (or `content`) on every parameter; validators and generators
+    /// refuse operations without one.
+    #[test]
+    fn every_parameter_has_a_schema() {
+        let doc: serde_json::Value = serde_json::from_str(&document().unwrap()).unwrap();
+        let mut n = 0;
+        for (path, item) in doc["paths"].as_object().unwrap() {
+            for (method, op) in item.as_object().unwrap() {
+                for p in op["parameters"].as_array().into_iter().flatten() {
+                    n += 1;
+                    assert!(p["schema"].is_object(), "{method} {path}: parameter {} has no schema", p["name"]);
+                }
+            }
+        }
+        assert!(n >= 5, "only {n} parameters in the document");
+    }
 
     #[test]
     fn document_builds_and_has_the_routes() {
