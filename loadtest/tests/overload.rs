@@ -4,13 +4,14 @@
 //!
 //! Asserts: the excess is shed as 429 (and gRPC RESOURCE_EXHAUSTED) and none of them queued
 //! behind a localization (429 p50 < 10 ms, p99 < the baseline p50 of one localization), at
-//! least `FAST_429_FLOOR` of them within 10 ms always, and with
+//! least `FAST_429_FLOOR` of them (one more may be late) within 10 ms always, and with
 //! `SENSLOC_OVERLOAD_STRICT=1` the capacity goal's "≥ 95 % of them within 10 ms" (met only on a
 //! quiet machine: on the shared dev box, where other builds keep 5–12 threads runnable on 2
-//! cores, 66–90 % came within 10 ms while a `/healthz` probe during the same load had a p95 of
-//! 0.5 ms; docs/capacity.md); nothing else fails (no 4xx/5xx, no timeouts, no connection
-//! errors); the process's peak RSS stays under `PEAK_RSS_BOUND_MIB`; after the load stops,
-//! latency is back at its baseline within 5 s.
+//! cores, 66–90 % came within 10 ms before the inference threads ran at nice +10, 74–97 % after,
+//! while a `/healthz` probe during the same load had a p95 of 0.5 ms; docs/capacity.md);
+//! nothing else fails (no 4xx/5xx, no timeouts, no connection errors); the process's peak RSS
+//! stays under `PEAK_RSS_BOUND_MIB`; after the load stops, latency is back at its baseline
+//! within 5 s.
 
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -25,13 +26,16 @@ use sensloc_loadtest::{Generator, Report, RunOptions};
 /// on the dev machine; the old admission limit of 32 reached 1.1 GiB in the server alone).
 const PEAK_RSS_BOUND_MIB: f64 = 768.0;
 const OVERLOAD_S: f64 = 30.0;
-/// Share of the 429s that must come within 10 ms on any machine. Recorded runs: 96.8–99.2 % on a
-/// quiet machine, 66–90 % (72 % in docs/capacity.md's table) on the shared 2-core dev box with
-/// 5–12 threads of other builds runnable. 60 % stays below every loaded figure with room for a
-/// busier CI runner, yet is stricter than the p50 rule (which only needs half), so a change that
-/// makes a large part of the rejections slow (work before the admission check, a rejection that
-/// waits for a lock or a thread) fails everywhere; 95 % is left to `SENSLOC_OVERLOAD_STRICT=1`.
-const FAST_429_FLOOR: f64 = 0.60;
+/// Share of the 429s that must come within 10 ms on any machine. Recorded with the inference
+/// threads at nice +10: 96.8–99.2 % on a quiet machine; on the shared 2-core dev box with other
+/// builds running (load average 4–5, capacity down from 16.8 to 2.7–6.3 q/s) 86.5–97.3 % over
+/// HTTP and 73.7–96.0 % over gRPC (which gets only 9–25 rejections in its 4 s); before that
+/// change the same box gave 66–90 %. So 80 % would fail a loaded runner, while 65 % (with one
+/// late 429 spare, for the gRPC phase's small count) passes every loaded figure and still fails
+/// a change that makes over about a third of the rejections slow (work before the admission
+/// check, a rejection waiting for a lock or a thread), which the p50 rule lets through as long
+/// as half of them are fast. 95 % is left to `SENSLOC_OVERLOAD_STRICT=1`.
+const FAST_429_FLOOR: f64 = 0.65;
 const RECOVERY_S: f64 = 5.0;
 
 fn root() -> PathBuf {
@@ -64,7 +68,14 @@ fn assert_shed_cleanly(what: &str, r: &Report, rec: &Recorder, noise_ms: f64, on
     let j = r.rejected_latency_ms;
     eprintln!("{what}: {:.1} % of the 429s within 10 ms; 429 latency {j:?}; /healthz probe p95 {noise_ms:.1} ms", fast * 100.0);
     let (p50, p99) = (j.p50.unwrap_or(f64::INFINITY), j.p99.unwrap_or(f64::INFINITY));
-    assert!(fast >= FAST_429_FLOOR, "{what}: only {:.1} % of the 429s came within 10 ms, under the {:.0} % floor ({j:?})", fast * 100.0, FAST_429_FLOOR * 100.0);
+    let n = rec.rejected.len() as f64;
+    let slow = n - (fast * n).round();
+    assert!(
+        slow <= (1.0 - FAST_429_FLOOR) * n + 1.0,
+        "{what}: {slow} of {n} 429s took over 10 ms ({:.1} % within): more than {:.0} % of them + 1 ({j:?})",
+        fast * 100.0,
+        (1.0 - FAST_429_FLOOR) * 100.0
+    );
     assert!(p50 < 10.0, "{what}: 429 p50 {p50} ms ≥ 10 ms");
     assert!(p99 < one_localization_ms, "{what}: 429 p99 {p99} ms ≥ one localization ({one_localization_ms:.0} ms): rejections queued");
     if std::env::var("SENSLOC_OVERLOAD_STRICT").is_ok_and(|v| v == "1") {
