@@ -106,6 +106,20 @@ async fn coverage_and_list_maps_over_http_and_grpc() {
     assert!(error_message(&v).contains("latitude"), "{v}");
     let (s, v) = get(&c, "/v1/coverage?lat=north&lon=0").await;
     assert_eq!(s, 400, "{v}");
+    // Query parameters: an unknown or repeated one is 400 naming it, on every route.
+    for (path, field) in [
+        ("/v1/coverage?lat=0&lon=0&x=42", "x"),
+        ("/v1/coverage?lat=0&lat=1&lon=0", "lat"),
+        ("/v1/maps?lat=1", "lat"),
+        ("/v1/maps/lund?verbose", "verbose"),
+        ("/healthz?deep=2", "deep"),
+        ("/readyz?verbose=1", "verbose"),
+    ] {
+        let (s, v) = get(&c, path).await;
+        assert_eq!((s, v["error"]["field"].as_str()), (400, Some(field)), "{path}: {v}");
+    }
+    let (s, v) = get(&c, "/healthz?deep=0").await;
+    assert_eq!(s, 200, "{v}");
     let (s, v) = get(&c, "/v1/maps/lund").await;
     assert_eq!((s, v["id"].as_str()), (200, Some("lund")), "{v}");
     let (s, _) = get(&c, "/v1/maps/nope").await;

@@ -41,6 +41,17 @@ pub fn parse_grpc_timeout(v: &str) -> Result<Duration, ApiError> {
     })
 }
 
+/// `x-request-timeout-ms`: decimal digits (surrounding blanks allowed). Any such integer is a
+/// valid request, however large: past `u64::MAX` it saturates, and the maximum deadline caps it
+/// anyway.
+fn parse_timeout_ms(s: &str) -> Option<u64> {
+    let s = s.trim();
+    if s.is_empty() || !s.bytes().all(|b| b.is_ascii_digit()) {
+        return None;
+    }
+    Some(s.parse().unwrap_or(u64::MAX))
+}
+
 /// The client-requested timeout, if any, from either header.
 pub fn requested_timeout(headers: &HeaderMap) -> Result<Option<Duration>, ApiError> {
     if let Some(v) = headers.get("grpc-timeout") {
@@ -48,10 +59,10 @@ pub fn requested_timeout(headers: &HeaderMap) -> Result<Option<Duration>, ApiErr
         return parse_grpc_timeout(s).map(Some);
     }
     if let Some(v) = headers.get(HTTP_TIMEOUT_HEADER) {
-        let ms: u64 = v
+        let ms = v
             .to_str()
             .ok()
-            .and_then(|s| s.trim().parse().ok())
+            .and_then(parse_timeout_ms)
             .ok_or_else(|| ApiError::malformed(HTTP_TIMEOUT_HEADER, "not an integer", "milliseconds as a decimal integer"))?;
         return Ok(Some(Duration::from_millis(ms)));
     }
@@ -113,6 +124,15 @@ mod tests {
         for bad in ["", "m", "5", "123456789m", "5x", "-5m", "5.0S", " 5m"] {
             let e = parse_grpc_timeout(bad).unwrap_err();
             assert!(e.message.contains("grpc-timeout"), "{bad}: {}", e.message);
+        }
+    }
+
+    #[test]
+    fn http_timeout_is_any_decimal_integer() {
+        assert_eq!(parse_timeout_ms(" 250 "), Some(250));
+        assert_eq!(parse_timeout_ms("99999999999999999999999"), Some(u64::MAX));
+        for bad in ["", " ", "-1", "+1", "1.5", "1e3", "abc", "0x10"] {
+            assert_eq!(parse_timeout_ms(bad), None, "{bad:?}");
         }
     }
 

@@ -4,12 +4,16 @@
 //! - `GET /v1/maps`, `GET /v1/maps/{id}`, `GET /v1/coverage?lat=&lon=&radius_m=`;
 //! - open: `GET /healthz` (`?deep=1` runs one real inference), `GET /readyz`, `GET /metrics`,
 //!   `GET /openapi.json`, `GET /docs`.
+//!
+//! Query parameters: a route takes exactly those in [`QUERY_PARAMS`] (the OpenAPI document lists
+//! the same), each at most once; any other is refused with 400 on every route, as a typo must not
+//! silently drop a parameter (the same policy as unknown JSON fields and multipart parts).
 
 use std::collections::HashMap;
 use std::sync::Arc;
 
 use axum::body::Bytes;
-use axum::extract::{DefaultBodyLimit, Path, Query, Request, State};
+use axum::extract::{DefaultBodyLimit, MatchedPath, Path, Query, Request, State};
 use axum::http::{header, StatusCode};
 use axum::middleware::{self, Next};
 use axum::response::{Html, IntoResponse, Response};
@@ -33,13 +37,15 @@ pub fn router(core: Arc<Core>) -> Router {
         .route("/v1/maps", get(list_maps))
         .route("/v1/maps/{id}", get(get_map))
         .route("/v1/coverage", get(coverage))
+        .route_layer(middleware::from_fn_with_state(core.clone(), refuse_unknown_query))
         .route_layer(middleware::from_fn_with_state(core.clone(), require_key));
     let open = Router::new()
         .route("/healthz", get(healthz))
         .route("/readyz", get(readyz))
         .route("/metrics", get(metrics))
         .route("/openapi.json", get(openapi_json))
-        .route("/docs", get(docs));
+        .route("/docs", get(docs))
+        .route_layer(middleware::from_fn_with_state(core.clone(), refuse_unknown_query));
     let app = api
         .merge(super::reload::admin_router(core.clone()))
         .merge(open)
@@ -66,6 +72,45 @@ async fn require_key(State(core): State<Arc<Core>>, req: Request, next: Next) ->
             req.extensions_mut().insert(caller);
             next.run(req).await
         }
+        Err(e) => {
+            drain(req.into_body(), 2 * core.limits.max_body_bytes).await;
+            e.into_response()
+        }
+    }
+}
+
+/// The query parameters of each route that takes any; every other route takes none.
+pub const QUERY_PARAMS: &[(&str, &[&str])] = &[("/v1/coverage", &["lat", "lon", "radius_m"]), ("/healthz", &["deep"])];
+
+/// The query parameters `route` (a matched path such as `/v1/maps/{id}`) takes.
+pub fn query_params(route: &str) -> &'static [&'static str] {
+    QUERY_PARAMS.iter().find(|(r, _)| *r == route).map_or(&[], |(_, p)| p)
+}
+
+/// 400 for a query parameter that `route` does not take, or one given twice.
+pub fn check_query(route: &str, uri: &axum::http::Uri) -> Result<(), ApiError> {
+    if uri.query().is_none_or(str::is_empty) {
+        return Ok(());
+    }
+    let allowed = query_params(route);
+    let expected = || if allowed.is_empty() { "no query parameters on this route".to_string() } else { allowed.join(", ") };
+    let Query(pairs) = Query::<Vec<(String, String)>>::try_from_uri(uri)
+        .map_err(|e| ApiError::malformed("query", format!("unreadable query string: {e}"), expected()))?;
+    for (i, (k, _)) in pairs.iter().enumerate() {
+        if !allowed.contains(&k.as_str()) {
+            return Err(ApiError::malformed(k, "unknown query parameter", expected()));
+        }
+        if pairs[..i].iter().any(|(seen, _)| seen == k) {
+            return Err(ApiError::malformed(k, "query parameter given more than once", "each query parameter at most once"));
+        }
+    }
+    Ok(())
+}
+
+pub(super) async fn refuse_unknown_query(State(core): State<Arc<Core>>, req: Request, next: Next) -> Response {
+    let route = req.extensions().get::<MatchedPath>().map_or("", |m| m.as_str());
+    match check_query(route, req.uri()) {
+        Ok(()) => next.run(req).await,
         Err(e) => {
             drain(req.into_body(), 2 * core.limits.max_body_bytes).await;
             e.into_response()
@@ -232,9 +277,6 @@ fn query_f64(q: &HashMap<String, String>, name: &str, default: Option<f64>) -> R
 }
 
 async fn coverage(State(core): State<Arc<Core>>, Query(q): Query<HashMap<String, String>>) -> Result<Json<CoverageResponse>, ApiError> {
-    if let Some(k) = q.keys().find(|k| !matches!(k.as_str(), "lat" | "lon" | "radius_m")) {
-        return Err(ApiError::malformed(k, "unknown query parameter", "lat, lon, radius_m"));
-    }
     let lat = query_f64(&q, "lat", None)?;
     let lon = query_f64(&q, "lon", None)?;
     let radius = query_f64(&q, "radius_m", Some(0.0))?;
@@ -242,8 +284,15 @@ async fn coverage(State(core): State<Arc<Core>>, Query(q): Query<HashMap<String,
     Ok(Json(CoverageResponse { covered: !map_ids.is_empty(), map_ids }))
 }
 
+/// The values `GET /healthz?deep=` takes.
+pub const DEEP_VALUES: [&str; 4] = ["0", "1", "false", "true"];
+
 async fn healthz(State(core): State<Arc<Core>>, Query(q): Query<HashMap<String, String>>) -> Response {
-    if q.get("deep").is_some_and(|v| v == "1" || v == "true") {
+    let deep = q.get("deep").map(String::as_str);
+    if let Some(v) = deep.filter(|v| !DEEP_VALUES.contains(v)) {
+        return ApiError::malformed("deep", format!("{v:?} is not one of {}", DEEP_VALUES.join(", ")), DEEP_VALUES.join(", ")).into_response();
+    }
+    if deep.is_some_and(|v| v == "1" || v == "true") {
         return match core.deep_health().await {
             Ok(()) => (StatusCode::OK, Json(serde_json::json!({"status": "ok", "inference": "ok"}))).into_response(),
             Err(e) => e.into_response(),

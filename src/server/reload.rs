@@ -207,6 +207,7 @@ impl Core {
 pub fn admin_router(core: Arc<Core>) -> Router<Arc<Core>> {
     Router::new()
         .route("/v1/admin/maps/reload", post(reload_handler))
+        .route_layer(middleware::from_fn_with_state(core.clone(), super::http::refuse_unknown_query))
         .route_layer(middleware::from_fn_with_state(core, require_admin))
 }
 
