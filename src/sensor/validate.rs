@@ -27,6 +27,10 @@ impl ValidationError {
 
 /// Largest accepted image side (pixels) in a camera description.
 pub const MAX_CAMERA_SIDE: i64 = 65_535;
+/// Accepted GPS altitudes (m, WGS84 ellipsoidal height): the deepest trench to the edge of space.
+pub const ALTITUDE_RANGE_M: (f64, f64) = (-11_000.0, 100_000.0);
+/// Accepted headings (degrees), wrapped into [0, 360) afterwards; see the module docs.
+pub const HEADING_RANGE_DEG: (f64, f64) = (-360.0, 360.0);
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ValidGps {
@@ -162,7 +166,7 @@ fn validate_camera(c: &CameraMeta) -> Result<Camera, ValidationError> {
 
 /// Wraps a heading into [0, 360) under the policy in the module docs.
 pub fn wrap_heading(field: &str, deg: f64) -> Result<f64, ValidationError> {
-    let d = in_range(field, deg, -360.0, 360.0, "degrees clockwise from true north (wrapped into [0, 360))")?;
+    let d = in_range(field, deg, HEADING_RANGE_DEG.0, HEADING_RANGE_DEG.1, "degrees clockwise from true north (wrapped into [0, 360))")?;
     let w = d.rem_euclid(360.0);
     // rem_euclid can return 360.0 for tiny negative inputs due to rounding.
     Ok(if w >= 360.0 { 0.0 } else { w })
@@ -183,7 +187,7 @@ pub fn validate(meta: &RequestMetadata) -> Result<ValidatedRequest, ValidationEr
             let lon = in_range("gps.longitude", g.longitude, -180.0, 180.0, "degrees")?;
             let alt = match g.altitude {
                 None => None,
-                Some(a) => Some(in_range("gps.altitude", a, -11_000.0, 100_000.0, "metres (WGS84 ellipsoidal height)")?),
+                Some(a) => Some(in_range("gps.altitude", a, ALTITUDE_RANGE_M.0, ALTITUDE_RANGE_M.1, "metres (WGS84 ellipsoidal height)")?),
             };
             let position = Geodetic::new(lat, lon, alt.unwrap_or(0.0))
                 .map_err(|e| ValidationError::new("gps", e.to_string(), "a WGS84 position"))?;

@@ -97,6 +97,9 @@ impl Drop for InFlight {
     }
 }
 
+/// Largest coverage-query radius (m), as for a GPS accuracy.
+pub const MAX_COVERAGE_RADIUS_M: f64 = crate::sensor::validate::MAX_ACCURACY_M;
+
 impl Core {
     fn new(cfg: &ServerConfig, health: HealthReporter, shutdown: watch::Receiver<bool>) -> anyhow::Result<Self> {
         let metrics = metrics::Metrics::new().context("creating the metrics registry")?;
@@ -258,7 +261,7 @@ impl Core {
         };
         check("latitude", latitude, -90.0, 90.0, "degrees")?;
         check("longitude", longitude, -180.0, 180.0, "degrees")?;
-        check("radius_m", radius_m, 0.0, 1.0e6, "metres")?;
+        check("radius_m", radius_m, 0.0, MAX_COVERAGE_RADIUS_M, "metres")?;
         Ok(self.engine()?.coverage(latitude, longitude, radius_m))
     }
 
