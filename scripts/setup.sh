@@ -3,6 +3,8 @@
 # libonnxruntime.so sensloc loads at run time (ort `load-dynamic`). Idempotent.
 #   bash scripts/setup.sh          # runtime only
 #   bash scripts/setup.sh --dev    # + tools for tests, model export and peer benchmarks
+#   bash scripts/setup.sh --conformance  # + pinned client tools for scripts/conformance.sh
+#                                  #   (schemathesis, openapi-spec-validator, grpcio-tools)
 #   bash scripts/setup.sh --gpu    # + onnxruntime-gpu (CUDA 12 / cuDNN 9) in .venv-gpu, its libraries
 #                                  #   in third_party/onnxruntime-gpu/ (use with `--features cuda` and
 #                                  #   ORT_DYLIB_PATH=third_party/onnxruntime-gpu/libonnxruntime.so)
@@ -36,6 +38,11 @@ if [ "${1:-}" = "--dev" ]; then
     echo "setup.sh --dev: the peer benchmark's requirements ($peers) did not install; installing without them" >&2
     .venv/bin/pip install -q --disable-pip-version-check "${dev[@]}"
   fi
+fi
+if [ "${1:-}" = "--conformance" ]; then
+  # Every package pinned, dependencies included: a new release of a tool must not change what
+  # "conforms" means between two runs of the same commit.
+  .venv/bin/pip install -q --disable-pip-version-check -r scripts/conformance-requirements.txt
 fi
 lib=$(.venv/bin/python -c 'import onnxruntime, os, glob; d=os.path.join(os.path.dirname(onnxruntime.__file__), "capi"); print(sorted(glob.glob(os.path.join(d, "libonnxruntime.so*")))[0])')
 mkdir -p third_party/onnxruntime
