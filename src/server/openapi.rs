@@ -130,11 +130,18 @@ fn error_meaning(status: u16) -> &'static str {
     }
 }
 
-/// One error response: its meaning, the error kinds that answer with this status, the error
-/// body, and the headers that come with it.
-fn error_response(status: u16, more: Option<&str>) -> Value {
-    let kinds: Vec<String> =
-        ErrorKind::ALL.iter().filter(|k| k.http_status().as_u16() == status).map(|k| format!("`{}`", k.name())).collect();
+/// An error an operation can answer with: the status, what it means there (else the status's
+/// general meaning), and which error kinds of that status (none listed: all of them).
+type ErrorSpec<'a> = (u16, Option<&'a str>, &'a [ErrorKind]);
+
+/// One error response: its meaning, its error kinds, the error body, and the headers that come
+/// with it.
+fn error_response((status, more, only): ErrorSpec) -> Value {
+    let kinds: Vec<String> = ErrorKind::ALL
+        .iter()
+        .filter(|k| k.http_status().as_u16() == status && (only.is_empty() || only.contains(k)))
+        .map(|k| format!("`{}`", k.name()))
+        .collect();
     let mut description = more.map_or_else(|| error_meaning(status).to_string(), str::to_string);
     description.push_str(&format!(" (error kind {})", kinds.join(" or ")));
     let mut r = json!({
@@ -164,15 +171,15 @@ fn schema_ref(name: &str) -> Value {
 
 /// An operation: `responses` are the success answers; `errors` the error statuses, each with an
 /// optional route-specific meaning. Every route can answer 400 and 500.
-fn operation(id: &str, tag: &str, summary: &str, responses: Value, errors: &[(u16, Option<&str>)]) -> Value {
+fn operation(id: &str, tag: &str, summary: &str, responses: Value, errors: &[ErrorSpec]) -> Value {
     let mut all = responses;
     for status in [400, 500] {
-        if !errors.iter().any(|(s, _)| *s == status) {
-            all[status.to_string()] = error_response(status, None);
+        if !errors.iter().any(|(s, _, _)| *s == status) {
+            all[status.to_string()] = error_response((status, None, &[]));
         }
     }
-    for (status, more) in errors {
-        all[status.to_string()] = error_response(*status, *more);
+    for e in errors {
+        all[e.0.to_string()] = error_response(*e);
     }
     json!({"operationId": id, "tags": [tag], "summary": summary, "responses": all})
 }
@@ -210,16 +217,16 @@ fn localize_operation(id: &str, summary: &str) -> Value {
         summary,
         json!({"200": json_response("LOCALIZED, or NOT_LOCALIZED with a reason", schema_ref("LocalizeResult"))}),
         &[
-            (400, Some("malformed body: bad JSON, a wrong type, an unknown field or part, a missing image; or a malformed query or header")),
-            (401, None),
-            (404, Some("unknown map")),
-            (413, None),
-            (415, Some("neither multipart/form-data nor application/json")),
-            (422, Some("a value out of range (latitude, zero gravity, camera parameters...), an image that is not JPEG or PNG, a body naming another map than the route")),
-            (429, Some("overloaded (admission control) or over the caller's rate limit; see Retry-After")),
-            (500, None),
-            (503, None),
-            (504, None),
+            (400, Some("malformed body: bad JSON, a wrong type, an unknown field or part, a missing image; or a malformed query or header"), &[]),
+            (401, None, &[]),
+            (404, Some("unknown map"), &[]),
+            (413, None, &[]),
+            (415, Some("neither multipart/form-data nor application/json"), &[]),
+            (422, Some("a value out of range (latitude, zero gravity, camera parameters...), an image that is not JPEG or PNG, a body naming another map than the route"), &[]),
+            (429, Some("overloaded (admission control) or over the caller's rate limit; see Retry-After"), &[]),
+            (500, None, &[]),
+            (503, None, &[]),
+            (504, None, &[]),
         ],
     );
     let min_side = crate::features::preprocess::ImageLimits::default().min_side;
@@ -390,8 +397,8 @@ fn paths() -> Value {
         op["security"] = user_security();
         op
     };
-    let api_errors = |extra: &[(u16, Option<&'static str>)]| {
-        let mut e: Vec<(u16, Option<&str>)> = vec![(401, None), (429, None), (503, None)];
+    let api_errors = |extra: &[ErrorSpec<'static>]| {
+        let mut e: Vec<ErrorSpec> = vec![(401, None, &[]), (429, None, &[ErrorKind::RateLimited]), (503, None, &[])];
         e.extend_from_slice(extra);
         e
     };
@@ -400,7 +407,7 @@ fn paths() -> Value {
         "maps",
         "One loaded map",
         json!({"200": json_response("one map", schema_ref("MapInfo"))}),
-        &api_errors(&[(404, Some("unknown map"))]),
+        &api_errors(&[(404, Some("unknown map"), &[])]),
     ));
     get_map["parameters"] = json!([map_id()]);
     let mut localize_in_map = localize_operation("localize_in_map", "Localize one frame in the given map");
@@ -411,8 +418,8 @@ fn paths() -> Value {
         "Which maps cover a circle around a position",
         json!({"200": json_response("the maps whose coverage intersects the circle", schema_ref("CheckCoverageResponse"))}),
         &api_errors(&[
-            (400, Some("a missing, unknown or repeated query parameter, or a value that is not a number")),
-            (422, Some("a coordinate or radius out of range")),
+            (400, Some("a missing, unknown or repeated query parameter, or a value that is not a number"), &[]),
+            (422, Some("a coordinate or radius out of range"), &[]),
         ]),
     ));
     coverage["parameters"] = json!([
@@ -427,10 +434,10 @@ fn paths() -> Value {
         "Hot reload: load and verify every bundle beside the serving set, then swap atomically (admin key)",
         json!({"200": json_response("swapped", schema_ref("ReloadReport"))}),
         &[
-            (401, Some("no or unknown key")),
-            (403, Some("a user key, or the admin API is disabled (no --admin-keys-file)")),
-            (422, Some("a bundle failed its checks; the serving set is unchanged")),
-            (503, Some("no map set is loaded yet")),
+            (401, Some("no or unknown key"), &[]),
+            (403, Some("a user key, or the admin API is disabled (no --admin-keys-file)"), &[]),
+            (422, Some("a bundle failed its checks; the serving set is unchanged"), &[]),
+            (503, Some("no map set is loaded yet"), &[]),
         ],
     );
     reload["security"] = json!([{"bearer": []}, {"api_key": []}]);
@@ -440,10 +447,10 @@ fn paths() -> Value {
         "Liveness; ?deep=1 runs one real inference",
         json!({"200": json_response("alive (and, with deep, one inference ran)", schema_ref("Health"))}),
         &[
-            (400, Some("an unknown or repeated query parameter, or a `deep` value not listed")),
-            (429, Some("deep: the server is at capacity (admission control); see Retry-After")),
-            (503, Some("deep: not ready yet")),
-            (500, Some("deep: the inference failed")),
+            (400, Some("an unknown or repeated query parameter, or a `deep` value not listed"), &[]),
+            (429, Some("deep: the server is at capacity (admission control); see Retry-After"), &[ErrorKind::Overloaded]),
+            (503, Some("deep: not ready yet"), &[]),
+            (500, Some("deep: the inference failed"), &[]),
         ],
     );
     healthz["parameters"] = json!([{
