@@ -656,6 +656,8 @@ async fn sigterm_drains_in_flight_requests_and_exits_0() {
 async fn a_full_queue_answers_429_with_retry_after_at_once() {
     let mut cfg = common::server_config(maps_dir());
     cfg.limits.max_in_flight = 1;
+    // No queue: every request beyond the one running is refused.
+    cfg.limits.max_queue_wait = Duration::ZERO;
     let srv = start_with(cfg).await;
     let c = Arc::new(Client::connect(srv.http_addr, srv.grpc_addr).await.unwrap());
     let q = &queries()[0];
@@ -667,12 +669,17 @@ async fn a_full_queue_answers_429_with_retry_after_at_once() {
             let t0 = Instant::now();
             if i % 2 == 0 {
                 let r = c.http.post(&url).header("content-type", MP).body(multipart_body(&q.image, Some(&meta_bytes(q)))).send().await.unwrap();
-                let retry = r.headers().get("retry-after").map(|v| v.to_str().unwrap().to_string());
+                let h = |k: &str| r.headers().get(k).map(|v| v.to_str().unwrap().to_string());
+                let retry = h("retry-after").map(|s| (s, h("retry-after-ms")));
                 (r.status().as_u16().to_string(), retry, t0.elapsed())
             } else {
                 match c.grpc(q).await {
                     Ok(_) => ("200".to_string(), None, t0.elapsed()),
-                    Err(s) => (format!("{:?}", s.code()), s.metadata().get("retry-after").map(|v| v.to_str().unwrap().to_string()), t0.elapsed()),
+                    Err(s) => {
+                        let m = |k: &str| s.metadata().get(k).map(|v| v.to_str().unwrap().to_string());
+                        let retry = m("retry-after").map(|v| (v, m("grpc-retry-pushback-ms")));
+                        (format!("{:?}", s.code()), retry, t0.elapsed())
+                    }
                 }
             }
         }));
@@ -685,7 +692,11 @@ async fn a_full_queue_answers_429_with_retry_after_at_once() {
             "200" => fastest_success = fastest_success.min(took),
             "429" | "ResourceExhausted" => {
                 rejected += 1;
-                assert_eq!(retry.as_deref(), Some("1"), "{code} without Retry-After");
+                let (seconds, ms) = retry.unwrap_or_else(|| panic!("{code} without Retry-After"));
+                // The predicted wait: one service time of the running localization.
+                let ms: u64 = ms.unwrap_or_else(|| panic!("{code} without a millisecond retry advice")).parse().unwrap();
+                assert!((1..=60_000).contains(&ms), "{code}: retry advice {ms} ms");
+                assert_eq!(seconds, ms.div_ceil(1000).max(1).to_string(), "{code}: Retry-After vs {ms} ms");
                 slowest_rejection = slowest_rejection.max(took);
             }
             other => panic!("unexpected answer {other}"),
@@ -696,5 +707,42 @@ async fn a_full_queue_answers_429_with_retry_after_at_once() {
     assert!(slowest_rejection < fastest_success, "rejection took {slowest_rejection:?}, a localization {fastest_success:?}");
     eprintln!("{rejected} rejected, slowest rejection {slowest_rejection:?}, fastest localization {fastest_success:?}");
     assert_still_serves(&c).await;
+    srv.shutdown().await;
+}
+
+/// A burst above the in-flight limit waits in the queue when its predicted wait is under the
+/// bound: one worker, a long bound, five at once over both transports: all localized, none
+/// refused, and they finished one after another.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_burst_waits_in_the_queue_instead_of_429() {
+    let mut cfg = common::server_config(maps_dir());
+    cfg.limits.max_in_flight = 1;
+    cfg.limits.max_queue_wait = Duration::from_secs(30);
+    let srv = start_with(cfg).await;
+    let c = Arc::new(Client::connect(srv.http_addr, srv.grpc_addr).await.unwrap());
+    let q = queries()[0].clone();
+    let mut tasks = Vec::new();
+    for i in 0..5 {
+        let (c, q) = (c.clone(), q.clone());
+        tasks.push(tokio::spawn(async move {
+            let t0 = Instant::now();
+            let code = if i % 2 == 0 {
+                c.multipart(&q).await.unwrap().0.to_string()
+            } else {
+                c.grpc(&q).await.map(|_| "200".to_string()).unwrap_or_else(|s| format!("{:?}", s.code()))
+            };
+            (code, t0.elapsed())
+        }));
+    }
+    let mut took = Vec::new();
+    for t in tasks {
+        let (code, d) = t.await.unwrap();
+        assert_eq!(code, "200", "a request of the burst was not localized");
+        took.push(d);
+    }
+    took.sort();
+    eprintln!("burst of 5 on one worker: {took:?}");
+    // Served one at a time: the last waited for at least three others.
+    assert!(took[4] > took[0] * 3, "{took:?}");
     srv.shutdown().await;
 }

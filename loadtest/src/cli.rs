@@ -49,6 +49,9 @@ pub struct Args {
     /// Closed loop: requests outstanding.
     #[arg(long, default_value_t = 4)]
     pub concurrency: usize,
+    /// Closed loop: retry a 429 at once instead of waiting the Retry-After it advises.
+    #[arg(long)]
+    pub ignore_retry_after: bool,
     /// Step the open-loop rate from --ramp-start by --ramp-step until p99 > --slo-ms or errors > --max-error-pct (a failing step is repeated once).
     #[arg(long)]
     pub ramp: bool,
@@ -168,6 +171,7 @@ impl Args {
                 max_outstanding: self.max_outstanding,
                 max_requests: self.max_requests,
                 grace: Duration::from_secs(1),
+                honor_retry_after: !self.ignore_retry_after,
             },
             duration: Duration::from_secs_f64(duration),
             ramp,

@@ -97,7 +97,7 @@ impl Report {
             c.server_error,
             c.timeout,
             c.error
-        )
+        ) + &if c.rejected > 0 { format!(" ({} of the 429s with Retry-After)", c.rejected_with_retry_after) } else { String::new() }
     }
 }
 

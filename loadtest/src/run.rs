@@ -26,11 +26,20 @@ pub struct RunOptions {
     pub max_requests: u64,
     /// After an interrupt, how long outstanding requests may still answer.
     pub grace: Duration,
+    /// Closed loop: after a 429 that says when to retry, a worker waits that long before its
+    /// next request, as a well-behaved client does (else it retries at once).
+    pub honor_retry_after: bool,
 }
 
 impl Default for RunOptions {
     fn default() -> Self {
-        Self { timeout: Duration::from_secs(10), max_outstanding: 256, max_requests: 100_000, grace: Duration::from_secs(1) }
+        Self {
+            timeout: Duration::from_secs(10),
+            max_outstanding: 256,
+            max_requests: 100_000,
+            grace: Duration::from_secs(1),
+            honor_retry_after: true,
+        }
     }
 }
 
@@ -106,14 +115,16 @@ async fn finish(tasks: &mut JoinSet<()>, rec: &Arc<Mutex<Recorder>>, interrupted
     interrupted
 }
 
-/// Sends one request with the timeout counted from `due`, and records it.
-async fn one(sender: &dyn Sender, i: u64, due: Instant, timeout: Duration, rec: &Mutex<Recorder>) {
+/// Sends one request with the timeout counted from `due`, records it, and returns its
+/// retry advice if it was rejected with one.
+async fn one(sender: &dyn Sender, i: u64, due: Instant, timeout: Duration, rec: &Mutex<Recorder>) -> Option<Duration> {
     let outcome = match tokio::time::timeout_at(due + timeout, sender.send(i)).await {
         Ok(o) => o,
         Err(_) => Outcome::of(StatusClass::Timeout),
     };
     let latency = Instant::now().saturating_duration_since(due);
     rec.lock().unwrap_or_else(|p| p.into_inner()).record(&outcome, latency);
+    outcome.retry_after
 }
 
 impl Generator {
@@ -174,14 +185,24 @@ impl Generator {
         let next = Arc::new(std::sync::atomic::AtomicU64::new(0));
         let mut tasks = JoinSet::new();
         for _ in 0..concurrency {
-            let (sender, rec, next, stop, timeout, max) = (self.sender.clone(), rec.clone(), next.clone(), stop.clone(), opts.timeout, opts.max_requests);
+            let (sender, rec, next, mut stop, timeout, max) = (self.sender.clone(), rec.clone(), next.clone(), stop.clone(), opts.timeout, opts.max_requests);
+            let honor = opts.honor_retry_after;
             tasks.spawn(async move {
                 loop {
                     let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
                     if i >= max || Instant::now() >= end || stopped(&stop) {
                         return;
                     }
-                    one(sender.as_ref(), i, Instant::now(), timeout, &rec).await;
+                    match one(sender.as_ref(), i, Instant::now(), timeout, &rec).await {
+                        Some(wait) if honor => {
+                            let until = (Instant::now() + wait).min(end);
+                            tokio::select! {
+                                _ = tokio::time::sleep_until(until) => {}
+                                _ = stop.wait_for(|s| *s) => return,
+                            }
+                        }
+                        _ => {}
+                    }
                 }
             });
         }
@@ -260,7 +281,7 @@ mod tests {
         fn send(&self, _i: u64) -> BoxFuture<'static, Outcome> {
             let (service, workers, admitted) = (self.service, self.workers.clone(), self.admitted.clone());
             Box::pin(async move {
-                let Ok(_a) = admitted.try_acquire_owned() else { return Outcome::of(StatusClass::Rejected) };
+                let Ok(_a) = admitted.try_acquire_owned() else { return Outcome::rejected(Some(Duration::from_millis(100))) };
                 let _w = workers.acquire_owned().await.expect("open semaphore");
                 tokio::time::sleep(service).await;
                 Outcome::of(StatusClass::Ok)
@@ -335,6 +356,18 @@ mod tests {
         let r = g.closed(2, Duration::from_secs(1), &RunOptions::default(), &no_stop()).await.unwrap();
         assert_eq!(r.counts.ok, 20);
         assert!((r.achieved_rate - 20.0).abs() < 0.5, "{}", r.achieved_rate);
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn a_closed_loop_waits_out_retry_after() {
+        // One worker at 50 ms, one admitted at a time, 4 workers: the other 3 are refused and
+        // each waits the advised 100 ms, so at most 3 refusals per 100 ms (a loop that ignored
+        // the advice would never let the paused clock advance).
+        let g = Generator::new(Queueing::new(50, 1, 1), "fake");
+        let r = g.closed(4, Duration::from_secs(1), &RunOptions::default(), &no_stop()).await.unwrap();
+        assert!(r.counts.ok >= 15, "{:?}", r.counts);
+        assert!(r.counts.rejected > 0 && r.counts.rejected <= 33, "{:?}", r.counts);
+        assert_eq!(r.counts.rejected_with_retry_after, r.counts.rejected);
     }
 
     #[tokio::test(start_paused = true)]

@@ -23,6 +23,9 @@ pub struct Counts {
     pub ok: u64,
     #[serde(rename = "429")]
     pub rejected: u64,
+    /// Of `429`: those that said when to retry (`Retry-After`, `retry-after-ms`, `grpc-retry-pushback-ms`).
+    #[serde(rename = "429_with_retry_after")]
+    pub rejected_with_retry_after: u64,
     #[serde(rename = "4xx")]
     pub client_error: u64,
     #[serde(rename = "5xx")]
@@ -118,6 +121,7 @@ impl Recorder {
             }
             StatusClass::Rejected => {
                 c.rejected += 1;
+                c.rejected_with_retry_after += u64::from(outcome.retry_after.is_some());
                 self.rejected.saturating_record(us);
             }
             StatusClass::ClientError => c.client_error += 1,

@@ -37,6 +37,10 @@ const OVERLOAD_S: f64 = 30.0;
 /// as half of them are fast. 95 % is left to `SENSLOC_OVERLOAD_STRICT=1`.
 const FAST_429_FLOOR: f64 = 0.65;
 const RECOVERY_S: f64 = 5.0;
+/// One demo localization, one at a time, in the release build on the 2-core dev machine (ms).
+const REFERENCE_LOCALIZATION_MS: f64 = 100.0;
+/// Scheduling slack on the accepted-p99 rule (a shared 2-core runner stalls now and then).
+const ACCEPTED_P99_SLACK_MS: f64 = 50.0;
 
 fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
@@ -110,8 +114,29 @@ async fn twice_capacity_is_shed_with_fast_429s_and_recovers() {
         let m = maps.clone();
         tokio::task::spawn_blocking(move || server::engine::localizer_engine(&m)).await.unwrap().expect("demo map + XFeat")
     };
-    // The production admission limit.
-    let cfg = ServerConfig::loopback(&maps);
+    // The production admission limit. The queue's bound is the production default (250 ms,
+    // set for the release build on the 2-core dev machine, where one localization takes about
+    // 100 ms), scaled by how much slower one localization is here (a debug build, a loaded
+    // runner), so that "one request more than the workers waits" means the same everywhere.
+    let q = sensloc::client::load_queries(&maps.join("queries/queries.jsonl")).unwrap();
+    let one_ms = {
+        let (e, q0) = (engine.clone(), q[0].clone());
+        tokio::task::spawn_blocking(move || {
+            let req = sensloc::sensor::validate(&q0.request).unwrap();
+            e.localize(&q0.image, &req).unwrap();
+            let t = Instant::now();
+            for _ in 0..3 {
+                e.localize(&q0.image, &req).unwrap();
+            }
+            t.elapsed().as_secs_f64() * 1e3 / 3.0
+        })
+        .await
+        .unwrap()
+    };
+    let mut cfg = ServerConfig::loopback(&maps);
+    let scale = (one_ms / REFERENCE_LOCALIZATION_MS).max(1.0);
+    cfg.limits.max_queue_wait = cfg.limits.max_queue_wait.mul_f64(scale);
+    eprintln!("one localization {one_ms:.0} ms: queue bound {:?} ({scale:.2} × the default)", cfg.limits.max_queue_wait);
     let srv = server::start(cfg, Box::new(move || Ok(engine))).await.expect("server start");
     srv.wait_ready(Duration::from_secs(60)).await.expect("ready");
     let workload = Workload::from_queries_file(&maps.join("queries/queries.jsonl"), None).expect("demo queries");
@@ -145,6 +170,12 @@ async fn twice_capacity_is_shed_with_fast_429s_and_recovers() {
         "accepted p50 {:?} p99 {:?} ms; 429 p50 {:?} p99 {:?} max {:?} ms; at capacity p99 {:?} ms",
         over.latency_ms.p50, over.latency_ms.p99, over.rejected_latency_ms.p50, over.rejected_latency_ms.p99, over.rejected_latency_ms.max, cap.latency_ms.p99
     );
+    // The queue admits only a bounded predicted wait, so accepted requests wait at most about
+    // that long on top of their own service.
+    let (acc_p99, cap_p99) = (over.latency_ms.p99.unwrap(), cap.latency_ms.p99.unwrap());
+    let bound = 2.0 * cap_p99 + ACCEPTED_P99_SLACK_MS;
+    assert!(acc_p99 <= bound, "accepted p99 {acc_p99:.0} ms at 2× capacity > 2 × at-capacity p99 {cap_p99:.0} ms + {ACCEPTED_P99_SLACK_MS} ms");
+    assert_eq!(over_rec.counts.rejected_with_retry_after, over_rec.counts.rejected, "every 429 says when to retry");
 
     // Latency back at baseline within 5 s of the load stopping: three answers in a row within
     // 1.5× the baseline p50 (+ 20 ms of scheduling slack on a shared runner).
@@ -152,7 +183,6 @@ async fn twice_capacity_is_shed_with_fast_429s_and_recovers() {
     let mut in_a_row = 0;
     let mut recovered_at = None;
     let client = Arc::new(sensloc::client::Client::connect(srv.http_addr, srv.grpc_addr).await.unwrap());
-    let q = sensloc::client::load_queries(&maps.join("queries/queries.jsonl")).unwrap();
     let mut i = 0;
     while Instant::now() < load_end + Duration::from_secs_f64(RECOVERY_S) {
         let t = Instant::now();
@@ -168,6 +198,20 @@ async fn twice_capacity_is_shed_with_fast_429s_and_recovers() {
     }
     let recovered_at = recovered_at.unwrap_or_else(|| panic!("latency not back within {good:.0} ms by {RECOVERY_S} s after the load"));
     eprintln!("recovered {recovered_at:.2} s after the load stopped (threshold {good:.0} ms)");
+
+    // A bursty closed loop, one request more than the workers (an AR client sends its next frame
+    // while the last is in flight): it waits in the queue instead of being refused.
+    let bursty = gen.closed(admitted + 1, Duration::from_secs(8), &opts, &stop).await.unwrap();
+    eprintln!("closed loop of {}: {}", admitted + 1, bursty.summary_line());
+    assert_eq!(failures(&bursty), 0, "bursty closed loop: {:?}", bursty.counts);
+    let share = bursty.counts.rejected as f64 / bursty.counts.total().max(1) as f64;
+    assert!(share < 0.01, "closed loop of {} on {admitted} workers: {:.1} % 429s", admitted + 1, share * 100.0);
+    assert!(
+        bursty.goodput >= 0.8 * capacity,
+        "closed loop of {}: goodput {:.2} q/s < 80 % of the capacity {capacity:.2} q/s",
+        admitted + 1,
+        bursty.goodput
+    );
 
     // A short gRPC phase: the same shedding as RESOURCE_EXHAUSTED.
     let grpc = Target::Grpc { authority: srv.grpc_addr.to_string() };

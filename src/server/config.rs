@@ -32,6 +32,14 @@ pub fn default_max_in_flight() -> usize {
     std::thread::available_parallelism().map_or(2, |n| n.get()) + 1
 }
 pub const DEFAULT_DRAIN_TIMEOUT_S: f64 = 30.0;
+/// Longest predicted queue wait a request is admitted with (ms): a few service times, so that
+/// a client sending its next frame while the last is in flight waits instead of getting a 429,
+/// while the accepted p99 stays within about twice the at-capacity p99 (docs/capacity.md).
+pub const DEFAULT_MAX_QUEUE_WAIT_MS: u64 = 250;
+/// Default cap on requests waiting at once, whatever the prediction: their bodies are in memory.
+pub fn default_max_queued(max_in_flight: usize) -> usize {
+    4 * max_in_flight
+}
 
 /// The settings as given; every field optional so that the layers can be merged.
 #[derive(Debug, Clone, Default, PartialEq, clap::Args, Deserialize)]
@@ -72,9 +80,17 @@ pub struct ServeSettings {
     /// Cap on a client-requested deadline (ms) [default: 60000]
     #[arg(long, env = "SENSLOC_MAX_DEADLINE_MS")]
     pub max_deadline_ms: Option<u64>,
-    /// Localizations running or queued at once; beyond it requests get 429 at once [default: the number of CPUs + 1]
+    /// Localizations running at once; more wait in the queue [default: the number of CPUs + 1]
     #[arg(long, env = "SENSLOC_MAX_IN_FLIGHT")]
     pub max_in_flight: Option<usize>,
+    /// Admit a request to the queue only while its predicted wait (queued × service time /
+    /// max_in_flight) is under this, or under its deadline if shorter; else 429 at once with
+    /// Retry-After. 0: no queue [default: 250]
+    #[arg(long, env = "SENSLOC_MAX_QUEUE_WAIT_MS")]
+    pub max_queue_wait_ms: Option<u64>,
+    /// Most requests waiting in the queue at once, whatever the prediction [default: 4 × max_in_flight]
+    #[arg(long, env = "SENSLOC_MAX_QUEUED")]
+    pub max_queued: Option<usize>,
     /// On SIGTERM/SIGINT, how long in-flight requests may take to finish (s) [default: 30]
     #[arg(long, env = "SENSLOC_DRAIN_TIMEOUT_S")]
     pub drain_timeout_s: Option<f64>,
@@ -121,7 +137,12 @@ pub struct Limits {
     pub max_pixels: u64,
     pub default_deadline: Duration,
     pub max_deadline: Duration,
+    /// Localizations running at once.
     pub max_in_flight: usize,
+    /// Longest predicted wait a queued request is admitted with.
+    pub max_queue_wait: Duration,
+    /// Most requests waiting at once.
+    pub max_queued: usize,
 }
 
 impl Default for Limits {
@@ -133,6 +154,8 @@ impl Default for Limits {
             default_deadline: Duration::from_millis(DEFAULT_DEADLINE_MS),
             max_deadline: Duration::from_millis(DEFAULT_MAX_DEADLINE_MS),
             max_in_flight: default_max_in_flight(),
+            max_queue_wait: Duration::from_millis(DEFAULT_MAX_QUEUE_WAIT_MS),
+            max_queued: default_max_queued(default_max_in_flight()),
         }
     }
 }
@@ -197,6 +220,8 @@ impl ServeSettings {
             default_deadline_ms: self.default_deadline_ms.or(lower.default_deadline_ms),
             max_deadline_ms: self.max_deadline_ms.or(lower.max_deadline_ms),
             max_in_flight: self.max_in_flight.or(lower.max_in_flight),
+            max_queue_wait_ms: self.max_queue_wait_ms.or(lower.max_queue_wait_ms),
+            max_queued: self.max_queued.or(lower.max_queued),
             drain_timeout_s: self.drain_timeout_s.or(lower.drain_timeout_s),
             rate_limit_per_s: self.rate_limit_per_s.or(lower.rate_limit_per_s),
             rate_limit_burst: self.rate_limit_burst.or(lower.rate_limit_burst),
@@ -245,6 +270,15 @@ impl ServeSettings {
             });
         }
         let max_in_flight = positive("max_in_flight", self.max_in_flight.unwrap_or_else(default_max_in_flight), ">= 1")?;
+        let max_queue_wait_ms = self.max_queue_wait_ms.unwrap_or(DEFAULT_MAX_QUEUE_WAIT_MS);
+        if max_queue_wait_ms > max_ms {
+            return Err(ConfigError::Invalid {
+                name: "max_queue_wait_ms",
+                problem: format!("{max_queue_wait_ms} exceeds max_deadline_ms {max_ms}"),
+                allowed: "0 (no queue) to max_deadline_ms",
+            });
+        }
+        let max_queued = self.max_queued.unwrap_or_else(|| default_max_queued(max_in_flight));
         let drain = self.drain_timeout_s.unwrap_or(DEFAULT_DRAIN_TIMEOUT_S);
         if !(drain.is_finite() && (0.0..=3600.0).contains(&drain)) {
             return Err(ConfigError::Invalid { name: "drain_timeout_s", problem: format!("{drain}"), allowed: "[0, 3600] seconds" });
@@ -304,6 +338,8 @@ impl ServeSettings {
                 default_deadline: Duration::from_millis(default_ms),
                 max_deadline: Duration::from_millis(max_ms),
                 max_in_flight,
+                max_queue_wait: Duration::from_millis(max_queue_wait_ms),
+                max_queued,
             },
             drain_timeout: Duration::from_secs_f64(drain),
             rate_limit,

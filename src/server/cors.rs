@@ -40,7 +40,11 @@ pub fn layer(origins: &[HeaderValue]) -> Option<CorsLayer> {
                 HeaderName::from_static(request_id::HEADER),
                 HeaderName::from_static(HTTP_TIMEOUT_HEADER),
             ])
-            .expose_headers([header::RETRY_AFTER, HeaderName::from_static(request_id::HEADER)])
+            .expose_headers([
+                header::RETRY_AFTER,
+                HeaderName::from_static(super::error::RETRY_AFTER_MS_HEADER),
+                HeaderName::from_static(request_id::HEADER),
+            ])
             .max_age(std::time::Duration::from_secs(PREFLIGHT_MAX_AGE_S)),
     )
 }

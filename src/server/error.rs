@@ -87,8 +87,11 @@ impl ErrorKind {
     }
 }
 
-/// Seconds a client should wait after `Overloaded`; requests finish in ~0.1 s, so 1 s is ample.
-pub const DEFAULT_RETRY_AFTER_S: u64 = 1;
+/// How long a client should wait after a 429 that names no time of its own.
+pub const DEFAULT_RETRY_AFTER: std::time::Duration = std::time::Duration::from_secs(1);
+/// HTTP header with the same advice as `Retry-After` in milliseconds (whole seconds are coarse
+/// next to a queue wait of a few hundred ms); gRPC's own is `grpc-retry-pushback-ms`.
+pub const RETRY_AFTER_MS_HEADER: &str = "retry-after-ms";
 
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 #[error("{message}")]
@@ -99,21 +102,27 @@ pub struct ApiError {
     pub field: Option<String>,
     /// What is accepted there.
     pub allowed: Option<String>,
-    /// Seconds for `Retry-After` (429s); `DEFAULT_RETRY_AFTER_S` when unset.
-    pub retry_after_s: Option<u64>,
+    /// When to retry (429s); `DEFAULT_RETRY_AFTER` when unset.
+    pub retry_after: Option<std::time::Duration>,
 }
 
 impl ApiError {
     pub fn new(kind: ErrorKind, message: impl Into<String>) -> Self {
-        Self { kind, message: message.into(), field: None, allowed: None, retry_after_s: None }
+        Self { kind, message: message.into(), field: None, allowed: None, retry_after: None }
     }
-    pub fn with_retry_after(mut self, seconds: u64) -> Self {
-        self.retry_after_s = Some(seconds);
+    pub fn with_retry_after(mut self, after: std::time::Duration) -> Self {
+        self.retry_after = Some(after);
         self
     }
-    fn retry_after(&self) -> Option<u64> {
-        matches!(self.kind, ErrorKind::Overloaded | ErrorKind::RateLimited)
-            .then(|| self.retry_after_s.unwrap_or(DEFAULT_RETRY_AFTER_S))
+    /// `(Retry-After seconds, milliseconds)` of a 429: whole seconds rounded up and at least 1
+    /// (the header takes integers only), milliseconds rounded up and at least 1.
+    fn retry_advice(&self) -> Option<(u64, u64)> {
+        if !matches!(self.kind, ErrorKind::Overloaded | ErrorKind::RateLimited) {
+            return None;
+        }
+        let d = self.retry_after.unwrap_or(DEFAULT_RETRY_AFTER);
+        let ms = (d.as_micros().div_ceil(1000) as u64).max(1);
+        Some((ms.div_ceil(1000).max(1), ms))
     }
     pub fn with_field(mut self, field: impl Into<String>, allowed: impl Into<String>) -> Self {
         self.field = Some(field.into());
@@ -161,8 +170,9 @@ impl ApiError {
 
     pub fn to_grpc(&self) -> tonic::Status {
         let mut status = tonic::Status::new(self.kind.grpc_code(), self.client_message());
-        if let Some(s) = self.retry_after() {
+        if let Some((s, ms)) = self.retry_advice() {
             status.metadata_mut().insert("retry-after", tonic::metadata::MetadataValue::from(s));
+            status.metadata_mut().insert("grpc-retry-pushback-ms", tonic::metadata::MetadataValue::from(ms));
         }
         if let Some(f) = self.field.as_deref().and_then(|f| f.parse().ok()) {
             status.metadata_mut().insert("sensloc-field", f);
@@ -279,8 +289,9 @@ impl IntoResponse for ApiError {
         };
         let mut resp = (self.kind.http_status(), axum::Json(body)).into_response();
         let headers = resp.headers_mut();
-        if let Some(s) = self.retry_after() {
+        if let Some((s, ms)) = self.retry_advice() {
             headers.insert(header::RETRY_AFTER, HeaderValue::from(s));
+            headers.insert(RETRY_AFTER_MS_HEADER, HeaderValue::from(ms));
         }
         if self.kind == ErrorKind::Unauthenticated {
             headers.insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
@@ -294,7 +305,23 @@ impl IntoResponse for ApiError {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::time::Duration;
 
+    #[test]
+    fn retry_advice_rounds_up_in_seconds_and_milliseconds() {
+        let e = |d: Option<Duration>| ApiError { retry_after: d, ..ApiError::overloaded("x") }.retry_advice();
+        assert_eq!(e(Some(Duration::from_millis(300))), Some((1, 300)));
+        assert_eq!(e(Some(Duration::from_micros(1_200_001))), Some((2, 1201)));
+        assert_eq!(e(Some(Duration::ZERO)), Some((1, 1)));
+        assert_eq!(e(None), Some((1, 1000)));
+        assert_eq!(ApiError::internal("x").with_retry_after(Duration::from_secs(3)).retry_advice(), None);
+        let r = ApiError::overloaded("x").with_retry_after(Duration::from_millis(420)).into_response();
+        assert_eq!(r.headers()[header::RETRY_AFTER], "1");
+        assert_eq!(r.headers()[RETRY_AFTER_MS_HEADER], "420");
+        let g = ApiError::overloaded("x").with_retry_after(Duration::from_millis(420)).to_grpc();
+        assert_eq!(g.metadata().get("grpc-retry-pushback-ms").unwrap(), "420");
+        assert_eq!(g.metadata().get("retry-after").unwrap(), "1");
+    }
 
     /// An exhaustive match: a new kind does not compile here until it is also in `ALL`.
     fn ordinal(k: ErrorKind) -> usize {

@@ -22,6 +22,8 @@ pub struct Metrics {
     pub in_flight: IntGauge,
     /// The localizer's own feature-queue depth, when it reports one.
     pub queue_depth: IntGauge,
+    pub admission_queued: IntGauge,
+    pub admission_service_seconds: prometheus::Gauge,
     pub batch_size: HistogramVec,
     /// Cumulative batch counts already observed (see `observe_batch_counts`).
     batch_counts_seen: std::sync::Mutex<Vec<u64>>,
@@ -62,6 +64,11 @@ impl Metrics {
         )?;
         let in_flight = IntGauge::new("in_flight_localizations", "Localizations admitted and not yet finished")?;
         let queue_depth = IntGauge::new("queue_depth", "Requests waiting in the localizer's feature queue")?;
+        let admission_queued = IntGauge::new("admission_queued", "Requests waiting for a localization worker")?;
+        let admission_service_seconds = prometheus::Gauge::new(
+            "admission_service_seconds",
+            "Admission's estimate of one localization's wall time (moving average), which prices the queue",
+        )?;
         let batch_size = HistogramVec::new(
             HistogramOpts::new("batch_size", "Frames per feature-network batch")
                 .buckets(vec![1.0, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0, 32.0]),
@@ -81,6 +88,8 @@ impl Metrics {
             Box::new(results.clone()),
             Box::new(in_flight.clone()),
             Box::new(queue_depth.clone()),
+            Box::new(admission_queued.clone()),
+            Box::new(admission_service_seconds.clone()),
             Box::new(batch_size.clone()),
             Box::new(ready.clone()),
             Box::new(maps_loaded.clone()),
@@ -97,6 +106,8 @@ impl Metrics {
             results,
             in_flight,
             queue_depth,
+            admission_queued,
+            admission_service_seconds,
             batch_size,
             batch_counts_seen: Default::default(),
             ready,

@@ -6,6 +6,7 @@
 //! maps, run one real inference, then report ready. Shutdown: stop accepting, drain in-flight
 //! requests within a bound, exit.
 
+pub mod admission;
 pub mod auth;
 pub mod codec;
 pub mod config;
@@ -33,7 +34,7 @@ use anyhow::Context as _;
 use arc_swap::ArcSwapOption;
 use axum::body::Bytes;
 use tokio::net::TcpListener;
-use tokio::sync::{watch, Semaphore};
+use tokio::sync::watch;
 use tonic_health::server::HealthReporter;
 use tonic_health::ServingStatus;
 
@@ -84,7 +85,7 @@ pub struct Core {
     pub panics: prometheus::IntCounter,
     pub rate_limit: rate_limit::RateLimiter,
     pub cors_allowed_origins: Vec<axum::http::HeaderValue>,
-    admission: Arc<Semaphore>,
+    admission: Arc<admission::Admission>,
     health: HealthReporter,
     shutdown: watch::Receiver<bool>,
 }
@@ -118,7 +119,11 @@ impl Core {
             panics,
             rate_limit: rate_limit::RateLimiter::new(cfg.rate_limit.clone()),
             cors_allowed_origins: cfg.cors_allowed_origins.clone(),
-            admission: Arc::new(Semaphore::new(cfg.limits.max_in_flight)),
+            admission: admission::Admission::new(admission::AdmissionConfig {
+                workers: cfg.limits.max_in_flight,
+                max_wait: cfg.limits.max_queue_wait,
+                max_queued: cfg.limits.max_queued,
+            }),
             health,
             shutdown,
         })
@@ -168,7 +173,8 @@ impl Core {
     }
 
     /// One localization, the same for every transport: cheap checks first (image header,
-    /// metadata validation, deadline), then admission (429 at once when full), then the
+    /// metadata validation, deadline), then admission (a worker at once, a short predicted
+    /// wait in the queue, or 429 at once with the predicted wait as Retry-After), then the
     /// blocking localizer on the blocking pool, bounded by the deadline.
     pub async fn localize(
         &self,
@@ -215,9 +221,7 @@ impl Core {
         crate::features::check_image(&image, self.limits.max_pixels)?;
         let req = crate::sensor::validate(&meta)?;
         deadline.check()?;
-        let permit = self.admission.clone().try_acquire_owned().map_err(|_| {
-            ApiError::overloaded(format!("{} localizations already in flight; retry later", self.limits.max_in_flight))
-        })?;
+        let permit = self.admit(deadline).await?;
         self.metrics.in_flight.inc();
         let gauge = InFlight(self.metrics.in_flight.clone());
         let job = tokio::task::spawn_blocking(move || {
@@ -247,6 +251,21 @@ impl Core {
         Ok(result)
     }
 
+    /// A worker for one localization, or the 429 / 504 that says why not.
+    async fn admit(&self, deadline: Deadline) -> Result<admission::Permit, ApiError> {
+        match self.admission.admit(deadline.at).await {
+            Ok(p) => Ok(p),
+            Err(admission::Refusal::Busy { predicted, bound, queued }) => Err(ApiError::overloaded(format!(
+                "{} localizations running and {queued} queued: the predicted wait of {} ms is over the {} ms allowed; retry later",
+                self.limits.max_in_flight,
+                predicted.as_millis(),
+                bound.as_millis()
+            ))
+            .with_retry_after(predicted)),
+            Err(admission::Refusal::Deadline) => Err(ApiError::deadline(deadline.elapsed_ms())),
+        }
+    }
+
     pub fn maps(&self) -> Result<Vec<MapInfo>, ApiError> {
         Ok(self.engine()?.maps())
     }
@@ -268,11 +287,10 @@ impl Core {
     /// Runs one real inference (deep health check), through admission like any request.
     pub async fn deep_health(&self) -> Result<(), ApiError> {
         let engine = self.engine()?;
-        let permit = self
-            .admission
-            .clone()
-            .try_acquire_owned()
-            .map_err(|_| ApiError::overloaded("the server is at capacity"))?;
+        let permit = self.admission.try_now().ok_or_else(|| {
+            let wait = self.admission.predicted_wait(self.admission.queued() + 1);
+            ApiError::overloaded("the server is at capacity").with_retry_after(wait)
+        })?;
         tokio::task::spawn_blocking(move || {
             let _permit = permit;
             engine.warm_up()
@@ -288,6 +306,8 @@ impl Core {
     }
 
     fn refresh_gauges(&self) {
+        self.metrics.admission_queued.set(self.admission.queued() as i64);
+        self.metrics.admission_service_seconds.set(self.admission.service_time().as_secs_f64());
         if let Some(s) = self.served_now() {
             let e = &s.engine;
             if let Some(d) = e.queue_depth() {

@@ -149,11 +149,18 @@ fn error_response((status, more, only): ErrorSpec) -> Value {
         "content": {"application/json": {"schema": {"$ref": "#/components/schemas/ErrorBody"}}},
     });
     if status == 429 {
-        r["headers"] = json!({"Retry-After": {
-            "description": "seconds to wait before retrying",
-            "required": true,
-            "schema": {"type": "integer", "minimum": 1},
-        }});
+        r["headers"] = json!({
+            "Retry-After": {
+                "description": "seconds to wait before retrying: the predicted queue wait (admission) or the time to the next token (rate limit), rounded up",
+                "required": true,
+                "schema": {"type": "integer", "minimum": 1},
+            },
+            "retry-after-ms": {
+                "description": "the same advice in milliseconds",
+                "required": true,
+                "schema": {"type": "integer", "minimum": 1},
+            },
+        });
     }
     if status == 401 {
         r["headers"] = json!({"WWW-Authenticate": {"required": true, "schema": {"type": "string", "const": "Bearer"}}});

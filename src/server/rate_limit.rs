@@ -114,7 +114,7 @@ impl RateLimiter {
                     ),
                 )
                 .with_field("rate_limit", format!("<= {} requests/s, burst {}", self.cfg.per_s, self.cfg.burst))
-                .with_retry_after(retry_s);
+                .with_retry_after(wait);
                 Err((label, e))
             }
         }
@@ -220,7 +220,7 @@ mod tests {
         assert_eq!(label, "alice");
         assert_eq!(e.kind, ErrorKind::RateLimited);
         assert!(e.message.contains("alice") && e.message.contains("1 requests/s") && e.message.contains("burst of 1"), "{}", e.message);
-        assert_eq!(e.retry_after_s, Some(1));
+        assert!(e.retry_after.is_some_and(|d| d > Duration::ZERO && d <= Duration::from_secs(1)), "{:?}", e.retry_after);
     }
 
     #[test]

@@ -29,8 +29,14 @@ impl Sender for GrpcSender {
         let mut client = self.client.clone();
         Box::pin(async move {
             match client.localize(req).await {
-                Ok(r) => Outcome { class: StatusClass::Ok, stages_ms: r.into_inner().timing_ms.into_iter().collect() },
-                Err(s) => Outcome::of(StatusClass::from_grpc(s.code())),
+                Ok(r) => Outcome { stages_ms: r.into_inner().timing_ms.into_iter().collect(), ..Outcome::of(StatusClass::Ok) },
+                Err(s) => match StatusClass::from_grpc(s.code()) {
+                    StatusClass::Rejected => {
+                        let m = |k: &str| s.metadata().get(k).and_then(|v| v.to_str().ok()).map(str::to_owned);
+                        Outcome::rejected(super::retry_after_from(m("grpc-retry-pushback-ms").as_deref(), m("retry-after").as_deref()))
+                    }
+                    class => Outcome::of(class),
+                },
             }
         })
     }

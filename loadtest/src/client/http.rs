@@ -45,9 +45,12 @@ impl Sender for HttpSender {
                 Err(_) => return Outcome::of(StatusClass::Transport),
             };
             let class = StatusClass::from_http(resp.status().as_u16());
+            let header = |name: &str| resp.headers().get(name).and_then(|v| v.to_str().ok()).map(str::to_owned);
+            let retry_after = super::retry_after_from(header("retry-after-ms").as_deref(), header("retry-after").as_deref());
             // The body is always read, so that the connection goes back to the pool.
             match resp.bytes().await {
-                Ok(b) if class == StatusClass::Ok => Outcome { class, stages_ms: stages_from_json(&b) },
+                Ok(b) if class == StatusClass::Ok => Outcome { stages_ms: stages_from_json(&b), ..Outcome::of(class) },
+                Ok(_) if class == StatusClass::Rejected => Outcome::rejected(retry_after),
                 Ok(_) => Outcome::of(class),
                 Err(_) => Outcome::of(StatusClass::Transport),
             }

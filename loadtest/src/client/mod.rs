@@ -182,12 +182,24 @@ pub struct Outcome {
     pub class: StatusClass,
     /// The server's per-stage `timing_ms` of a successful answer (the localizer's profile).
     pub stages_ms: BTreeMap<String, f64>,
+    /// A rejection's advice on when to retry (`retry-after-ms` or `Retry-After` over HTTP,
+    /// `grpc-retry-pushback-ms` over gRPC), when it gave one.
+    pub retry_after: Option<std::time::Duration>,
 }
 
 impl Outcome {
     pub fn of(class: StatusClass) -> Self {
-        Self { class, stages_ms: BTreeMap::new() }
+        Self { class, stages_ms: BTreeMap::new(), retry_after: None }
     }
+    pub fn rejected(retry_after: Option<std::time::Duration>) -> Self {
+        Self { retry_after, ..Self::of(StatusClass::Rejected) }
+    }
+}
+
+/// A retry advice header's value as milliseconds or seconds (both whole numbers).
+pub fn retry_after_from(ms: Option<&str>, seconds: Option<&str>) -> Option<std::time::Duration> {
+    let whole = |v: &str| v.trim().parse::<u64>().ok();
+    ms.and_then(whole).map(std::time::Duration::from_millis).or_else(|| seconds.and_then(whole).map(std::time::Duration::from_secs))
 }
 
 /// Sends request `i`; the future owns what it needs, so it can be spawned at its due time.
