@@ -10,7 +10,9 @@
 # 2. open loop at 0.5 C and 0.8 C;
 # 3. 2 C with the default admission limit (CPUs + 1), and with the old limit (32) for comparison: share of
 #    429s, their latency, the accepted p99, the server's peak RSS (VmHWM);
-# 4. gRPC at 0.8 C beside HTTP at 0.8 C.
+# 4. gRPC at 0.8 C beside HTTP at 0.8 C;
+# 5. bursty clients: a closed loop of 4 and of 16 (each waits for its answer, and out a 429's
+#    Retry-After), with the admission queue (default) and with the hard cut (--max-queue-wait-ms 0).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 SLO_MS=${SLO_MS:-400}
@@ -84,6 +86,12 @@ run grpc_eighty --target "$GRPC" --rate "$(rate_of "$CAP" 0.8)" --duration "$RUN
 # 3. Overload, default admission.
 run double --target "$HTTP" --rate "$(rate_of "$CAP" 2)" --duration "$RUN_S"
 HWM_DOUBLE=$(hwm_mib)
+# 5. Closed loops.
+run closed4 --target "$HTTP" --mode closed --concurrency 4 --duration "$RUN_S"
+run closed16 --target "$HTTP" --mode closed --concurrency 16 --duration "$RUN_S"
+start_server --max-queue-wait-ms 0
+run closed4_cut --target "$HTTP" --mode closed --concurrency 4 --duration "$RUN_S"
+run closed16_cut --target "$HTTP" --mode closed --concurrency 16 --duration "$RUN_S"
 # 3'. Overload with the old fixed limit.
 start_server --max-in-flight "$OLD_MAX_IN_FLIGHT"
 run double_old --target "$HTTP" --rate "$(rate_of "$CAP" 2)" --duration "$RUN_S"
@@ -104,6 +112,11 @@ excess_fast() {
 }
 
 CAP_P99=$(jq -r '.latency_ms.p99' "$OUT/ramp.json")
+closed_row() { # label, json file
+  jq -r --arg l "$1" --arg cap "$CAP" 'def f: if . == null then "–" else (. * 10 | round / 10 | tostring) end;
+    (.counts["2xx"] + .counts["429"] + .counts["4xx"] + .counts["5xx"] + .counts.timeout + .counts.error) as $n
+    | "| \($l) | \(.concurrency) | \(.goodput | f) | \(.goodput / ($cap | tonumber) * 1000 | round / 10) % | \(.latency_ms.p50 | f) | \(.latency_ms.p99 | f) | \(.counts["2xx"]) | \(.counts["429"]) (\(if $n == 0 then 0 else .counts["429"] / $n * 1000 | round / 10 end) %) | \(.counts["429_with_retry_after"]) | \(.rejected_latency_ms.p99 | f) | \(if .rejected_within_10ms == null then "–" else (.rejected_within_10ms*1000|round/10|tostring) + " %" end) | \(.counts["4xx"] + .counts["5xx"] + .counts.timeout + .counts.error) |"' "$2"
+}
 r1() { awk -v x="$1" 'BEGIN {printf "%.1f", x}'; }
 cat <<MD
 ## Capacity on this machine (demo map \`maps/lund\`, release build)
@@ -129,6 +142,19 @@ the share of the excess rejected with 429 within 10 ms is $(excess_fast "$OUT/do
 $(r1 "$(jq -r .latency_ms.p99 "$OUT/double.json")") ms against $(r1 "$CAP_P99") ms at capacity (bound: 2× = $(awk -v p="$CAP_P99" 'BEGIN {printf "%.1f", 2 * p}') ms).
 With \`--max-in-flight $OLD_MAX_IN_FLIGHT\`: $(excess_fast "$OUT/double_old.json") of the excess rejected within 10 ms, accepted p99 $(r1 "$(jq -r .latency_ms.p99 "$OUT/double_old.json")") ms.
 Server peak RSS (VmHWM): $HWM_IDLE MiB after start-up, $HWM_DOUBLE MiB after the 2× run (default), $HWM_DOUBLE_OLD MiB after the 2× run with \`--max-in-flight $OLD_MAX_IN_FLIGHT\`.
+
+Bursty clients: closed loops of $RUN_S s (each worker sends its next request when the last one is
+answered, and after a 429 waits out its \`retry-after-ms\`), against the default admission (a queue
+admitted by predicted wait, \`--max-queue-wait-ms 250\`) and against the hard cut
+(\`--max-queue-wait-ms 0\`: past \`max_in_flight\` running, 429 at once). Goodput relative to the
+open-loop capacity above.
+
+| admission | clients | goodput q/s | of capacity | p50 | p99 | 2xx | 429 | 429 with Retry-After | 429 p99 | 429 ≤ 10 ms | other failures |
+|---|---|---|---|---|---|---|---|---|---|---|---|
+$(closed_row "queue (default)" "$OUT/closed4.json")
+$(closed_row "queue (default)" "$OUT/closed16.json")
+$(closed_row "hard cut" "$OUT/closed4_cut.json")
+$(closed_row "hard cut" "$OUT/closed16_cut.json")
 
 HTTP vs gRPC at $(rate_of "$CAP" 0.8) q/s: p50 $(r1 "$(jq -r .latency_ms.p50 "$OUT/eighty.json")") vs $(r1 "$(jq -r .latency_ms.p50 "$OUT/grpc_eighty.json")") ms, p99 $(r1 "$(jq -r .latency_ms.p99 "$OUT/eighty.json")") vs $(r1 "$(jq -r .latency_ms.p99 "$OUT/grpc_eighty.json")") ms.
 

@@ -95,8 +95,9 @@ def main(path: str, name: str) -> int:
             pre_s = float(pre[-1]) if len(pre) == 2 and pre[0] == "sleep" else 0.0
             grace = pod.get("terminationGracePeriodSeconds", 30)
             drain = float(toml.get("drain_timeout_s", 30.0))
-            if grace <= pre_s + drain:
-                err(dep, f"terminationGracePeriodSeconds {grace} <= preStop {pre_s} + drain_timeout_s {drain}: SIGKILL would cut the drain")
+            delay = float(toml.get("shutdown_delay_s", 0.0))
+            if grace <= pre_s + delay + drain:
+                err(dep, f"terminationGracePeriodSeconds {grace} <= preStop {pre_s} + shutdown_delay_s {delay} + drain_timeout_s {drain}: SIGKILL would cut the drain")
             keys = toml.get("api_keys_file")
             if keys and not any(keys.startswith(m["mountPath"].rstrip("/") + "/") for m in c.get("volumeMounts", [])):
                 err(dep, f"api_keys_file {keys} is not under any volumeMount")

@@ -32,9 +32,10 @@ fn k8s_config_parses_and_fits_the_pod_spec() {
     assert_eq!(s.http_addr.map(|a| a.port()), Some(8080), "containerPort http");
     assert_eq!(s.grpc_addr.map(|a| a.port()), Some(50051), "containerPort grpc");
     assert_eq!(s.api_keys_file.as_deref(), Some(Path::new("/etc/sensloc-keys/api-keys")), "Secret mount");
-    // terminationGracePeriodSeconds 45 = preStop 5 + drain + margin.
+    // terminationGracePeriodSeconds 45 = shutdown delay + drain + margin.
     let drain = s.drain_timeout_s.expect("drain_timeout_s set explicitly");
-    assert!(drain + 5.0 < 45.0, "drain {drain} s does not fit the 45 s grace period");
+    let delay = s.shutdown_delay_s.expect("shutdown_delay_s set explicitly (no preStop sleep)");
+    assert!(drain + delay < 45.0, "delay {delay} + drain {drain} s do not fit the 45 s grace period");
     assert!(s.max_in_flight.is_some_and(|n| n >= 1), "max_in_flight sizes the memory limit");
 }
 

@@ -16,7 +16,6 @@ use std::ops::Range;
 use std::path::{Path, PathBuf};
 
 use half::f16;
-use memmap2::Mmap;
 use nalgebra::{UnitQuaternion, Vector3};
 use rstar::primitives::GeomWithData;
 use rstar::RTree;
@@ -321,14 +320,60 @@ impl Default for LoadOptions {
     }
 }
 
-/// A loaded, fully validated map. Per-point arrays are zero-copy views into memory-mapped files.
+/// A file's bytes in memory the process owns, 8-byte aligned for the zero-copy casts.
+///
+/// Maps are read, not memory-mapped: with a mapping, an in-place edit of a served file would
+/// change answers under an unchanged `map_version`, and a truncation would kill the process
+/// with SIGBUS on the next read. Read once and checksummed, the served bytes are exactly the
+/// ones the version names, whatever happens to the files afterwards.
+struct AlignedBytes {
+    words: Vec<u64>,
+    len: usize,
+}
+
+impl AlignedBytes {
+    fn zeroed(len: usize) -> Self {
+        Self { words: vec![0u64; len.div_ceil(8)], len }
+    }
+    fn copy_from(bytes: &[u8]) -> Self {
+        let mut a = Self::zeroed(bytes.len());
+        a.bytes_mut().copy_from_slice(bytes);
+        a
+    }
+    fn read(path: &Path) -> Result<Self> {
+        use std::io::Read as _;
+        let mut file = std::fs::File::open(path).map_err(io_err(path))?;
+        let len = file.metadata().map_err(io_err(path))?.len();
+        let len = usize::try_from(len).map_err(|_| BundleError::Io { path: path.to_path_buf(), source: std::io::Error::other("file larger than the address space") })?;
+        let mut a = Self::zeroed(len);
+        file.read_exact(a.bytes_mut()).map_err(io_err(path))?;
+        // A file that grew while it was read is being written: refuse rather than serve half.
+        if file.read(&mut [0u8; 1]).map_err(io_err(path))? != 0 {
+            return Err(BundleError::Io { path: path.to_path_buf(), source: std::io::Error::other("the file grew while it was read (being written?)") });
+        }
+        Ok(a)
+    }
+    fn bytes_mut(&mut self) -> &mut [u8] {
+        &mut bytemuck::cast_slice_mut::<u64, u8>(&mut self.words)[..self.len]
+    }
+}
+
+impl std::ops::Deref for AlignedBytes {
+    type Target = [u8];
+    fn deref(&self) -> &[u8] {
+        &bytemuck::cast_slice::<u64, u8>(&self.words)[..self.len]
+    }
+}
+
+/// A loaded, fully validated map. Per-point arrays are zero-copy views into the files' bytes,
+/// read into memory at load (see `AlignedBytes`).
 pub struct Map {
     dir: PathBuf,
     manifest: Manifest,
     frame: EnuFrame,
-    images_mmap: Mmap,
-    points_mmap: Mmap,
-    global_mmap: Mmap,
+    images_bytes: AlignedBytes,
+    points_bytes: AlignedBytes,
+    global_bytes: AlignedBytes,
     /// What the load checks derived: cameras, images, array ranges and the spatial index.
     arrays: Checked,
 }
@@ -350,7 +395,7 @@ fn tensor_range(path: &Path, st: &SafeTensors, base: &[u8], name: &'static str, 
     }
     let start = t.data().as_ptr() as usize - base.as_ptr() as usize;
     let range = start..start + t.data().len();
-    // Zero-copy casts need natural alignment; the mmap base is page-aligned.
+    // Zero-copy casts need natural alignment; the buffer base is 8-byte aligned.
     let align = dtype.bitsize().div_ceil(8).max(1);
     if !start.is_multiple_of(align) {
         return Err(BundleError::Tensor { path: path.to_path_buf(), name, what: format!("data at byte {start} is not {align}-byte aligned") });
@@ -361,13 +406,6 @@ fn tensor_range(path: &Path, st: &SafeTensors, base: &[u8], name: &'static str, 
 fn cast<T: bytemuck::Pod>(bytes: &[u8]) -> &[T] {
     // Alignment and length were checked in `tensor_range`; an empty tensor casts to an empty slice.
     bytemuck::try_cast_slice(bytes).unwrap_or(&[])
-}
-
-fn open_mmap(path: &Path) -> Result<Mmap> {
-    let file = std::fs::File::open(path).map_err(io_err(path))?;
-    // SAFETY: the bundle is treated as immutable while loaded (documented in maps/README.md); it is
-    // fully validated after mapping, and all reads are bounds-checked slices of the mapping.
-    unsafe { Mmap::map(&file) }.map_err(io_err(path))
 }
 
 fn parse_st<'a>(path: &Path, bytes: &'a [u8]) -> Result<SafeTensors<'a>> {
@@ -462,14 +500,14 @@ struct Checked {
 
 /// Every load check after the manifest: checksums, images.json, and the three safetensors files
 /// against the manifest counts. The safetensors buffers must be 8-byte aligned (an mmap is).
-fn check_arrays(m: &Manifest, paths: &BundlePaths, names_bytes: &[u8], images_mmap: &[u8], points_mmap: &[u8], global_mmap: &[u8], opts: &LoadOptions) -> Result<Checked> {
+fn check_arrays(m: &Manifest, paths: &BundlePaths, names_bytes: &[u8], images_bytes: &[u8], points_bytes: &[u8], global_bytes: &[u8], opts: &LoadOptions) -> Result<Checked> {
     let (c, n, p, o, k) = (m.num_cameras, m.num_images, m.num_points, m.num_observations, m.vlad_clusters);
     let (names_path, ip, pp, gp) = (&paths.names, &paths.images, &paths.points, &paths.global);
     if opts.verify_checksums {
         verify(&names_path, &names_bytes, &m, FILE_IMAGES_JSON)?;
-        verify(&ip, &images_mmap, &m, FILE_IMAGES)?;
-        verify(&pp, &points_mmap, &m, FILE_POINTS)?;
-        verify(&gp, &global_mmap, &m, FILE_GLOBAL)?;
+        verify(&ip, &images_bytes, &m, FILE_IMAGES)?;
+        verify(&pp, &points_bytes, &m, FILE_POINTS)?;
+        verify(&gp, &global_bytes, &m, FILE_GLOBAL)?;
     }
     let entries: Vec<ImageEntry> = serde_json::from_slice(&names_bytes).map_err(|e| BundleError::Manifest { path: names_path.clone(), what: e.to_string() })?;
     if entries.len() != n {
@@ -477,8 +515,8 @@ fn check_arrays(m: &Manifest, paths: &BundlePaths, names_bytes: &[u8], images_mm
     }
 
     // images.safetensors
-    let st = parse_st(&ip, &images_mmap)?;
-    let b: &[u8] = &images_mmap;
+    let st = parse_st(&ip, &images_bytes)?;
+    let b: &[u8] = &images_bytes;
     let r_model = tensor_range(&ip, &st, b, "camera_model_id", Dtype::I32, &[c])?;
     let r_size = tensor_range(&ip, &st, b, "camera_size", Dtype::U32, &[c, 2])?;
     let r_params = tensor_range(&ip, &st, b, "camera_params", Dtype::F64, &[c, MAX_PARAMS])?;
@@ -534,8 +572,8 @@ fn check_arrays(m: &Manifest, paths: &BundlePaths, names_bytes: &[u8], images_mm
     }
 
     // points.safetensors
-    let stp = parse_st(&pp, &points_mmap)?;
-    let bp: &[u8] = &points_mmap;
+    let stp = parse_st(&pp, &points_bytes)?;
+    let bp: &[u8] = &points_bytes;
     let xyz = tensor_range(&pp, &stp, bp, "point_xyz", Dtype::F32, &[p, 3])?;
     let desc = tensor_range(&pp, &stp, bp, "point_descriptor", Dtype::F16, &[p, DESCRIPTOR_DIM])?;
     let num_obs = tensor_range(&pp, &stp, bp, "point_num_obs", Dtype::U32, &[p])?;
@@ -557,8 +595,8 @@ fn check_arrays(m: &Manifest, paths: &BundlePaths, names_bytes: &[u8], images_mm
     check_descriptors(cast::<u16>(&bp[desc.clone()]), "point_descriptor")?;
 
     // global.safetensors
-    let stg = parse_st(&gp, &global_mmap)?;
-    let bg: &[u8] = &global_mmap;
+    let stg = parse_st(&gp, &global_bytes)?;
+    let bg: &[u8] = &global_bytes;
     let centroids = tensor_range(&gp, &stg, bg, "vlad_centroids", Dtype::F32, &[k, DESCRIPTOR_DIM])?;
     let global = tensor_range(&gp, &stg, bg, "image_global", Dtype::F16, &[n, k * DESCRIPTOR_DIM])?;
     if !cast::<f32>(&bg[centroids.clone()]).iter().all(|v| v.is_finite()) {
@@ -577,15 +615,9 @@ fn check_arrays(m: &Manifest, paths: &BundlePaths, names_bytes: &[u8], images_mm
 /// receive a bundle over the wire. Errors name the files by their bundle names.
 pub fn check_bundle_bytes(manifest: &[u8], images_json: &[u8], images: &[u8], points: &[u8], global: &[u8], opts: &LoadOptions) -> Result<Manifest> {
     let m = parse_manifest(Path::new(FILE_MANIFEST), manifest)?;
-    // Zero-copy casts need the alignment an mmap gives; copy into u64-aligned buffers.
-    let aligned = |bytes: &[u8]| -> Vec<u64> {
-        let mut v = vec![0u64; bytes.len().div_ceil(8)];
-        bytemuck::cast_slice_mut::<u64, u8>(&mut v)[..bytes.len()].copy_from_slice(bytes);
-        v
-    };
-    let (ia, pa, ga) = (aligned(images), aligned(points), aligned(global));
-    let (ib, pb, gb) = (&bytemuck::cast_slice::<u64, u8>(&ia)[..images.len()], &bytemuck::cast_slice::<u64, u8>(&pa)[..points.len()], &bytemuck::cast_slice::<u64, u8>(&ga)[..global.len()]);
-    check_arrays(&m, &BundlePaths::in_dir(Path::new("")), images_json, ib, pb, gb, opts)?;
+    // Zero-copy casts need the alignment the loader's buffers have.
+    let (ib, pb, gb) = (AlignedBytes::copy_from(images), AlignedBytes::copy_from(points), AlignedBytes::copy_from(global));
+    check_arrays(&m, &BundlePaths::in_dir(Path::new("")), images_json, &ib, &pb, &gb, opts)?;
     Ok(m)
 }
 
@@ -595,17 +627,17 @@ impl Map {
         let m = read_manifest(dir)?;
         let paths = BundlePaths::in_dir(dir);
         let names_bytes = std::fs::read(&paths.names).map_err(io_err(&paths.names))?;
-        let (images_mmap, points_mmap, global_mmap) = (open_mmap(&paths.images)?, open_mmap(&paths.points)?, open_mmap(&paths.global)?);
+        let (images_bytes, points_bytes, global_bytes) = (AlignedBytes::read(&paths.images)?, AlignedBytes::read(&paths.points)?, AlignedBytes::read(&paths.global)?);
         let arrays =
-            check_arrays(&m, &paths, &names_bytes, &images_mmap, &points_mmap, &global_mmap, opts)?;
+            check_arrays(&m, &paths, &names_bytes, &images_bytes, &points_bytes, &global_bytes, opts)?;
         let frame = EnuFrame::new(m.origin);
         Ok(Map {
             dir: dir.to_path_buf(),
             manifest: m,
             frame,
-            images_mmap,
-            points_mmap,
-            global_mmap,
+            images_bytes,
+            points_bytes,
+            global_bytes,
             arrays,
         })
     }
@@ -643,13 +675,13 @@ impl Map {
     }
     /// Point indices observed by reference image `image` (CSR row).
     pub fn image_points(&self, image: usize) -> &[u32] {
-        let offs = cast::<u64>(&self.images_mmap[self.arrays.offsets.clone()]);
-        let ids = cast::<u32>(&self.images_mmap[self.arrays.point_ids.clone()]);
+        let offs = cast::<u64>(&self.images_bytes[self.arrays.offsets.clone()]);
+        let ids = cast::<u32>(&self.images_bytes[self.arrays.point_ids.clone()]);
         &ids[offs[image] as usize..offs[image + 1] as usize]
     }
     /// All point positions, map frame metres.
     pub fn point_xyz(&self) -> &[[f32; 3]] {
-        cast(&self.points_mmap[self.arrays.xyz.clone()])
+        cast(&self.points_bytes[self.arrays.xyz.clone()])
     }
     pub fn point_position(&self, point: usize) -> Vector3<f64> {
         let p = self.point_xyz()[point];
@@ -657,21 +689,21 @@ impl Map {
     }
     /// All point descriptors, row-major `num_points × 64`, unit norm (up to f16 rounding).
     pub fn point_descriptors(&self) -> &[f16] {
-        cast(&self.points_mmap[self.arrays.desc.clone()])
+        cast(&self.points_bytes[self.arrays.desc.clone()])
     }
     pub fn point_descriptor(&self, point: usize) -> &[f16] {
         &self.point_descriptors()[point * DESCRIPTOR_DIM..(point + 1) * DESCRIPTOR_DIM]
     }
     /// Number of reference images that observe each point (track length).
     pub fn point_num_obs(&self) -> &[u32] {
-        cast(&self.points_mmap[self.arrays.num_obs.clone()])
+        cast(&self.points_bytes[self.arrays.num_obs.clone()])
     }
     pub fn point_rgb(&self) -> &[[u8; 3]] {
-        cast(&self.points_mmap[self.arrays.rgb.clone()])
+        cast(&self.points_bytes[self.arrays.rgb.clone()])
     }
     /// The VLAD codebook, `k × 64` row-major.
     pub fn vlad_centroids(&self) -> &[f32] {
-        cast(&self.global_mmap[self.arrays.centroids.clone()])
+        cast(&self.global_bytes[self.arrays.centroids.clone()])
     }
     pub fn global_dim(&self) -> usize {
         self.manifest.vlad_clusters * DESCRIPTOR_DIM
@@ -679,7 +711,7 @@ impl Map {
     /// The global (VLAD) descriptor of a reference image, unit norm.
     pub fn global_descriptor(&self, image: usize) -> &[f16] {
         let d = self.global_dim();
-        &cast::<f16>(&self.global_mmap[self.arrays.global.clone()])[image * d..(image + 1) * d]
+        &cast::<f16>(&self.global_bytes[self.arrays.global.clone()])[image * d..(image + 1) * d]
     }
     /// Reference images whose camera centre lies within `radius` metres of `xy` (map frame x-y).
     pub fn images_within(&self, xy: [f64; 2], radius: f64) -> Vec<usize> {
@@ -705,9 +737,9 @@ impl Map {
         let [x0, y0, x1, y1] = self.manifest.coverage_xy;
         p.x >= x0 - margin_m && p.x <= x1 + margin_m && p.y >= y0 - margin_m && p.y <= y1 + margin_m
     }
-    /// Bytes of the memory-mapped arrays (an upper bound on their resident size).
+    /// Bytes of the arrays held in memory.
     pub fn mapped_bytes(&self) -> usize {
-        self.images_mmap.len() + self.points_mmap.len() + self.global_mmap.len()
+        self.images_bytes.len() + self.points_bytes.len() + self.global_bytes.len()
     }
 }
 

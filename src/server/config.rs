@@ -32,6 +32,19 @@ pub fn default_max_in_flight() -> usize {
     std::thread::available_parallelism().map_or(2, |n| n.get()) + 1
 }
 pub const DEFAULT_DRAIN_TIMEOUT_S: f64 = 30.0;
+/// HTTP/1 headers must arrive within this (s); hyper also runs it on an idle keep-alive wait.
+pub const DEFAULT_HEADER_READ_TIMEOUT_S: f64 = 10.0;
+/// A connection with no request in flight is closed after this (s).
+pub const DEFAULT_IDLE_TIMEOUT_S: f64 = 60.0;
+/// HTTP/2 PING interval and ack timeout (s).
+pub const DEFAULT_H2_KEEPALIVE_INTERVAL_S: f64 = 20.0;
+pub const DEFAULT_H2_KEEPALIVE_TIMEOUT_S: f64 = 10.0;
+/// A request body must arrive whole within this of its headers (s): 20 MiB at 6 Mbit/s.
+pub const DEFAULT_BODY_READ_TIMEOUT_S: f64 = 30.0;
+/// Bytes of request bodies being received at once, over all connections.
+pub const DEFAULT_MAX_UPLOAD_BYTES: usize = 128 * 1024 * 1024;
+/// A `LocalizeStream` with no frame for this long ends with DEADLINE_EXCEEDED (s).
+pub const DEFAULT_STREAM_IDLE_TIMEOUT_S: f64 = 60.0;
 /// Longest predicted queue wait a request is admitted with (ms): a few service times, so that
 /// a client sending its next frame while the last is in flight waits instead of getting a 429,
 /// while the accepted p99 stays within about twice the at-capacity p99 (docs/capacity.md).
@@ -94,6 +107,34 @@ pub struct ServeSettings {
     /// On SIGTERM/SIGINT, how long in-flight requests may take to finish (s) [default: 30]
     #[arg(long, env = "SENSLOC_DRAIN_TIMEOUT_S")]
     pub drain_timeout_s: Option<f64>,
+    /// On SIGTERM/SIGINT, keep accepting and answer /readyz 503 `draining` (gRPC health
+    /// NOT_SERVING) for this long before closing the listeners, so that load balancers see the
+    /// drain (s) [default: 0]
+    #[arg(long, env = "SENSLOC_SHUTDOWN_DELAY_S")]
+    pub shutdown_delay_s: Option<f64>,
+    /// HTTP/1 request headers must arrive within this; also the idle keep-alive wait (s) [default: 10]
+    #[arg(long, env = "SENSLOC_HEADER_READ_TIMEOUT_S")]
+    pub header_read_timeout_s: Option<f64>,
+    /// A connection (HTTP/1 or HTTP/2) with no request in flight is closed after this (s) [default: 60]
+    #[arg(long, env = "SENSLOC_IDLE_TIMEOUT_S")]
+    pub idle_timeout_s: Option<f64>,
+    /// HTTP/2 keepalive PING interval (s) [default: 20]
+    #[arg(long, env = "SENSLOC_H2_KEEPALIVE_INTERVAL_S")]
+    pub h2_keepalive_interval_s: Option<f64>,
+    /// An HTTP/2 PING not acknowledged within this closes the connection (s) [default: 10]
+    #[arg(long, env = "SENSLOC_H2_KEEPALIVE_TIMEOUT_S")]
+    pub h2_keepalive_timeout_s: Option<f64>,
+    /// A request body must arrive whole within this of its headers; else 408 and the
+    /// connection is closed (s) [default: 30]
+    #[arg(long, env = "SENSLOC_BODY_READ_TIMEOUT_S")]
+    pub body_read_timeout_s: Option<f64>,
+    /// Bytes of request bodies being received at once, over all connections; a body that
+    /// would pass it (by Content-Length, or as it arrives) gets 429 at once [default: 128 MiB]
+    #[arg(long, env = "SENSLOC_MAX_UPLOAD_BYTES")]
+    pub max_upload_bytes: Option<usize>,
+    /// A LocalizeStream that sends no frame for this long ends with DEADLINE_EXCEEDED (s) [default: 60]
+    #[arg(long, env = "SENSLOC_STREAM_IDLE_TIMEOUT_S")]
+    pub stream_idle_timeout_s: Option<f64>,
     /// Requests per second per API key (token bucket; 0 = off). Set explicitly, it also limits
     /// each client address when authentication is off [default: 20 with API keys, off without]
     #[arg(long, env = "SENSLOC_RATE_LIMIT_PER_S")]
@@ -143,6 +184,12 @@ pub struct Limits {
     pub max_queue_wait: Duration,
     /// Most requests waiting at once.
     pub max_queued: usize,
+    /// A body must arrive whole within this of its headers.
+    pub body_read_timeout: Duration,
+    /// Bytes of bodies being received at once, over all connections.
+    pub max_upload_bytes: usize,
+    /// A stream with no frame for this long ends.
+    pub stream_idle_timeout: Duration,
 }
 
 impl Default for Limits {
@@ -156,6 +203,9 @@ impl Default for Limits {
             max_in_flight: default_max_in_flight(),
             max_queue_wait: Duration::from_millis(DEFAULT_MAX_QUEUE_WAIT_MS),
             max_queued: default_max_queued(default_max_in_flight()),
+            body_read_timeout: Duration::from_secs_f64(DEFAULT_BODY_READ_TIMEOUT_S),
+            max_upload_bytes: DEFAULT_MAX_UPLOAD_BYTES,
+            stream_idle_timeout: Duration::from_secs_f64(DEFAULT_STREAM_IDLE_TIMEOUT_S),
         }
     }
 }
@@ -170,7 +220,11 @@ pub struct ServerConfig {
     /// Keys for `/v1/admin/*`; disabled (the admin API answers 403) when empty.
     pub admin_keys: ApiKeys,
     pub limits: Limits,
+    /// Timeouts on every connection.
+    pub conn: super::conn::ConnLimits,
     pub drain_timeout: Duration,
+    /// How long /readyz says `draining` before the listeners close.
+    pub shutdown_delay: Duration,
     pub rate_limit: RateLimitConfig,
     /// Direct TLS on both listeners; `None`: plain TCP (behind an ingress).
     pub tls: Option<TlsFiles>,
@@ -189,7 +243,9 @@ impl ServerConfig {
             api_keys: ApiKeys::disabled(),
             admin_keys: ApiKeys::disabled(),
             limits: Limits::default(),
+            conn: super::conn::ConnLimits::default(),
             drain_timeout: Duration::from_secs_f64(DEFAULT_DRAIN_TIMEOUT_S),
+            shutdown_delay: Duration::ZERO,
             rate_limit: RateLimitConfig::off(),
             tls: None,
             cors_allowed_origins: Vec::new(),
@@ -223,6 +279,14 @@ impl ServeSettings {
             max_queue_wait_ms: self.max_queue_wait_ms.or(lower.max_queue_wait_ms),
             max_queued: self.max_queued.or(lower.max_queued),
             drain_timeout_s: self.drain_timeout_s.or(lower.drain_timeout_s),
+            shutdown_delay_s: self.shutdown_delay_s.or(lower.shutdown_delay_s),
+            header_read_timeout_s: self.header_read_timeout_s.or(lower.header_read_timeout_s),
+            idle_timeout_s: self.idle_timeout_s.or(lower.idle_timeout_s),
+            h2_keepalive_interval_s: self.h2_keepalive_interval_s.or(lower.h2_keepalive_interval_s),
+            h2_keepalive_timeout_s: self.h2_keepalive_timeout_s.or(lower.h2_keepalive_timeout_s),
+            body_read_timeout_s: self.body_read_timeout_s.or(lower.body_read_timeout_s),
+            max_upload_bytes: self.max_upload_bytes.or(lower.max_upload_bytes),
+            stream_idle_timeout_s: self.stream_idle_timeout_s.or(lower.stream_idle_timeout_s),
             rate_limit_per_s: self.rate_limit_per_s.or(lower.rate_limit_per_s),
             rate_limit_burst: self.rate_limit_burst.or(lower.rate_limit_burst),
             rate_limit_max_clients: self.rate_limit_max_clients.or(lower.rate_limit_max_clients),
@@ -279,9 +343,23 @@ impl ServeSettings {
             });
         }
         let max_queued = self.max_queued.unwrap_or_else(|| default_max_queued(max_in_flight));
-        let drain = self.drain_timeout_s.unwrap_or(DEFAULT_DRAIN_TIMEOUT_S);
-        if !(drain.is_finite() && (0.0..=3600.0).contains(&drain)) {
-            return Err(ConfigError::Invalid { name: "drain_timeout_s", problem: format!("{drain}"), allowed: "[0, 3600] seconds" });
+        let drain = seconds("drain_timeout_s", self.drain_timeout_s, DEFAULT_DRAIN_TIMEOUT_S, 0.0)?;
+        let shutdown_delay = seconds("shutdown_delay_s", self.shutdown_delay_s, 0.0, 0.0)?;
+        let conn = super::conn::ConnLimits {
+            header_read_timeout: seconds("header_read_timeout_s", self.header_read_timeout_s, DEFAULT_HEADER_READ_TIMEOUT_S, MIN_TIMEOUT_S)?,
+            idle_timeout: seconds("idle_timeout_s", self.idle_timeout_s, DEFAULT_IDLE_TIMEOUT_S, MIN_TIMEOUT_S)?,
+            h2_keepalive_interval: seconds("h2_keepalive_interval_s", self.h2_keepalive_interval_s, DEFAULT_H2_KEEPALIVE_INTERVAL_S, MIN_TIMEOUT_S)?,
+            h2_keepalive_timeout: seconds("h2_keepalive_timeout_s", self.h2_keepalive_timeout_s, DEFAULT_H2_KEEPALIVE_TIMEOUT_S, MIN_TIMEOUT_S)?,
+        };
+        let body_read_timeout = seconds("body_read_timeout_s", self.body_read_timeout_s, DEFAULT_BODY_READ_TIMEOUT_S, MIN_TIMEOUT_S)?;
+        let stream_idle_timeout = seconds("stream_idle_timeout_s", self.stream_idle_timeout_s, DEFAULT_STREAM_IDLE_TIMEOUT_S, MIN_TIMEOUT_S)?;
+        let max_upload_bytes = self.max_upload_bytes.unwrap_or(DEFAULT_MAX_UPLOAD_BYTES);
+        if max_upload_bytes < max_body_bytes {
+            return Err(ConfigError::Invalid {
+                name: "max_upload_bytes",
+                problem: format!("{max_upload_bytes} is below max_body_bytes {max_body_bytes}"),
+                allowed: ">= max_body_bytes (one largest body must fit)",
+            });
         }
         let parse_addr = |s: &str| s.parse::<SocketAddr>().expect("valid built-in default address");
         let api_keys = match &self.api_keys_file {
@@ -340,12 +418,31 @@ impl ServeSettings {
                 max_in_flight,
                 max_queue_wait: Duration::from_millis(max_queue_wait_ms),
                 max_queued,
+                body_read_timeout,
+                max_upload_bytes,
+                stream_idle_timeout,
             },
-            drain_timeout: Duration::from_secs_f64(drain),
+            conn,
+            drain_timeout: drain,
+            shutdown_delay,
             rate_limit,
             tls,
             cors_allowed_origins,
         })
+    }
+}
+
+/// Shortest connection or stream timeout (s): below it a slow but honest client cannot finish.
+const MIN_TIMEOUT_S: f64 = 0.1;
+
+/// A duration setting in seconds, in `[min, 3600]`.
+fn seconds(name: &'static str, v: Option<f64>, default: f64, min: f64) -> Result<Duration, ConfigError> {
+    let v = v.unwrap_or(default);
+    if v.is_finite() && (min..=3600.0).contains(&v) {
+        Ok(Duration::from_secs_f64(v))
+    } else {
+        let allowed = if min == 0.0 { "[0, 3600] seconds" } else { "[0.1, 3600] seconds" };
+        Err(ConfigError::Invalid { name, problem: format!("{v}"), allowed })
     }
 }
 

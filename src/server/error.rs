@@ -33,6 +33,8 @@ pub enum ErrorKind {
     /// The caller's own rate limit (token bucket per API key or address); retry after `Retry-After`.
     RateLimited,
     DeadlineExceeded,
+    /// The request body did not arrive whole within `body_read_timeout_s` (HTTP only).
+    RequestTimeout,
     /// Not ready yet (maps loading, warm-up) or draining for shutdown.
     Unavailable,
     Internal,
@@ -40,7 +42,7 @@ pub enum ErrorKind {
 
 impl ErrorKind {
     /// Every kind, for the documented table (docs/server.md; a test keeps the two equal).
-    pub const ALL: [ErrorKind; 13] = [
+    pub const ALL: [ErrorKind; 14] = [
         ErrorKind::Malformed,
         ErrorKind::Validation,
         ErrorKind::PayloadTooLarge,
@@ -52,6 +54,7 @@ impl ErrorKind {
         ErrorKind::Overloaded,
         ErrorKind::RateLimited,
         ErrorKind::DeadlineExceeded,
+        ErrorKind::RequestTimeout,
         ErrorKind::Unavailable,
         ErrorKind::Internal,
     ];
@@ -72,6 +75,7 @@ impl ErrorKind {
             ErrorKind::Overloaded => ("overloaded", 429, Code::ResourceExhausted),
             ErrorKind::RateLimited => ("rate_limited", 429, Code::ResourceExhausted),
             ErrorKind::DeadlineExceeded => ("deadline_exceeded", 504, Code::DeadlineExceeded),
+            ErrorKind::RequestTimeout => ("request_timeout", 408, Code::DeadlineExceeded),
             ErrorKind::Unavailable => ("unavailable", 503, Code::Unavailable),
             ErrorKind::Internal => ("internal", 500, Code::Internal),
         }
@@ -338,8 +342,9 @@ mod tests {
             Overloaded => 8,
             RateLimited => 9,
             DeadlineExceeded => 10,
-            Unavailable => 11,
-            Internal => 12,
+            RequestTimeout => 11,
+            Unavailable => 12,
+            Internal => 13,
         }
     }
 

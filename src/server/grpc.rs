@@ -133,12 +133,27 @@ impl Localization for LocalizationService {
             let mut ctx = StreamContext::default();
             let mut frame: u32 = 0;
             let mut end: Result<(), Status> = Ok(());
+            let idle = core.limits.stream_idle_timeout;
             loop {
+                // Waiting for a frame is bounded by the stream's deadline (`grpc-timeout`) and
+                // by the idle timeout, so that a silent stream cannot stay open.
+                let idle_until = tokio::time::Instant::now() + idle;
+                let wait_until = stream_deadline.map_or(idle_until, |d| d.at.min(idle_until));
                 // Between frames only: a frame in progress is finished before shutting down.
                 let next = tokio::select! {
                     m = inbound.message() => m,
                     _ = shutdown.wait_for(|s| *s) => {
                         end = Err(Status::unavailable("the server is shutting down; reconnect to continue the stream"));
+                        break;
+                    }
+                    _ = tokio::time::sleep_until(wait_until) => {
+                        end = Err(match stream_deadline {
+                            Some(d) if d.at <= idle_until => ApiError::deadline(d.elapsed_ms()).to_grpc(),
+                            _ => Status::deadline_exceeded(format!(
+                                "no frame for {:.0} s (stream_idle_timeout_s); send frames more often or reopen the stream",
+                                idle.as_secs_f64()
+                            )),
+                        });
                         break;
                     }
                 };
@@ -198,7 +213,12 @@ impl Localization for LocalizationService {
         let r = (|| {
             self.authenticate(&req)?;
             let maps = self.core.maps()?;
-            Ok::<_, ApiError>(pb::ListMapsResponse { maps: maps.iter().map(convert::proto_map).collect() })
+            let last_reload_failure = self.core.last_reload_failure().map(|f| pb::ReloadFailure {
+                error: f.error,
+                kept_generation: f.kept_generation,
+                at_unix_s: f.at_unix_s,
+            });
+            Ok::<_, ApiError>(pb::ListMapsResponse { maps: maps.iter().map(convert::proto_map).collect(), last_reload_failure })
         })()
         .map(Response::new)
         .map_err(Status::from);

@@ -143,9 +143,11 @@ async fn not_found(req: Request) -> ApiError {
 }
 
 /// The request body as image + metadata, by content type.
-async fn read_body(req: Request, max_body: usize, max_meta: usize) -> Result<(Bytes, RequestMetadata), ApiError> {
+async fn read_body(core: &Core, req: Request) -> Result<(Bytes, RequestMetadata), ApiError> {
+    let (max_body, max_meta) = (core.limits.max_body_bytes, core.limits.max_metadata_bytes);
     let (parts, body) = req.into_parts();
-    if let Some(len) = parts.headers.get(header::CONTENT_LENGTH).and_then(|v| v.to_str().ok()?.parse::<usize>().ok()) {
+    let announced = parts.headers.get(header::CONTENT_LENGTH).and_then(|v| v.to_str().ok()?.parse::<usize>().ok());
+    if let Some(len) = announced {
         if len > max_body {
             drain(body, 2 * max_body).await;
             return Err(ApiError::too_large("body", len, max_body));
@@ -158,8 +160,15 @@ async fn read_body(req: Request, max_body: usize, max_meta: usize) -> Result<(By
         return Err(ApiError::new(ErrorKind::UnsupportedMediaType, format!("unsupported Content-Type {ctype:?}"))
             .with_field("content-type", "multipart/form-data (parts `image`, `metadata`) or application/json"));
     }
-    // The whole body first (bounded), so that a parse error never leaves unread bytes behind.
-    let bytes = axum::body::to_bytes(body, max_body).await.map_err(|_| ApiError::too_large("body", max_body + 1, max_body))?;
+    // The whole body first (bounded in size, time and server-wide memory), so that a parse
+    // error never leaves unread bytes behind.
+    let limits = super::upload::BodyLimits {
+        max_bytes: max_body,
+        timeout: core.limits.body_read_timeout,
+        budget: &core.uploads,
+        shutdown: core.shutdown_signal(),
+    };
+    let (bytes, _held) = super::upload::collect(body, announced, limits).await?;
     if multipart {
         let raw_ctype = parts.headers.get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("");
         parse_multipart(raw_ctype, bytes, max_body, max_meta).await
@@ -230,7 +239,7 @@ async fn localize_impl(core: Arc<Core>, route_map: Option<String>, req: Request)
         .get::<Deadline>()
         .copied()
         .unwrap_or_else(|| Deadline::after(core.limits.default_deadline));
-    let (image, meta) = read_body(req, core.limits.max_body_bytes, core.limits.max_metadata_bytes).await?;
+    let (image, meta) = read_body(&core, req).await?;
     let r = core.localize("http", image, meta, route_map.as_deref(), deadline).await?;
     Ok(Json(r))
 }
@@ -246,10 +255,12 @@ async fn localize_in_map(State(core): State<Arc<Core>>, Path(id): Path<String>, 
 #[derive(Serialize)]
 pub struct MapsResponse {
     pub maps: Vec<MapInfo>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub last_reload_failure: Option<super::reload::ReloadFailure>,
 }
 
 async fn list_maps(State(core): State<Arc<Core>>) -> Result<Json<MapsResponse>, ApiError> {
-    Ok(Json(MapsResponse { maps: core.maps()? }))
+    Ok(Json(MapsResponse { maps: core.maps()?, last_reload_failure: core.last_reload_failure() }))
 }
 
 async fn get_map(State(core): State<Arc<Core>>, Path(id): Path<String>) -> Result<Json<MapInfo>, ApiError> {
@@ -317,6 +328,10 @@ async fn readyz(State(core): State<Arc<Core>>) -> Response {
         body["map_generation"] = s.generation.into();
     }
     body["map_failures"] = super::reload::failures_json(&core.refused_maps());
+    // A refused hot reload leaves the old set serving (still ready), but says so here.
+    if let Some(f) = core.last_reload_failure() {
+        body["last_reload_failure"] = serde_json::to_value(f).unwrap_or_default();
+    }
     let code = if phase == Phase::Ready { StatusCode::OK } else { StatusCode::SERVICE_UNAVAILABLE };
     (code, Json(body)).into_response()
 }

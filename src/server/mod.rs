@@ -10,12 +10,14 @@ pub mod admission;
 pub mod auth;
 pub mod codec;
 pub mod config;
+pub mod conn;
 pub mod convert;
 pub mod cors;
 pub mod deadline;
 pub mod engine;
 pub mod error;
 pub mod grpc;
+pub mod health;
 pub mod http;
 pub mod metrics;
 pub mod openapi;
@@ -25,6 +27,7 @@ pub mod reload;
 pub mod rate_limit;
 pub mod request_id;
 pub mod tls;
+pub mod upload;
 
 use std::net::SocketAddr;
 use std::sync::{Arc, Mutex, RwLock};
@@ -74,6 +77,8 @@ pub struct Core {
     served: ArcSwapOption<reload::Served>,
     /// Bundles refused when the serving set was loaded.
     refused: Mutex<Vec<MapLoadFailure>>,
+    /// The last refused hot reload since the serving set was installed.
+    last_reload_failure: Mutex<Option<reload::ReloadFailure>>,
     reload_lock: tokio::sync::Mutex<()>,
     phase: RwLock<Phase>,
     pub limits: Limits,
@@ -86,6 +91,8 @@ pub struct Core {
     pub rate_limit: rate_limit::RateLimiter,
     pub cors_allowed_origins: Vec<axum::http::HeaderValue>,
     admission: Arc<admission::Admission>,
+    /// Bytes of request bodies being received, over all connections.
+    pub uploads: Arc<upload::UploadBudget>,
     health: HealthReporter,
     shutdown: watch::Receiver<bool>,
 }
@@ -109,6 +116,7 @@ impl Core {
         Ok(Self {
             served: ArcSwapOption::empty(),
             refused: Mutex::new(Vec::new()),
+            last_reload_failure: Mutex::new(None),
             reload_lock: tokio::sync::Mutex::new(()),
             phase: RwLock::new(Phase::LoadingMaps),
             limits: cfg.limits.clone(),
@@ -124,6 +132,7 @@ impl Core {
                 max_wait: cfg.limits.max_queue_wait,
                 max_queued: cfg.limits.max_queued,
             }),
+            uploads: upload::UploadBudget::new(cfg.limits.max_upload_bytes),
             health,
             shutdown,
         })
@@ -344,6 +353,7 @@ pub struct RunningServer {
     shutdown_tx: watch::Sender<bool>,
     servers: tokio::task::JoinSet<std::io::Result<()>>,
     drain_timeout: Duration,
+    shutdown_delay: Duration,
 }
 
 /// Loads the engine (blocking). `serve` passes `Localizer::from_maps_dir`; tests may delay it
@@ -355,34 +365,9 @@ pub type Loader = Box<dyn FnOnce() -> anyhow::Result<Arc<dyn Engine>> + Send>;
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct PeerAddr(pub SocketAddr);
 
-impl axum::extract::connect_info::Connected<axum::serve::IncomingStream<'_, tls::PlainListener>> for PeerAddr {
-    fn connect_info(stream: axum::serve::IncomingStream<'_, tls::PlainListener>) -> Self {
-        PeerAddr(*stream.remote_addr())
-    }
-}
-
-impl axum::extract::connect_info::Connected<axum::serve::IncomingStream<'_, tls::TlsListener>> for PeerAddr {
-    fn connect_info(stream: axum::serve::IncomingStream<'_, tls::TlsListener>) -> Self {
-        PeerAddr(*stream.remote_addr())
-    }
-}
-
 /// The peer address recorded by the listener, from a request's extensions.
 pub fn peer_ip(ext: &::http::Extensions) -> Option<std::net::IpAddr> {
     ext.get::<axum::extract::ConnectInfo<PeerAddr>>().map(|c| c.0 .0.ip())
-}
-
-/// Serves `app` on `listener` until `stop` turns true, then drains (HTTP/2 GOAWAY).
-async fn serve_on<L>(listener: L, app: axum::Router, mut stop: watch::Receiver<bool>) -> std::io::Result<()>
-where
-    L: axum::serve::Listener<Addr = SocketAddr>,
-    PeerAddr: for<'a> axum::extract::connect_info::Connected<axum::serve::IncomingStream<'a, L>>,
-{
-    axum::serve(listener, app.into_make_service_with_connect_info::<PeerAddr>())
-        .with_graceful_shutdown(async move {
-            let _ = stop.wait_for(|s| *s).await;
-        })
-        .await
 }
 
 async fn bind(addr: SocketAddr, what: &str) -> anyhow::Result<TcpListener> {
@@ -401,8 +386,8 @@ pub async fn start(cfg: ServerConfig, loader: Loader) -> anyhow::Result<RunningS
     let grpc_listener = bind(cfg.grpc_addr, "gRPC").await?;
     let http_addr = http_listener.local_addr()?;
     let grpc_addr = grpc_listener.local_addr()?;
-    let (health, health_service) = tonic_health::server::health_reporter();
     let (shutdown_tx, shutdown_rx) = watch::channel(false);
+    let (health, health_service) = health::service(shutdown_rx.clone());
     let core = Arc::new(Core::new(&cfg, health, shutdown_rx.clone())?);
     core.set_phase(Phase::LoadingMaps).await;
 
@@ -414,10 +399,10 @@ pub async fn start(cfg: ServerConfig, loader: Loader) -> anyhow::Result<RunningS
         match &tls {
             Some(tls_cfg) => {
                 let listener = tls::TlsListener::new(listener, tls_cfg.clone(), rx.clone())?;
-                servers.spawn(serve_on(listener, app, rx));
+                servers.spawn(conn::serve(listener, app, cfg.conn, rx));
             }
             None => {
-                servers.spawn(serve_on(tls::PlainListener(listener), app, rx));
+                servers.spawn(conn::serve(tls::PlainListener(listener), app, cfg.conn, rx));
             }
         }
     }
@@ -455,7 +440,7 @@ pub async fn start(cfg: ServerConfig, loader: Loader) -> anyhow::Result<RunningS
         }
     });
 
-    Ok(RunningServer { http_addr, grpc_addr, core, shutdown_tx, servers, drain_timeout: cfg.drain_timeout })
+    Ok(RunningServer { http_addr, grpc_addr, core, shutdown_tx, servers, drain_timeout: cfg.drain_timeout, shutdown_delay: cfg.shutdown_delay })
 }
 
 impl RunningServer {
@@ -473,9 +458,15 @@ impl RunningServer {
         }
     }
 
-    /// Stops accepting connections and tells open ones to finish (HTTP/2 GOAWAY).
+    /// Turns /readyz and gRPC health to draining, keeps serving for the shutdown delay (so
+    /// that load balancers see it), then stops accepting connections and tells open ones to
+    /// finish (HTTP/2 GOAWAY); streams and health watchers end.
     pub async fn begin_shutdown(&self) {
         self.core.set_phase(Phase::Draining).await;
+        if !self.shutdown_delay.is_zero() {
+            tracing::info!(delay_s = self.shutdown_delay.as_secs_f64(), "draining: /readyz is 503; closing the listeners after the delay");
+            tokio::time::sleep(self.shutdown_delay).await;
+        }
         let _ = self.shutdown_tx.send(true);
     }
 

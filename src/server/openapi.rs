@@ -227,10 +227,11 @@ fn localize_operation(id: &str, summary: &str) -> Value {
             (400, Some("malformed body: bad JSON, a wrong type, an unknown field or part, a missing image; or a malformed query or header"), &[]),
             (401, None, &[]),
             (404, Some("unknown map"), &[]),
+            (408, Some("the body did not arrive whole within body_read_timeout_s of the headers; the connection is closed"), &[]),
             (413, None, &[]),
             (415, Some("neither multipart/form-data nor application/json"), &[]),
             (422, Some("a value out of range (latitude, zero gravity, camera parameters...), an image that is not JPEG or PNG, a body naming another map than the route"), &[]),
-            (429, Some("overloaded (admission control) or over the caller's rate limit; see Retry-After"), &[]),
+            (429, Some("overloaded (the predicted queue wait is over its bound, or the upload budget is full) or over the caller's rate limit; see Retry-After"), &[]),
             (500, None, &[]),
             (503, None, &[]),
             (504, None, &[]),
@@ -824,7 +825,8 @@ mod tests {
             coverage_center: crate::server::GeoPoint { latitude: 1.0, longitude: 2.0, altitude: 3.0 },
             coverage_radius_m: 9.0,
         };
-        same_names(&serde_json::json!({"maps": [map]}), "ListMapsResponse", &msgs, &[], "maps");
+        let failure = crate::server::reload::ReloadFailure { error: "e".into(), kept_generation: 1, at_unix_s: 2.0 };
+        same_names(&serde_json::json!({"maps": [map], "last_reload_failure": failure}), "ListMapsResponse", &msgs, &[], "maps");
         let cov = crate::server::http::CoverageResponse { covered: true, map_ids: vec!["lund".into()] };
         same_names(&serde_json::to_value(&cov).unwrap(), "CheckCoverageResponse", &msgs, &[], "coverage");
         // The JSON body's image field is the proto's `image` under its json_name.

@@ -91,6 +91,14 @@ fn failure_label(f: &MapLoadFailure) -> String {
     f.map_id.clone().unwrap_or_else(|| f.dir.display().to_string())
 }
 
+/// A hot reload that was refused; the serving set stayed.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct ReloadFailure {
+    pub error: String,
+    pub kept_generation: u64,
+    pub at_unix_s: f64,
+}
+
 /// The refused bundles as `/readyz` shows them.
 pub fn failures_json(refused: &[MapLoadFailure]) -> serde_json::Value {
     refused
@@ -162,6 +170,7 @@ impl Core {
         self.map_metrics.observe(&served, &[]);
         self.metrics.maps_loaded.set(report.maps.len() as i64);
         *self.refused.lock().unwrap_or_else(|p| p.into_inner()) = Vec::new();
+        *self.last_reload_failure.lock().unwrap_or_else(|p| p.into_inner()) = None;
         self.served.store(Some(served));
         self.map_metrics.reloads.with_label_values(&["ok"]).inc();
         let maps: Vec<String> = report.maps.iter().map(|m| format!("{}@{}", m.id, m.version)).collect();
@@ -169,8 +178,16 @@ impl Core {
         Ok(report)
     }
 
+    /// The last failed reload since the serving set was installed (`/readyz`, `/v1/maps`).
+    pub fn last_reload_failure(&self) -> Option<ReloadFailure> {
+        self.last_reload_failure.lock().unwrap_or_else(|p| p.into_inner()).clone()
+    }
+
     fn reload_failed(&self, why: String, kept: &Served) -> ApiError {
         self.map_metrics.reloads.with_label_values(&["failed"]).inc();
+        let at_unix_s = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0.0, |d| d.as_secs_f64());
+        *self.last_reload_failure.lock().unwrap_or_else(|p| p.into_inner()) =
+            Some(ReloadFailure { error: why.clone(), kept_generation: kept.generation, at_unix_s });
         tracing::error!(error = %why, kept_generation = kept.generation, "map reload failed; the serving map set is unchanged");
         ApiError::invalid(
             "maps",

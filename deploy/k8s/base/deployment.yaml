@@ -26,7 +26,8 @@ spec:
     spec:
       automountServiceAccountToken: false
       enableServiceLinks: false
-      # preStop sleep (5 s, endpoints removal reaches kube-proxy/ingress) + the server's drain
+      # the server's shutdown delay (shutdown_delay_s = 5 in sensloc.toml: /readyz answers 503
+      # while endpoint removal reaches kube-proxy/ingress) + its drain
       # (drain_timeout_s = 30 in sensloc.toml) + 10 s margin. Keep it above their sum, or the
       # kubelet's SIGKILL cuts requests off mid-drain.
       terminationGracePeriodSeconds: 45
@@ -80,10 +81,6 @@ spec:
             periodSeconds: 10
             timeoutSeconds: 3
             failureThreshold: 3
-          lifecycle:
-            preStop:
-              exec:
-                command: ["sleep", "5"]
           resources:
             # Measured (deploy/README.md, "Memory"): VmHWM 493 MiB with the demo map at 8
             # concurrent requests (= max_in_flight), 82 MiB idle after warm-up.
