@@ -145,7 +145,7 @@ Server peak RSS (VmHWM): $HWM_IDLE MiB after start-up, $HWM_DOUBLE MiB after the
 
 Bursty clients: closed loops of $RUN_S s (each worker sends its next request when the last one is
 answered, and after a 429 waits out its \`retry-after-ms\`), against the default admission (a queue
-admitted by predicted wait, \`--max-queue-wait-ms 250\`) and against the hard cut
+admitted by predicted wait under two service quanta) and against the hard cut
 (\`--max-queue-wait-ms 0\`: past \`max_in_flight\` running, 429 at once). Goodput relative to the
 open-loop capacity above.
 

@@ -159,9 +159,11 @@ async fn an_idle_stream_ends_at_its_grpc_timeout_and_at_the_idle_timeout() {
     let mut cfg = common::server_config(maps_dir());
     cfg.limits.stream_idle_timeout = Duration::from_secs(2);
     let srv = start_with(cfg).await;
-    let open = |timeout: Option<&'static str>| {
-        let addr = srv.grpc_addr;
-        async move {
+    let mut long_idle = common::server_config(maps_dir());
+    long_idle.limits.stream_idle_timeout = Duration::from_secs(60);
+    let srv_deadline_only = start_with(long_idle).await;
+    let open = |addr: SocketAddr, timeout: Option<&'static str>| async move {
+        {
             let http = hyper_util::client::legacy::Client::builder(hyper_util::rt::TokioExecutor::new())
                 .http2_only(true)
                 .build_http::<tonic::body::Body>();
@@ -178,17 +180,18 @@ async fn an_idle_stream_ends_at_its_grpc_timeout_and_at_the_idle_timeout() {
             (t0.elapsed(), end)
         }
     };
-    // The client's deadline (1 s) before the idle timeout (2 s), then the idle timeout alone.
-    let (took, end) = open(Some("1S")).await;
-    let e = end.expect_err("an idle stream with grpc-timeout 1S produced a message");
+    // The client's deadline alone (the idle timeout raised past it), then the idle timeout alone.
+    let (took, end) = open(srv_deadline_only.grpc_addr, Some("5S")).await;
+    let e = end.expect_err("an idle stream with grpc-timeout 5S produced a message");
     assert_eq!(e.code(), tonic::Code::DeadlineExceeded, "{e}");
-    assert!(took < Duration::from_millis(1500), "ended after {took:?}");
-    let (took, end) = open(None).await;
+    assert!(took >= Duration::from_secs(5) && took < Duration::from_secs(6), "ended after {took:?}");
+    let (took, end) = open(srv.grpc_addr, None).await;
     let e = end.expect_err("an idle stream produced a message");
     assert_eq!(e.code(), tonic::Code::DeadlineExceeded, "{e}");
     assert!(e.message().contains("stream_idle_timeout_s"), "{e}");
     assert!(took >= Duration::from_secs(2) && took < Duration::from_millis(2500), "ended after {took:?}");
     srv.shutdown().await;
+    srv_deadline_only.shutdown().await;
 }
 
 fn copy_bundle(to: &Path) {
@@ -354,4 +357,47 @@ async fn sigterm_with_watchers_and_idle_connections_exits_0_soon_after_the_last_
     assert_eq!(statuses.last(), Some(&(tonic_health::pb::health_check_response::ServingStatus::NotServing as i32)), "{statuses:?}");
     let e = idle_stream.message().await.expect_err("the idle stream ended without a status");
     assert_eq!(e.code(), tonic::Code::Unavailable, "{e}");
+}
+
+/// An HTTP/2 connection with nothing in flight is closed (GOAWAY) at the idle timeout.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_idle_http2_connection_is_closed_at_the_idle_timeout() {
+    let mut cfg = common::server_config(maps_dir());
+    cfg.conn.idle_timeout = Duration::from_secs(1);
+    let srv = start_with(cfg).await;
+    let tcp = TcpStream::connect(srv.grpc_addr).await.unwrap();
+    let (_send, conn) = h2::client::handshake(tcp).await.unwrap();
+    let t = Instant::now();
+    let ended = tokio::time::timeout(Duration::from_secs(10), conn).await.expect("the idle HTTP/2 connection was never closed");
+    eprintln!("idle HTTP/2 connection closed after {:?}: {ended:?}", t.elapsed());
+    assert!(t.elapsed() >= Duration::from_secs(1) && t.elapsed() < Duration::from_secs(2), "closed after {:?}", t.elapsed());
+    srv.shutdown().await;
+}
+
+/// During the shutdown delay the server still accepts and answers, and /readyz says draining
+/// (503), so that a load balancer sees the drain; then the listeners close.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn readyz_shows_draining_during_the_shutdown_delay() {
+    let mut cfg = common::server_config(maps_dir());
+    cfg.shutdown_delay = Duration::from_millis(1500);
+    let srv = std::sync::Arc::new(start_with(cfg).await);
+    let http = reqwest::Client::new();
+    let url = format!("http://{}/readyz", srv.http_addr);
+    assert_eq!(http.get(&url).send().await.unwrap().status(), 200);
+    let s = srv.clone();
+    let t = Instant::now();
+    let begin = tokio::spawn(async move { s.begin_shutdown().await });
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    // A fresh connection during the delay.
+    let r = reqwest::Client::new().get(&url).send().await.expect("a connection during the shutdown delay");
+    assert_eq!(r.status(), 503);
+    let v: serde_json::Value = r.json().await.unwrap();
+    assert_eq!(v["phase"], "draining", "{v}");
+    let c = Client::connect(srv.http_addr, srv.grpc_addr).await.unwrap();
+    let (code, v) = c.multipart(&queries()[0]).await.unwrap();
+    assert_eq!(code, 200, "a localization during the shutdown delay: {v}");
+    begin.await.unwrap();
+    assert!(t.elapsed() >= Duration::from_millis(1500));
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    assert!(TcpStream::connect(srv.http_addr).await.is_err(), "still accepting after the delay");
 }

@@ -657,7 +657,7 @@ async fn a_full_queue_answers_429_with_retry_after_at_once() {
     let mut cfg = common::server_config(maps_dir());
     cfg.limits.max_in_flight = 1;
     // No queue: every request beyond the one running is refused.
-    cfg.limits.max_queue_wait = Duration::ZERO;
+    cfg.limits.max_queue_wait = Some(Duration::ZERO);
     let srv = start_with(cfg).await;
     let c = Arc::new(Client::connect(srv.http_addr, srv.grpc_addr).await.unwrap());
     let q = &queries()[0];
@@ -717,7 +717,7 @@ async fn a_full_queue_answers_429_with_retry_after_at_once() {
 async fn a_burst_waits_in_the_queue_instead_of_429() {
     let mut cfg = common::server_config(maps_dir());
     cfg.limits.max_in_flight = 1;
-    cfg.limits.max_queue_wait = Duration::from_secs(30);
+    cfg.limits.max_queue_wait = Some(Duration::from_secs(30));
     let srv = start_with(cfg).await;
     let c = Arc::new(Client::connect(srv.http_addr, srv.grpc_addr).await.unwrap());
     let q = queries()[0].clone();

@@ -10,8 +10,10 @@
 //! cores, 66–90 % came within 10 ms before the inference threads ran at nice +10, 74–97 % after,
 //! while a `/healthz` probe during the same load had a p95 of 0.5 ms; docs/capacity.md);
 //! nothing else fails (no 4xx/5xx, no timeouts, no connection errors); the process's peak RSS
-//! stays under `PEAK_RSS_BOUND_MIB`; after the load stops, latency is back at its baseline
-//! within 5 s.
+//! stays under `PEAK_RSS_BOUND_MIB`; the accepted p99 at 2× capacity is within twice the
+//! at-capacity p99 (+ `ACCEPTED_P99_SLACK_MS`); every 429 says when to retry; after the load
+//! stops, latency is back at its baseline within 5 s; and a bursty closed loop of one client
+//! more than the workers waits in the queue (< 1 % 429s, goodput ≥ 80 % of capacity).
 
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -37,8 +39,6 @@ const OVERLOAD_S: f64 = 30.0;
 /// as half of them are fast. 95 % is left to `SENSLOC_OVERLOAD_STRICT=1`.
 const FAST_429_FLOOR: f64 = 0.65;
 const RECOVERY_S: f64 = 5.0;
-/// One demo localization, one at a time, in the release build on the 2-core dev machine (ms).
-const REFERENCE_LOCALIZATION_MS: f64 = 100.0;
 /// Scheduling slack on the accepted-p99 rule (a shared 2-core runner stalls now and then).
 const ACCEPTED_P99_SLACK_MS: f64 = 50.0;
 
@@ -114,29 +114,8 @@ async fn twice_capacity_is_shed_with_fast_429s_and_recovers() {
         let m = maps.clone();
         tokio::task::spawn_blocking(move || server::engine::localizer_engine(&m)).await.unwrap().expect("demo map + XFeat")
     };
-    // The production admission limit. The queue's bound is the production default (250 ms,
-    // set for the release build on the 2-core dev machine, where one localization takes about
-    // 100 ms), scaled by how much slower one localization is here (a debug build, a loaded
-    // runner), so that "one request more than the workers waits" means the same everywhere.
-    let q = sensloc::client::load_queries(&maps.join("queries/queries.jsonl")).unwrap();
-    let one_ms = {
-        let (e, q0) = (engine.clone(), q[0].clone());
-        tokio::task::spawn_blocking(move || {
-            let req = sensloc::sensor::validate(&q0.request).unwrap();
-            e.localize(&q0.image, &req).unwrap();
-            let t = Instant::now();
-            for _ in 0..3 {
-                e.localize(&q0.image, &req).unwrap();
-            }
-            t.elapsed().as_secs_f64() * 1e3 / 3.0
-        })
-        .await
-        .unwrap()
-    };
-    let mut cfg = ServerConfig::loopback(&maps);
-    let scale = (one_ms / REFERENCE_LOCALIZATION_MS).max(1.0);
-    cfg.limits.max_queue_wait = cfg.limits.max_queue_wait.mul_f64(scale);
-    eprintln!("one localization {one_ms:.0} ms: queue bound {:?} ({scale:.2} × the default)", cfg.limits.max_queue_wait);
+    // The production admission defaults: CPUs + 1 workers, a queue bounded by two service quanta.
+    let cfg = ServerConfig::loopback(&maps);
     let srv = server::start(cfg, Box::new(move || Ok(engine))).await.expect("server start");
     srv.wait_ready(Duration::from_secs(60)).await.expect("ready");
     let workload = Workload::from_queries_file(&maps.join("queries/queries.jsonl"), None).expect("demo queries");
@@ -183,6 +162,7 @@ async fn twice_capacity_is_shed_with_fast_429s_and_recovers() {
     let mut in_a_row = 0;
     let mut recovered_at = None;
     let client = Arc::new(sensloc::client::Client::connect(srv.http_addr, srv.grpc_addr).await.unwrap());
+    let q = sensloc::client::load_queries(&maps.join("queries/queries.jsonl")).unwrap();
     let mut i = 0;
     while Instant::now() < load_end + Duration::from_secs_f64(RECOVERY_S) {
         let t = Instant::now();

@@ -120,7 +120,13 @@ pub fn refine_by_descriptor(
         let norm = acc.iter().map(|x| x * x).sum::<f32>().sqrt().max(1e-12);
         acc.iter().zip(point).map(|(a, p)| a * p).sum::<f32>() / norm
     };
-    let at = |i: usize, j: usize| (col + (j as f64 - steps as f64) / steps as f64, row + (i as f64 - steps as f64) / steps as f64);
+    // Offsets past the map's edge are clamped onto it: the similarity there is the edge's anyway,
+    // and an unclamped tie would place a border match outside the image.
+    let at = |i: usize, j: usize| {
+        let u = col + (j as f64 - steps as f64) / steps as f64;
+        let v = row + (i as f64 - steps as f64) / steps as f64;
+        (u.clamp(0.0, (cells_w - 1) as f64), v.clamp(0.0, (cells_h - 1) as f64))
+    };
     let mut grid = vec![f32::MIN; n * n];
     let mut best = (0usize, 0usize);
     for i in 0..n {
@@ -141,7 +147,7 @@ pub fn refine_by_descriptor(
     let dx = if bj > 0 && bj + 1 < n { vertex(grid[bi * n + bj - 1], grid[bi * n + bj], grid[bi * n + bj + 1]) } else { 0.0 };
     let dy = if bi > 0 && bi + 1 < n { vertex(grid[(bi - 1) * n + bj], grid[bi * n + bj], grid[(bi + 1) * n + bj]) } else { 0.0 };
     let (u, v) = at(bi, bj);
-    let (u, v) = (u + dx / steps as f64, v + dy / steps as f64);
+    let (u, v) = ((u + dx / steps as f64).clamp(0.0, (cells_w - 1) as f64), (v + dy / steps as f64).clamp(0.0, (cells_h - 1) as f64));
     // Cell coordinate u is the column of cell centres: net x = 8 (u + 0.5).
     [(u + 0.5) * CELL as f64, (v + 0.5) * CELL as f64]
 }
@@ -185,6 +191,20 @@ mod tests {
 
     fn net_px(u: f64, v: f64) -> [f64; 2] {
         [(u + 0.5) * CELL as f64, (v + 0.5) * CELL as f64]
+    }
+
+    #[test]
+    fn border_matches_stay_inside_the_feature_map() {
+        // A point whose descriptor is exactly a border cell's: every offset past the edge ties
+        // with the edge, and the answer must still be a position inside the map.
+        let (cw, ch) = (6, 5);
+        let dense = dense_map(cw, ch, 7);
+        for cell in [0, cw - 1, (ch - 1) * cw, ch * cw - 1, 2 * cw, 3] {
+            let point = dense[cell * D..(cell + 1) * D].to_vec();
+            let [x, y] = refine_by_descriptor(&dense, cw, ch, cell, &point, STEPS);
+            let (lo, hi_x, hi_y) = (0.5 * CELL as f64, (cw as f64 - 0.5) * CELL as f64, (ch as f64 - 0.5) * CELL as f64);
+            assert!((lo..=hi_x).contains(&x) && (lo..=hi_y).contains(&y), "cell {cell}: ({x}, {y}) outside [{lo}, {hi_x}] × [{lo}, {hi_y}]");
+        }
     }
 
     #[test]

@@ -2,12 +2,18 @@
 //!
 //! A request that finds a worker free runs at once. Otherwise it may wait, but only while its
 //! expected wait, `(queued + 1) × service time / workers` (Little's law, with the service time
-//! an exponential average of measured runs), is under the bound: the configured maximum wait,
-//! or what is left of the request's deadline if that is shorter. Past the bound, or past the
-//! hard cap on queued requests that bounds memory, it is refused at once, with the predicted
-//! wait as its `Retry-After`. So a client that sends its next frame while its last one is in
-//! flight waits a few tens of milliseconds instead of getting a 429, and a flood is still
-//! refused within microseconds.
+//! an exponential average of measured runs), is under the bound, or under what is left of the
+//! request's deadline if that is shorter. Past the bound, or past the hard cap on queued
+//! requests that bounds memory, it is refused at once, with the predicted wait as its
+//! `Retry-After`. So a client that sends its next frame while its last one is in flight waits
+//! instead of getting a 429, and a flood is still refused within microseconds.
+//!
+//! The bound is a configured time, or by default `ADAPTIVE_QUANTA` service quanta
+//! (`service time / workers`, the mean time between two completions): it then scales with the
+//! machine. A fixed time cannot serve both ends: 250 ms lets the accepted p99 at 2× capacity
+//! reach service + 250 ms, over twice the at-capacity p99 on a fast machine, and on one three
+//! times slower it is about one quantum, so the closed loop of workers + 1 got 4 % 429s
+//! (docs/capacity.md).
 
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::Arc;
@@ -20,13 +26,17 @@ use tokio::time::Instant;
 pub const INITIAL_SERVICE: Duration = Duration::from_millis(200);
 /// Weight of the newest run in the service-time average (about the last ten runs count).
 const EWMA_WEIGHT: f64 = 0.1;
+/// The default bound in service quanta: a request may wait for about two completions, so the
+/// next one in line is admitted with a margin of 2 over its predicted wait, and an accepted
+/// request at 2× capacity waits about two quanta on top of its own service.
+pub const ADAPTIVE_QUANTA: f64 = 2.0;
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct AdmissionConfig {
     /// Localizations running at once.
     pub workers: usize,
-    /// Longest predicted wait a request is admitted with.
-    pub max_wait: Duration,
+    /// Longest predicted wait a request is admitted with; None: `ADAPTIVE_QUANTA` service quanta.
+    pub max_wait: Option<Duration>,
     /// Most requests waiting at once, whatever the prediction (their bodies are held in memory).
     pub max_queued: usize,
 }
@@ -94,7 +104,17 @@ impl Admission {
 
     /// Expected wait of a request that would be `position`-th in the queue (1 = next).
     pub fn predicted_wait(&self, position: usize) -> Duration {
-        self.service_time().mul_f64(position as f64 / self.cfg.workers.max(1) as f64)
+        self.quantum().mul_f64(position as f64)
+    }
+
+    /// The mean time between two completions when every worker is busy.
+    fn quantum(&self) -> Duration {
+        self.service_time().div_f64(self.cfg.workers.max(1) as f64)
+    }
+
+    /// The longest predicted wait admitted now (before the request's own deadline).
+    pub fn max_wait(&self) -> Duration {
+        self.cfg.max_wait.unwrap_or_else(|| self.quantum().mul_f64(ADAPTIVE_QUANTA))
     }
 
     fn observe(&self, took: Duration) {
@@ -119,7 +139,7 @@ impl Admission {
         let position = self.queued.fetch_add(1, Ordering::AcqRel) + 1;
         let queued = Queued(&self.queued);
         let predicted = self.predicted_wait(position);
-        let bound = self.cfg.max_wait.min(deadline.saturating_duration_since(Instant::now()));
+        let bound = self.max_wait().min(deadline.saturating_duration_since(Instant::now()));
         if predicted > bound || position > self.cfg.max_queued {
             return Err(Refusal::Busy { predicted, bound, queued: position - 1 });
         }
@@ -138,7 +158,30 @@ mod tests {
     use super::*;
 
     fn admission(workers: usize, max_wait_ms: u64, max_queued: usize) -> Arc<Admission> {
-        Admission::new(AdmissionConfig { workers, max_wait: Duration::from_millis(max_wait_ms), max_queued })
+        Admission::new(AdmissionConfig { workers, max_wait: Some(Duration::from_millis(max_wait_ms)), max_queued })
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn the_default_bound_is_two_service_quanta_whatever_the_speed() {
+        for service_ms in [50u64, 200, 1000] {
+            let a = Admission::new(AdmissionConfig { workers: 2, max_wait: None, max_queued: 64 });
+            a.service_us.store(service_ms * 1000, Ordering::Relaxed);
+            let running: Vec<Permit> = vec![a.admit(far()).await.unwrap(), a.admit(far()).await.unwrap()];
+            // Positions 1 and 2 (one and two quanta) are admitted, position 3 is not.
+            let waiting: Vec<_> = (0..2)
+                .map(|_| {
+                    let a = a.clone();
+                    tokio::spawn(async move { a.admit(far()).await.map(|_| ()) })
+                })
+                .collect();
+            tokio::task::yield_now().await;
+            assert_eq!(a.queued(), 2, "service {service_ms} ms");
+            assert!(matches!(a.admit(far()).await, Err(Refusal::Busy { .. })), "service {service_ms} ms");
+            drop(running);
+            for w in waiting {
+                w.await.unwrap().unwrap();
+            }
+        }
     }
 
     fn far() -> Instant {

@@ -45,10 +45,6 @@ pub const DEFAULT_BODY_READ_TIMEOUT_S: f64 = 30.0;
 pub const DEFAULT_MAX_UPLOAD_BYTES: usize = 128 * 1024 * 1024;
 /// A `LocalizeStream` with no frame for this long ends with DEADLINE_EXCEEDED (s).
 pub const DEFAULT_STREAM_IDLE_TIMEOUT_S: f64 = 60.0;
-/// Longest predicted queue wait a request is admitted with (ms): a few service times, so that
-/// a client sending its next frame while the last is in flight waits instead of getting a 429,
-/// while the accepted p99 stays within about twice the at-capacity p99 (docs/capacity.md).
-pub const DEFAULT_MAX_QUEUE_WAIT_MS: u64 = 250;
 /// Default cap on requests waiting at once, whatever the prediction: their bodies are in memory.
 pub fn default_max_queued(max_in_flight: usize) -> usize {
     4 * max_in_flight
@@ -98,7 +94,8 @@ pub struct ServeSettings {
     pub max_in_flight: Option<usize>,
     /// Admit a request to the queue only while its predicted wait (queued × service time /
     /// max_in_flight) is under this, or under its deadline if shorter; else 429 at once with
-    /// Retry-After. 0: no queue [default: 250]
+    /// Retry-After. 0: no queue [default: two service quanta, 2 × service time / max_in_flight,
+    /// measured as the server runs: about 100 ms on 2 quiet cores]
     #[arg(long, env = "SENSLOC_MAX_QUEUE_WAIT_MS")]
     pub max_queue_wait_ms: Option<u64>,
     /// Most requests waiting in the queue at once, whatever the prediction [default: 4 × max_in_flight]
@@ -180,8 +177,8 @@ pub struct Limits {
     pub max_deadline: Duration,
     /// Localizations running at once.
     pub max_in_flight: usize,
-    /// Longest predicted wait a queued request is admitted with.
-    pub max_queue_wait: Duration,
+    /// Longest predicted wait a queued request is admitted with; None: two service quanta.
+    pub max_queue_wait: Option<Duration>,
     /// Most requests waiting at once.
     pub max_queued: usize,
     /// A body must arrive whole within this of its headers.
@@ -201,7 +198,7 @@ impl Default for Limits {
             default_deadline: Duration::from_millis(DEFAULT_DEADLINE_MS),
             max_deadline: Duration::from_millis(DEFAULT_MAX_DEADLINE_MS),
             max_in_flight: default_max_in_flight(),
-            max_queue_wait: Duration::from_millis(DEFAULT_MAX_QUEUE_WAIT_MS),
+            max_queue_wait: None,
             max_queued: default_max_queued(default_max_in_flight()),
             body_read_timeout: Duration::from_secs_f64(DEFAULT_BODY_READ_TIMEOUT_S),
             max_upload_bytes: DEFAULT_MAX_UPLOAD_BYTES,
@@ -334,8 +331,7 @@ impl ServeSettings {
             });
         }
         let max_in_flight = positive("max_in_flight", self.max_in_flight.unwrap_or_else(default_max_in_flight), ">= 1")?;
-        let max_queue_wait_ms = self.max_queue_wait_ms.unwrap_or(DEFAULT_MAX_QUEUE_WAIT_MS);
-        if max_queue_wait_ms > max_ms {
+        if let Some(max_queue_wait_ms) = self.max_queue_wait_ms.filter(|&w| w > max_ms) {
             return Err(ConfigError::Invalid {
                 name: "max_queue_wait_ms",
                 problem: format!("{max_queue_wait_ms} exceeds max_deadline_ms {max_ms}"),
@@ -416,7 +412,7 @@ impl ServeSettings {
                 default_deadline: Duration::from_millis(default_ms),
                 max_deadline: Duration::from_millis(max_ms),
                 max_in_flight,
-                max_queue_wait: Duration::from_millis(max_queue_wait_ms),
+                max_queue_wait: self.max_queue_wait_ms.map(Duration::from_millis),
                 max_queued,
                 body_read_timeout,
                 max_upload_bytes,

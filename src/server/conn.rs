@@ -102,8 +102,8 @@ impl http_body::Body for Counted {
 }
 
 const CLOSING_TICK: Duration = Duration::from_millis(20);
-/// How long a closing connection may stay after its last response ended, for the response's
-/// last bytes to leave hyper's buffers.
+/// How long a closing connection may stay after its GOAWAY and after its last response ended,
+/// for those bytes to leave hyper's buffers.
 const CLOSE_GRACE: Duration = Duration::from_millis(250);
 
 fn builder(limits: &ConnLimits) -> hyper_util::server::conn::auto::Builder<TokioExecutor> {
@@ -162,7 +162,9 @@ async fn connection<I>(
     let conn = builder.serve_connection_with_upgrades(TokioIo::new(io), service);
     tokio::pin!(conn);
     let tick = (limits.idle_timeout / 4).clamp(Duration::from_millis(10), Duration::from_secs(1));
-    let mut closing = false;
+    // When graceful_shutdown was called: the GOAWAY or the last response gets CLOSE_GRACE to
+    // leave before the connection is dropped.
+    let mut closing: Option<Instant> = None;
     loop {
         tokio::select! {
             r = conn.as_mut() => {
@@ -171,21 +173,21 @@ async fn connection<I>(
                 }
                 return;
             }
-            _ = stop.wait_for(|s| *s), if !closing => {
-                closing = true;
+            _ = stop.wait_for(|s| *s), if closing.is_none() => {
+                closing = Some(Instant::now());
                 conn.as_mut().graceful_shutdown();
             }
             // Draining: look often, so that the process exits soon after the last answer.
-            _ = tokio::time::sleep(if closing { CLOSING_TICK } else { tick }) => {}
+            _ = tokio::time::sleep(if closing.is_some() { CLOSING_TICK } else { tick }) => {}
         }
         match activity.idle_for() {
             // Closing: a connection with nothing in flight has nothing left to finish once its
             // last bytes are out. Hyper usually ends it itself first (HTTP/1 after the response,
             // HTTP/2 after the GOAWAY); the grace is for what it keeps open (a half-sent request).
-            Some(idle) if closing && idle >= CLOSE_GRACE => return,
-            Some(idle) if !closing && idle >= limits.idle_timeout => {
+            Some(idle) if closing.is_some_and(|t| t.elapsed() >= CLOSE_GRACE) && idle >= CLOSE_GRACE => return,
+            Some(idle) if closing.is_none() && idle >= limits.idle_timeout => {
                 tracing::debug!(%peer, idle_s = idle.as_secs_f64(), "closing an idle connection");
-                closing = true;
+                closing = Some(Instant::now());
                 conn.as_mut().graceful_shutdown();
             }
             _ => {}
