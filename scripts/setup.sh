@@ -5,6 +5,8 @@
 #   bash scripts/setup.sh --dev    # + tools for tests, model export and peer benchmarks
 #   bash scripts/setup.sh --conformance  # + pinned client tools for scripts/conformance.sh
 #                                  #   (schemathesis, openapi-spec-validator, grpcio-tools)
+#   bash scripts/setup.sh --mapping  # + COLMAP 3.8 (Debian's `colmap` package, CPU) for
+#                                  #   `sensloc map build --triangulate xfeat` and its tests
 #   bash scripts/setup.sh --gpu    # + onnxruntime-gpu (CUDA 12 / cuDNN 9) in .venv-gpu, its libraries
 #                                  #   in third_party/onnxruntime-gpu/ (use with `--features cuda` and
 #                                  #   ORT_DYLIB_PATH=third_party/onnxruntime-gpu/libonnxruntime.so)
@@ -26,6 +28,16 @@ if [ "${1:-}" = "--gpu" ]; then
   cp -f "$gdir"/libonnxruntime.so* "$gdir"/libonnxruntime_providers_*.so third_party/onnxruntime-gpu/
   for f in third_party/onnxruntime-gpu/libonnxruntime.so.*; do [ -e "$f" ] && cp -f "$f" third_party/onnxruntime-gpu/libonnxruntime.so; break; done
   echo "onnxruntime-gpu ${ORT_VERSION}: export ORT_DYLIB_PATH=$PWD/third_party/onnxruntime-gpu/libonnxruntime.so"
+fi
+if [ "${1:-}" = "--mapping" ]; then
+  # COLMAP is the triangulation engine of `map build --triangulate xfeat` (a real external
+  # program, run as `colmap point_triangulator`). Debian bookworm ships 3.8 (CPU build).
+  if ! command -v colmap >/dev/null 2>&1; then
+    sudo=""; [ "$(id -u)" -ne 0 ] && sudo="sudo"
+    $sudo apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq --no-install-recommends colmap >/dev/null
+  fi
+  colmap help | head -n 1
 fi
 if [ "${1:-}" = "--dev" ]; then
   dev=("onnx==1.20.1" "pillow==12.0.0")

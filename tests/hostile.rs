@@ -195,10 +195,7 @@ async fn an_idle_stream_ends_at_its_grpc_timeout_and_at_the_idle_timeout() {
 }
 
 fn copy_bundle(to: &Path) {
-    std::fs::create_dir_all(to).unwrap();
-    for f in ["manifest.json", "images.json", "images.safetensors", "points.safetensors", "global.safetensors"] {
-        std::fs::copy(maps_dir().join(f), to.join(f)).unwrap();
-    }
+    sensloc::map::bundle::copy_bundle(&maps_dir(), to).unwrap();
 }
 
 /// Writing over a served bundle's arrays in place, then truncating one, changes no answer and

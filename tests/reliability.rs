@@ -31,10 +31,8 @@ fn queries() -> &'static [DemoQuery] {
 
 /// The bundle's files (not the demo queries or the plot) copied to `to`.
 fn copy_bundle(to: &Path) {
-    std::fs::create_dir_all(to).unwrap();
-    for f in ["manifest.json", "images.json", "images.safetensors", "points.safetensors", "global.safetensors", "LICENSE"] {
-        std::fs::copy(demo_bundle().join(f), to.join(f)).unwrap();
-    }
+    sensloc::map::bundle::copy_bundle(&demo_bundle(), to).unwrap();
+    std::fs::copy(demo_bundle().join("LICENSE"), to.join("LICENSE")).unwrap();
 }
 
 fn edit_manifest(dir: &Path, edit: impl FnOnce(&mut serde_json::Value)) {

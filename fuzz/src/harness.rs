@@ -232,14 +232,15 @@ pub fn colmap(data: &[u8]) {
     }
 }
 
-/// (f) A map bundle in memory: manifest.json, images.json, images/points/global.safetensors
-/// (in that order, split at [`PART_SEPARATOR`]), through every check of `Map::load`. The first
+/// (f) A map bundle in memory: manifest.json, images.json, images/points/global.safetensors and
+/// optionally keypoints.safetensors (in that order, split at [`PART_SEPARATOR`]), through every check of `Map::load`. The first
 /// byte's low bit turns on the checksum verification (off by default so the fuzzer gets past
 /// it; mutated files almost never keep their sha256).
 pub fn bundle(data: &[u8]) {
     let Some((&flags, rest)) = data.split_first() else { return };
-    let parts = split_parts(rest, 5);
+    let parts = split_parts(rest, 6);
     let opts = bundle::LoadOptions { verify_checksums: flags & 1 == 1 };
     let _ = bundle::parse_manifest(Path::new("manifest.json"), parts[0]);
-    let _ = bundle::check_bundle_bytes(parts[0], parts[1], parts[2], parts[3], parts[4], &opts);
+    let keypoints = parts.get(5).copied().filter(|k| !k.is_empty());
+    let _ = bundle::check_bundle_bytes(parts[0], parts[1], parts[2], parts[3], parts[4], keypoints, &opts);
 }

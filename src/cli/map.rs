@@ -5,7 +5,7 @@ use std::time::Instant;
 
 use anyhow::{bail, Context};
 
-use crate::map::build::{build_map, BuildConfig, Georef};
+use crate::map::build::{build_map, BuildConfig, Georef, Triangulate};
 use crate::map::bundle::{LoadOptions, Map};
 use crate::map::{georef, inspect, plot, synth};
 
@@ -20,7 +20,8 @@ pub enum MapCommand {
         #[arg(long)]
         skip_verify: bool,
     },
-    /// Draw a top-down PNG: points, camera centres, viewing directions, scale bar.
+    /// Draw a top-down PNG: points, camera centres, viewing directions, scale bar; or, with
+    /// --image, one reference with its keypoints (green: triangulated, red: not).
     Plot {
         dir: PathBuf,
         #[arg(long)]
@@ -30,6 +31,12 @@ pub enum MapCommand {
         size: u32,
         #[arg(long)]
         skip_verify: bool,
+        /// A reference image name (e.g. 12.jpg): draw its keypoints over the photo instead.
+        #[arg(long, requires = "images")]
+        image: Option<String>,
+        /// Folder of the reference photos (with --image).
+        #[arg(long)]
+        images: Option<PathBuf>,
     },
     /// Write held-out evaluation queries (queries.jsonl + images) from a COLMAP model.
     Queries(QueriesArgs),
@@ -97,6 +104,32 @@ pub struct BuildArgs {
     pub model: Option<PathBuf>,
     #[arg(long)]
     pub no_progress: bool,
+    /// Where the 3D points come from: `xfeat` re-triangulates XFeat keypoints with COLMAP from
+    /// the model's poses (needs `bash scripts/setup.sh --mapping`); `colmap` keeps the model's points.
+    #[arg(long, value_enum, default_value_t = TriangulateArg::Colmap)]
+    pub triangulate: TriangulateArg,
+    /// XFeat keypoints per reference, highest score first (`--triangulate xfeat`).
+    #[arg(long, default_value_t = 4096)]
+    pub max_keypoints: usize,
+    /// Network long side of keypoint detection; 0 = the full image up to 1600 px. Descriptors
+    /// are stored at --long-side (the query scale) either way.
+    #[arg(long, default_value_t = 0)]
+    pub keypoint_long_side: u32,
+    /// Covisible pairs per reference (`--triangulate xfeat`).
+    #[arg(long, default_value_t = 10)]
+    pub pairs_per_image: usize,
+    /// COLMAP drops triangulated observations reprojecting further than this, px (`--triangulate xfeat`).
+    #[arg(long, default_value_t = crate::map::build::DEFAULT_MAX_REPROJ_ERROR_PX)]
+    pub max_reproj_error: f64,
+    /// Largest distance between the centres of a pair, metres (`--triangulate xfeat`).
+    #[arg(long, default_value_t = 40.0)]
+    pub pair_max_distance: f64,
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+pub enum TriangulateArg {
+    Colmap,
+    Xfeat,
 }
 
 #[derive(clap::Args)]
@@ -155,9 +188,18 @@ pub fn run(cmd: MapCommand) -> anyhow::Result<()> {
             print!("{}", inspect::summary(&map));
             Ok(())
         }
-        MapCommand::Plot { dir, out, size, skip_verify } => {
+        MapCommand::Plot { dir, out, size, skip_verify, image, images } => {
             let map = Map::load(&dir, &LoadOptions { verify_checksums: !skip_verify })?;
-            let img = plot::render(&map, size);
+            let img = match (&image, &images) {
+                (Some(name), Some(folder)) => {
+                    let i = map.images().iter().position(|im| &im.name == name).with_context(|| format!("{name} is not a reference of {}", dir.display()))?;
+                    let path = folder.join(name);
+                    let bytes = std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?;
+                    let photo = crate::features::decode_image(&bytes, &crate::features::ImageLimits::default()).with_context(|| path.display().to_string())?;
+                    plot::render_keypoints(&map, i, &photo.rgb).with_context(|| format!("{} has no keypoints (a version-1 bundle); rebuild it with `sensloc map build`", dir.display()))?
+                }
+                _ => plot::render(&map, size),
+            };
             img.save(&out).with_context(|| format!("writing {}", out.display()))?;
             eprintln!("wrote {} ({}x{})", out.display(), img.width(), img.height());
             Ok(())
@@ -213,18 +255,35 @@ fn run_build(a: BuildArgs) -> anyhow::Result<()> {
     cfg.workers = a.workers;
     cfg.model = a.model;
     cfg.progress = !a.no_progress;
+    cfg.triangulate = match a.triangulate {
+        TriangulateArg::Colmap => Triangulate::Colmap,
+        TriangulateArg::Xfeat => Triangulate::Xfeat,
+    };
+    cfg.keypoints.max_keypoints = a.max_keypoints;
+    cfg.keypoint_long_side = a.keypoint_long_side;
+    cfg.max_reproj_error_px = a.max_reproj_error;
+    cfg.pairs.per_image = a.pairs_per_image;
+    cfg.pairs.max_distance_m = a.pair_max_distance;
     let s = build_map(&cfg)?;
     println!("built map {:?} in {}", cfg.map_id, cfg.out.display());
     println!("  images        {} ({} excluded)", s.num_images, s.num_excluded);
     println!("  points        {} ({} dropped: < 2 observations left)", s.num_points, s.num_points_dropped);
-    println!("  observations  {}", s.num_observations);
+    println!("  observations  {} ({:.2} per point)", s.num_observations, s.num_observations as f64 / s.num_points.max(1) as f64);
+    println!("  keypoints     {} ({} triangulation)", s.num_keypoints, s.triangulate.name());
+    if let Some(t) = &s.triangulation {
+        println!("  pairs         {} ({} verified, {} without overlap), matches {} raw / {} verified", t.pairs, t.pairs_verified, t.pairs_without_overlap, t.raw_matches, t.verified_matches);
+        println!("  triangulation {:.1} s (matching {:.1} s, colmap {:.1} s)", s.triangulation_s, t.match_s, t.colmap_s);
+    }
     println!("  features      {:.1} s, {:.2} img/s (mean inference {:.0} ms)", s.extract_s, s.images_per_second, s.mean_inference_ms);
     println!("  k-means       {:.1} s", s.kmeans_s);
     println!("  self-consistency {:.1} % of observations within one cell", 100.0 * s.self_consistency);
     if let Some(r) = &s.align {
         println!("  GPS alignment {} / {} inliers, rmse {:.2} m, median {:.2} m, max {:.2} m, scale {:.4}", r.num_inliers, r.num_with_gps, r.inlier_rmse_m, r.median_m, r.max_m, r.scale);
     }
-    println!("  total         {:.1} s", s.total_s);
+    println!("  total         {:.1} s ({:.2} s per reference)", s.total_s, s.total_s / s.num_images.max(1) as f64);
+    for w in &s.warnings {
+        println!("  warning: {w}");
+    }
     Ok(())
 }
 

@@ -22,6 +22,7 @@ pub mod dense;
 pub mod error;
 pub mod exif;
 pub mod image_check;
+pub mod keypoints;
 pub mod preprocess;
 pub mod queue;
 pub mod runtime;
@@ -29,6 +30,7 @@ pub mod xfeat;
 
 pub use self::dense::{DenseFeatures, DESC_DIM};
 pub use self::error::{FeatureError, ImageError};
+pub use self::keypoints::{Keypoint, KeypointConfig};
 pub use self::image_check::{check_image, ImageHeader, ALLOWED_IMAGES};
 pub use self::exif::{ExifGps, ExifInfo, FocalSource};
 pub use self::preprocess::{decode_image, preprocess, ImageLimits, NetInput, UprightImage, DEFAULT_LONG_SIDE};

@@ -5,7 +5,11 @@
 //! - `images.json`: COLMAP id and file name of every reference image;
 //! - `images.safetensors`: cameras, poses, centres, principal axes, CSR image → point ids;
 //! - `points.safetensors`: xyz (f32), descriptor (f16 × 64), observation count, colour;
-//! - `global.safetensors`: the VLAD codebook and one global descriptor per image (f16).
+//! - `global.safetensors`: the VLAD codebook and one global descriptor per image (f16);
+//! - `keypoints.safetensors` (version 2): every reference's XFeat keypoints (xy, descriptor,
+//!   score) and the point each observes, from which the point descriptors were averaged.
+//!
+//! Version-1 bundles (no keypoints) still load; [`Map::image_keypoints`] is then `None`.
 //!
 //! Loading memory-maps the safetensors files and validates *everything* before a `Map` exists, so a
 //! bad bundle is refused whole. Per-point arrays stay in the page cache (zero copy); images are
@@ -28,7 +32,7 @@ use crate::pose::camera::{Camera, CameraModel};
 
 pub const FORMAT_NAME: &str = "sensloc-map";
 /// Bumped on any incompatible change; loaders refuse versions newer than theirs.
-pub const FORMAT_VERSION: u32 = 1;
+pub const FORMAT_VERSION: u32 = 2;
 /// Dimension of XFeat descriptors.
 pub const DESCRIPTOR_DIM: usize = 64;
 /// Longest camera parameter vector (OPENCV); shorter models are zero-padded on disk.
@@ -39,6 +43,9 @@ pub const FILE_IMAGES_JSON: &str = "images.json";
 pub const FILE_IMAGES: &str = "images.safetensors";
 pub const FILE_POINTS: &str = "points.safetensors";
 pub const FILE_GLOBAL: &str = "global.safetensors";
+pub const FILE_KEYPOINTS: &str = "keypoints.safetensors";
+/// `keypoint_point` of a keypoint that observes no 3D point.
+pub const NO_POINT: u32 = u32::MAX;
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct Manifest {
@@ -54,6 +61,9 @@ pub struct Manifest {
     pub num_observations: usize,
     pub descriptor_dim: usize,
     pub vlad_clusters: usize,
+    /// Keypoints over all images (version 2; absent when the bundle holds none).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub num_keypoints: Option<usize>,
     /// Axis-aligned x-y box of the reference camera centres, map metres: [min_x, min_y, max_x, max_y].
     pub coverage_xy: [f64; 4],
     pub feature_model_sha256: String,
@@ -133,6 +143,43 @@ pub struct MapContents {
     pub image_global: Vec<f16>,
     pub feature_model_sha256: String,
     pub build: serde_json::Value,
+    /// Per-reference keypoints (version 2); `None` writes a bundle without them.
+    pub keypoints: Option<KeypointArrays>,
+}
+
+/// Every reference's keypoints, CSR by image: those of image i are `offsets[i]..offsets[i+1]`.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct KeypointArrays {
+    pub offsets: Vec<u64>,
+    /// Original-image pixels, COLMAP convention.
+    pub xy: Vec<[f32; 2]>,
+    /// `len × 64`, L2-normalised before rounding.
+    pub descriptors: Vec<f16>,
+    /// Detection score in [0, 1].
+    pub scores: Vec<f32>,
+    /// The 3D point each observes, or [`NO_POINT`].
+    pub points: Vec<u32>,
+}
+
+/// One reference's keypoints in a loaded map.
+#[derive(Debug, Clone, Copy)]
+pub struct ImageKeypoints<'a> {
+    pub xy: &'a [[f32; 2]],
+    pub descriptors: &'a [f16],
+    pub scores: &'a [f32],
+    pub points: &'a [u32],
+}
+
+impl ImageKeypoints<'_> {
+    pub fn len(&self) -> usize {
+        self.xy.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.xy.is_empty()
+    }
+    pub fn descriptor(&self, k: usize) -> &[f16] {
+        &self.descriptors[k * DESCRIPTOR_DIM..(k + 1) * DESCRIPTOR_DIM]
+    }
 }
 
 #[derive(Serialize, Deserialize)]
@@ -210,6 +257,12 @@ impl MapContents {
         if !valid_map_id(&self.map_id) {
             return Err(format!("map id {:?} must match [a-z0-9_-]{{1,64}}", self.map_id));
         }
+        if let Some(k) = &self.keypoints {
+            let len = k.xy.len();
+            if k.offsets.len() != n + 1 || k.descriptors.len() != len * DESCRIPTOR_DIM || k.scores.len() != len || k.points.len() != len {
+                return Err("keypoint arrays disagree in length".into());
+            }
+        }
         Ok(())
     }
 
@@ -275,6 +328,24 @@ impl MapContents {
         files.insert(FILE_GLOBAL.to_string(), sha256_hex(&bytes));
         write_atomic(&path, &bytes)?;
 
+        if let Some(kp) = &self.keypoints {
+            let len = kp.xy.len();
+            let tensors = vec![
+                ("keypoint_offsets", owned(Dtype::U64, vec![n + 1], &kp.offsets)),
+                ("keypoint_xy", owned(Dtype::F32, vec![len, 2], &kp.xy)),
+                ("keypoint_descriptor", owned(Dtype::F16, vec![len, DESCRIPTOR_DIM], &kp.descriptors)),
+                ("keypoint_score", owned(Dtype::F32, vec![len], &kp.scores)),
+                ("keypoint_point", owned(Dtype::U32, vec![len], &kp.points)),
+            ];
+            let path = dir.join(FILE_KEYPOINTS);
+            let bytes = safetensors_bytes(&path, tensors)?;
+            files.insert(FILE_KEYPOINTS.to_string(), sha256_hex(&bytes));
+            write_atomic(&path, &bytes)?;
+        } else {
+            // A stale keypoint file of an earlier build must not be read as this bundle's.
+            let _ = std::fs::remove_file(dir.join(FILE_KEYPOINTS));
+        }
+
         let mut cov = [f64::INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY];
         for i in &self.images {
             cov = [cov[0].min(i.centre.x), cov[1].min(i.centre.y), cov[2].max(i.centre.x), cov[3].max(i.centre.y)];
@@ -294,6 +365,7 @@ impl MapContents {
             num_observations: self.image_point_ids.len(),
             descriptor_dim: DESCRIPTOR_DIM,
             vlad_clusters: k,
+            num_keypoints: self.keypoints.as_ref().map(|k| k.xy.len()),
             coverage_xy: cov,
             feature_model_sha256: self.feature_model_sha256.clone(),
             build: self.build.clone(),
@@ -374,6 +446,7 @@ pub struct Map {
     images_bytes: AlignedBytes,
     points_bytes: AlignedBytes,
     global_bytes: AlignedBytes,
+    keypoints_bytes: Option<AlignedBytes>,
     /// What the load checks derived: cameras, images, array ranges and the spatial index.
     arrays: Checked,
 }
@@ -467,18 +540,38 @@ pub fn parse_manifest(path: &Path, text: &[u8]) -> Result<Manifest> {
     Ok(m)
 }
 
+/// Copies a bundle (its manifest and every file the manifest lists) into `to`, created if needed.
+pub fn copy_bundle(from: &Path, to: &Path) -> Result<()> {
+    let m = read_manifest(from)?;
+    std::fs::create_dir_all(to).map_err(io_err(to))?;
+    for f in m.files.keys().map(String::as_str).chain([FILE_MANIFEST]) {
+        std::fs::copy(from.join(f), to.join(f)).map_err(io_err(&from.join(f)))?;
+    }
+    Ok(())
+}
+
 /// The bundle's files by role; the paths only name them in errors.
 struct BundlePaths {
     names: PathBuf,
     images: PathBuf,
     points: PathBuf,
     global: PathBuf,
+    keypoints: PathBuf,
 }
 
 impl BundlePaths {
     fn in_dir(dir: &Path) -> Self {
-        BundlePaths { names: dir.join(FILE_IMAGES_JSON), images: dir.join(FILE_IMAGES), points: dir.join(FILE_POINTS), global: dir.join(FILE_GLOBAL) }
+        BundlePaths { names: dir.join(FILE_IMAGES_JSON), images: dir.join(FILE_IMAGES), points: dir.join(FILE_POINTS), global: dir.join(FILE_GLOBAL), keypoints: dir.join(FILE_KEYPOINTS) }
     }
+}
+
+/// Byte ranges of the keypoint tensors.
+struct KeypointRanges {
+    offsets: Range<usize>,
+    xy: Range<usize>,
+    desc: Range<usize>,
+    scores: Range<usize>,
+    points: Range<usize>,
 }
 
 /// What the checks derive from the files: owned cameras and images, and byte ranges of the
@@ -494,13 +587,15 @@ struct Checked {
     rgb: Range<usize>,
     centroids: Range<usize>,
     global: Range<usize>,
+    keypoints: Option<KeypointRanges>,
     /// x-y of camera centres → image index.
     spatial: RTree<GeomWithData<[f64; 2], u32>>,
 }
 
 /// Every load check after the manifest: checksums, images.json, and the three safetensors files
 /// against the manifest counts. The safetensors buffers must be 8-byte aligned (an mmap is).
-fn check_arrays(m: &Manifest, paths: &BundlePaths, names_bytes: &[u8], images_bytes: &[u8], points_bytes: &[u8], global_bytes: &[u8], opts: &LoadOptions) -> Result<Checked> {
+#[allow(clippy::too_many_arguments)]
+fn check_arrays(m: &Manifest, paths: &BundlePaths, names_bytes: &[u8], images_bytes: &[u8], points_bytes: &[u8], global_bytes: &[u8], keypoints_bytes: Option<&[u8]>, opts: &LoadOptions) -> Result<Checked> {
     let (c, n, p, o, k) = (m.num_cameras, m.num_images, m.num_points, m.num_observations, m.vlad_clusters);
     let (names_path, ip, pp, gp) = (&paths.names, &paths.images, &paths.points, &paths.global);
     if opts.verify_checksums {
@@ -606,18 +701,73 @@ fn check_arrays(m: &Manifest, paths: &BundlePaths, names_bytes: &[u8], images_by
         return Err(invalid("image_global: non-finite value".into()));
     }
 
+    let keypoints = match (m.num_keypoints, keypoints_bytes) {
+        (None, _) => None,
+        (Some(_), None) => return Err(BundleError::Io { path: paths.keypoints.clone(), source: std::io::Error::new(std::io::ErrorKind::NotFound, "the manifest lists keypoints but the file is missing") }),
+        (Some(len), Some(kb)) => {
+            if opts.verify_checksums {
+                verify(&paths.keypoints, kb, m, FILE_KEYPOINTS)?;
+            }
+            let csr = (cast::<u64>(&b[offsets.clone()]), cast::<u32>(&b[point_ids.clone()]));
+            Some(check_keypoints(&paths.keypoints, kb, len, &images, &cameras, p, csr)?)
+        }
+    };
+
     let spatial = RTree::bulk_load(images.iter().enumerate().map(|(i, im)| GeomWithData::new([im.centre.x, im.centre.y], i as u32)).collect());
-    Ok(Checked { cameras, images, offsets, point_ids, xyz, desc, num_obs, rgb, centroids, global, spatial })
+    Ok(Checked { cameras, images, offsets, point_ids, xyz, desc, num_obs, rgb, centroids, global, keypoints, spatial })
+}
+
+/// keypoints.safetensors: shapes, CSR offsets, positions inside their image, unit descriptors,
+/// scores in [0, 1], and the points they observe exactly the image's own point list.
+fn check_keypoints(path: &Path, kb: &[u8], len: usize, images: &[MapImage], cameras: &[Camera], p: usize, (img_offs, img_ids): (&[u64], &[u32])) -> Result<KeypointRanges> {
+    let n = images.len();
+    let st = parse_st(path, kb)?;
+    let r = KeypointRanges {
+        offsets: tensor_range(path, &st, kb, "keypoint_offsets", Dtype::U64, &[n + 1])?,
+        xy: tensor_range(path, &st, kb, "keypoint_xy", Dtype::F32, &[len, 2])?,
+        desc: tensor_range(path, &st, kb, "keypoint_descriptor", Dtype::F16, &[len, DESCRIPTOR_DIM])?,
+        scores: tensor_range(path, &st, kb, "keypoint_score", Dtype::F32, &[len])?,
+        points: tensor_range(path, &st, kb, "keypoint_point", Dtype::U32, &[len])?,
+    };
+    let offs = cast::<u64>(&kb[r.offsets.clone()]);
+    if offs.first() != Some(&0) || offs.last().copied() != Some(len as u64) || offs.windows(2).any(|w| w[0] > w[1]) {
+        return Err(invalid(format!("keypoint_offsets must rise from 0 to num_keypoints ({len})")));
+    }
+    let (xy, scores, points) = (cast::<[f32; 2]>(&kb[r.xy.clone()]), cast::<f32>(&kb[r.scores.clone()]), cast::<u32>(&kb[r.points.clone()]));
+    if let Some(k) = scores.iter().position(|s| !(0.0..=1.0).contains(s)) {
+        return Err(invalid(format!("keypoint {k}: score {} outside [0, 1]", scores[k])));
+    }
+    check_descriptors(cast::<u16>(&kb[r.desc.clone()]), "keypoint_descriptor")?;
+    for (i, im) in images.iter().enumerate() {
+        let cam = &cameras[im.camera];
+        let rows = offs[i] as usize..offs[i + 1] as usize;
+        let (w, h) = (cam.width as f32, cam.height as f32);
+        if let Some(k) = rows.clone().find(|&k| !(xy[k][0] >= 0.0 && xy[k][0] <= w && xy[k][1] >= 0.0 && xy[k][1] <= h)) {
+            return Err(invalid(format!("keypoint {k} of image {i} ({}): position {:?} outside its {}x{} image", im.name, xy[k], cam.width, cam.height)));
+        }
+        let mut observed: Vec<u32> = points[rows].iter().copied().filter(|&q| q != NO_POINT).collect();
+        if let Some(&q) = observed.iter().find(|&&q| q as usize >= p) {
+            return Err(invalid(format!("image {i} ({}): a keypoint observes point {q} ≥ {p} points", im.name)));
+        }
+        observed.sort_unstable();
+        let mut listed = img_ids[img_offs[i] as usize..img_offs[i + 1] as usize].to_vec();
+        listed.sort_unstable();
+        if observed != listed {
+            return Err(invalid(format!("image {i} ({}): its keypoints observe {} points, its point list has {} (they must be the same)", im.name, observed.len(), listed.len())));
+        }
+    }
+    Ok(r)
 }
 
 /// Runs every check of [`Map::load`] on the five files in memory (manifest.json, images.json,
 /// images/points/global.safetensors) and returns the manifest; for fuzzing and tools that
 /// receive a bundle over the wire. Errors name the files by their bundle names.
-pub fn check_bundle_bytes(manifest: &[u8], images_json: &[u8], images: &[u8], points: &[u8], global: &[u8], opts: &LoadOptions) -> Result<Manifest> {
+pub fn check_bundle_bytes(manifest: &[u8], images_json: &[u8], images: &[u8], points: &[u8], global: &[u8], keypoints: Option<&[u8]>, opts: &LoadOptions) -> Result<Manifest> {
     let m = parse_manifest(Path::new(FILE_MANIFEST), manifest)?;
     // Zero-copy casts need the alignment the loader's buffers have.
     let (ib, pb, gb) = (AlignedBytes::copy_from(images), AlignedBytes::copy_from(points), AlignedBytes::copy_from(global));
-    check_arrays(&m, &BundlePaths::in_dir(Path::new("")), images_json, &ib, &pb, &gb, opts)?;
+    let kb = keypoints.map(AlignedBytes::copy_from);
+    check_arrays(&m, &BundlePaths::in_dir(Path::new("")), images_json, &ib, &pb, &gb, kb.as_deref(), opts)?;
     Ok(m)
 }
 
@@ -628,8 +778,11 @@ impl Map {
         let paths = BundlePaths::in_dir(dir);
         let names_bytes = std::fs::read(&paths.names).map_err(io_err(&paths.names))?;
         let (images_bytes, points_bytes, global_bytes) = (AlignedBytes::read(&paths.images)?, AlignedBytes::read(&paths.points)?, AlignedBytes::read(&paths.global)?);
-        let arrays =
-            check_arrays(&m, &paths, &names_bytes, &images_bytes, &points_bytes, &global_bytes, opts)?;
+        let keypoints_bytes = match m.num_keypoints {
+            Some(_) if paths.keypoints.exists() => Some(AlignedBytes::read(&paths.keypoints)?),
+            _ => None,
+        };
+        let arrays = check_arrays(&m, &paths, &names_bytes, &images_bytes, &points_bytes, &global_bytes, keypoints_bytes.as_deref(), opts)?;
         let frame = EnuFrame::new(m.origin);
         Ok(Map {
             dir: dir.to_path_buf(),
@@ -638,6 +791,7 @@ impl Map {
             images_bytes,
             points_bytes,
             global_bytes,
+            keypoints_bytes,
             arrays,
         })
     }
@@ -739,7 +893,24 @@ impl Map {
     }
     /// Bytes of the arrays held in memory.
     pub fn mapped_bytes(&self) -> usize {
-        self.images_bytes.len() + self.points_bytes.len() + self.global_bytes.len()
+        self.images_bytes.len() + self.points_bytes.len() + self.global_bytes.len() + self.keypoints_bytes.as_ref().map_or(0, |k| k.len())
+    }
+    /// Whether the bundle holds per-reference keypoints (format version 2 built by `map build`).
+    pub fn has_keypoints(&self) -> bool {
+        self.arrays.keypoints.is_some()
+    }
+    /// The keypoints of reference `image`; `None` for a bundle without keypoints.
+    pub fn image_keypoints(&self, image: usize) -> Option<ImageKeypoints<'_>> {
+        let (r, kb) = (self.arrays.keypoints.as_ref()?, self.keypoints_bytes.as_ref()?);
+        let offs = cast::<u64>(&kb[r.offsets.clone()]);
+        let rows = offs[image] as usize..offs[image + 1] as usize;
+        let d = rows.start * DESCRIPTOR_DIM..rows.end * DESCRIPTOR_DIM;
+        Some(ImageKeypoints {
+            xy: &cast::<[f32; 2]>(&kb[r.xy.clone()])[rows.clone()],
+            descriptors: &cast::<f16>(&kb[r.desc.clone()])[d],
+            scores: &cast::<f32>(&kb[r.scores.clone()])[rows.clone()],
+            points: &cast::<u32>(&kb[r.points.clone()])[rows],
+        })
     }
 }
 
@@ -800,7 +971,27 @@ pub(crate) mod tests {
             image_global: global,
             feature_model_sha256: "00".repeat(32),
             build: serde_json::json!({"test": true}),
+            keypoints: Some(tiny_keypoints()),
         }
+    }
+
+    /// Image 0 sees points 0 1 2, image 1 sees 1 3, image 2 sees 0 3; one unobserved keypoint
+    /// in images 0 and 2.
+    fn tiny_keypoints() -> KeypointArrays {
+        let per_image: [&[u32]; 3] = [&[2, 0, NO_POINT, 1], &[1, 3], &[0, NO_POINT, 3]];
+        let mut k = KeypointArrays { offsets: vec![0], ..Default::default() };
+        for pts in per_image {
+            for (j, &q) in pts.iter().enumerate() {
+                k.xy.push([10.0 + 100.0 * j as f32, 20.5]);
+                let mut d = [f16::from_f32(0.0); 64];
+                d[j + 10] = f16::from_f32(1.0);
+                k.descriptors.extend(d);
+                k.scores.push(0.25);
+                k.points.push(q);
+            }
+            k.offsets.push(k.xy.len() as u64);
+        }
+        k
     }
 
     #[test]
@@ -824,6 +1015,10 @@ pub(crate) mod tests {
         assert_eq!(map.point_num_obs(), &[2, 2, 1, 2]);
         assert_eq!(map.global_descriptor(2)[2].to_f32(), 1.0);
         assert_eq!(map.vlad_centroids().len(), 128);
+        assert_eq!(m.num_keypoints, Some(9));
+        let k = map.image_keypoints(2).unwrap();
+        assert_eq!((k.len(), k.points, k.xy[1], k.scores[0]), (3, &[0, NO_POINT, 3][..], [110.0, 20.5], 0.25));
+        assert_eq!(k.descriptor(1)[11].to_f32(), 1.0);
         assert_eq!(map.images_within([0.0, 5.0], 11.0), vec![0, 1]);
         assert_eq!(map.images_within([100.0, 5.0], 11.0), Vec::<usize>::new());
         assert_eq!(*map.manifest(), read_manifest(d.path()).unwrap());
@@ -864,7 +1059,57 @@ pub(crate) mod tests {
         v["something_new"] = "x".into();
         std::fs::write(&p, serde_json::to_vec(&v).unwrap()).unwrap();
         let e = Map::load(d.path(), &LoadOptions::default()).unwrap_err();
-        assert!(matches!(e, BundleError::NewerVersion { found: 2, supported: 1, .. }), "{e}");
+        assert!(matches!(e, BundleError::NewerVersion { found, supported: FORMAT_VERSION, .. } if found == FORMAT_VERSION + 1), "{e}");
+    }
+
+    /// A version-1 bundle (no keypoint file, no `num_keypoints`) still loads, without keypoints.
+    #[test]
+    fn version_1_bundle_loads_without_keypoints() {
+        let mut c = tiny_contents();
+        c.keypoints = None;
+        let d = tempfile::tempdir().unwrap();
+        c.write(d.path()).unwrap();
+        let p = d.path().join(FILE_MANIFEST);
+        let mut v: serde_json::Value = serde_json::from_slice(&std::fs::read(&p).unwrap()).unwrap();
+        assert!(v.get("num_keypoints").is_none());
+        v["format_version"] = 1.into();
+        std::fs::write(&p, serde_json::to_vec(&v).unwrap()).unwrap();
+        assert!(!d.path().join(FILE_KEYPOINTS).exists());
+        let map = Map::load(d.path(), &LoadOptions::default()).unwrap();
+        assert!(!map.has_keypoints() && map.image_keypoints(0).is_none());
+        assert_eq!(map.num_points(), 4);
+    }
+
+    #[test]
+    fn corrupted_keypoints_are_refused() {
+        let e = tamper(|c| c.keypoints.as_mut().unwrap().points[1] = 3);
+        assert!(e.to_string().contains("image 0 (01.jpg): its keypoints observe"), "{e}");
+        let e = tamper(|c| c.keypoints.as_mut().unwrap().points[4] = 7);
+        assert!(e.to_string().contains("observes point 7 ≥ 4 points"), "{e}");
+        let e = tamper(|c| c.keypoints.as_mut().unwrap().xy[5] = [700.0, 1.0]);
+        assert!(e.to_string().contains("outside its 640x480 image"), "{e}");
+        let e = tamper(|c| c.keypoints.as_mut().unwrap().scores[0] = f32::NAN);
+        assert!(e.to_string().contains("score NaN outside [0, 1]"), "{e}");
+        let e = tamper(|c| c.keypoints.as_mut().unwrap().descriptors[70] = f16::from_f32(2.0));
+        assert!(e.to_string().contains("keypoint_descriptor 1"), "{e}");
+        let e = tamper(|c| c.keypoints.as_mut().unwrap().offsets[2] = 1);
+        assert!(e.to_string().contains("keypoint_offsets"), "{e}");
+        // Flipped bytes on disk: the checksum; unverified, the shape/value checks still run.
+        let d = written();
+        let p = d.path().join(FILE_KEYPOINTS);
+        let b = std::fs::read(&p).unwrap();
+        let mut flipped = b.clone();
+        let at = flipped.len() - 20;
+        flipped[at] ^= 0x40;
+        std::fs::write(&p, &flipped).unwrap();
+        let e = Map::load(d.path(), &LoadOptions::default()).unwrap_err();
+        assert!(matches!(e, BundleError::Checksum { .. }) && e.to_string().contains("keypoints.safetensors"), "{e}");
+        std::fs::write(&p, &b[..b.len() / 2]).unwrap();
+        let e = Map::load(d.path(), &LoadOptions { verify_checksums: false }).unwrap_err();
+        assert!(e.to_string().contains("keypoints.safetensors"), "{e}");
+        std::fs::remove_file(&p).unwrap();
+        let e = Map::load(d.path(), &LoadOptions::default()).unwrap_err();
+        assert!(e.to_string().contains("keypoints.safetensors") && e.to_string().contains("missing"), "{e}");
     }
 
     /// Rewrites one tensor file with `f` applied, and updates the checksum so that only the

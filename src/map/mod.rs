@@ -13,6 +13,7 @@ pub mod inspect;
 pub mod plot;
 pub mod queries;
 pub mod synth;
+pub mod triangulate;
 pub mod vlad;
 
 pub use bundle::{LoadOptions, Map, MapImage};

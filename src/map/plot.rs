@@ -1,6 +1,7 @@
 //! `map plot`: a top-down PNG of a map (x east → right, y north → up): points coloured by their
-//! RGB, camera centres with viewing directions, and a metric scale bar. Text uses the built-in 3×5
-//! pixel font of `crate::draw`.
+//! RGB, camera centres with viewing directions, and a metric scale bar; or, with `--image`, one
+//! reference photo with its keypoints, green where triangulated and red where not. Text uses the
+//! built-in 3×5 pixel font of `crate::draw`.
 
 use image::{Rgb, RgbImage};
 
@@ -70,6 +71,38 @@ pub fn render(map: &Map, size: u32) -> RgbImage {
     img
 }
 
+/// Triangulated keypoints (green) and the others (red) drawn over the reference photo.
+pub const TRIANGULATED: Rgb<u8> = Rgb([20, 200, 60]);
+pub const UNTRIANGULATED: Rgb<u8> = Rgb([230, 40, 40]);
+
+/// One reference (`photo`: its upright image at the camera's size) with its keypoints as 5×5
+/// squares, coloured by whether they observe a 3D point; `None` when the map has no keypoints.
+pub fn render_keypoints(map: &Map, image: usize, photo: &RgbImage) -> Option<RgbImage> {
+    let k = map.image_keypoints(image)?;
+    // Dim the photo so the markers stand out.
+    let mut img = RgbImage::from_fn(photo.width(), photo.height(), |x, y| {
+        let p = photo.get_pixel(x, y).0;
+        Rgb([p[0] / 2, p[1] / 2, p[2] / 2])
+    });
+    let cam = map.camera_of(image);
+    let (sx, sy) = (photo.width() as f64 / cam.width as f64, photo.height() as f64 / cam.height as f64);
+    // Untriangulated first, so the triangulated ones are on top.
+    for pass in [false, true] {
+        for (xy, &q) in k.xy.iter().zip(k.points) {
+            if (q != super::bundle::NO_POINT) == pass {
+                let (u, v) = (xy[0] as f64 * sx, xy[1] as f64 * sy);
+                rect(&mut img, u as i64 - 2, v as i64 - 2, 5, 5, if pass { TRIANGULATED } else { UNTRIANGULATED });
+            }
+        }
+    }
+    let tri = k.points.iter().filter(|&&q| q != super::bundle::NO_POINT).count();
+    let label = format!("{} {} KEYPOINTS {} TRIANGULATED", map.images()[image].name.to_uppercase(), k.len(), tri);
+    let y = img.height() as i64 - 30;
+    rect(&mut img, 0, y, crate::draw::text_width(&label, 3) + 16, 30, Rgb([0, 0, 0]));
+    text(&mut img, 8, y + 8, &label, 3, Rgb([255, 255, 255]));
+    Some(img)
+}
+
 #[cfg(test)]
 mod tests {
     #[test]
@@ -82,6 +115,19 @@ mod tests {
         assert!(count([220, 30, 30]) >= 3 * 40, "three camera markers");
         assert!(count([30, 90, 220]) > 0, "viewing directions");
         assert!(count([0, 0, 0]) > 50, "scale bar and north arrow");
+    }
+
+    #[test]
+    fn keypoints_are_coloured_by_triangulation() {
+        let d = tempfile::tempdir().unwrap();
+        crate::map::bundle::tests::tiny_contents().write(d.path()).unwrap();
+        let map = crate::map::bundle::Map::load(d.path(), &Default::default()).unwrap();
+        let photo = image::RgbImage::from_pixel(640, 480, image::Rgb([200, 200, 200]));
+        let img = super::render_keypoints(&map, 0, &photo).unwrap();
+        let count = |c: image::Rgb<u8>| img.pixels().filter(|p| **p == c).count();
+        // Image 0: three triangulated keypoints and one not, 25 pixels each.
+        assert_eq!((count(super::TRIANGULATED), count(super::UNTRIANGULATED)), (75, 25));
+        assert_eq!(img.get_pixel(600, 300).0, [100, 100, 100], "the photo, dimmed");
     }
 
     #[test]

@@ -81,6 +81,8 @@ pub fn generate(cfg: &SynthConfig) -> MapContents {
         image_global,
         feature_model_sha256: "0".repeat(64),
         build: serde_json::json!({"synthetic": true, "seed": cfg.seed, "track_len": track}),
+        // Random points have no images to detect keypoints in.
+        keypoints: None,
     }
 }
 
