@@ -30,6 +30,19 @@ pub fn summary(map: &Map) -> String {
         let (zmin, zmax) = zs.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &z| (a.min(z), b.max(z)));
         let _ = writeln!(s, "point z     {zmin:.1}..{zmax:.1} m");
     }
+    if map.has_keypoints() {
+        let (mut total, mut observing) = (0usize, 0usize);
+        for i in 0..map.num_images() {
+            if let Some(k) = map.image_keypoints(i) {
+                total += k.len();
+                observing += k.points.iter().filter(|&&q| q != super::bundle::NO_POINT).count();
+            }
+        }
+        let how = m.build.get("triangulate").and_then(|v| v.as_str()).unwrap_or("unknown");
+        let _ = writeln!(s, "keypoints   {total} ({observing} observe a point; triangulation {how})");
+    } else {
+        let _ = writeln!(s, "keypoints   none (format v1 or synthetic)");
+    }
     let _ = writeln!(s, "descriptors point 64-d f16, global VLAD k={} ({}-d f16)", m.vlad_clusters, map.global_dim());
     let _ = writeln!(s, "files       {:.2} MiB mapped", map.mapped_bytes() as f64 / (1 << 20) as f64);
     let _ = writeln!(s, "feature net sha256 {}", m.feature_model_sha256);
