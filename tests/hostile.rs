@@ -14,7 +14,7 @@ use tokio::io::{AsyncReadExt as _, AsyncWriteExt as _};
 use tokio::net::TcpStream;
 
 mod common;
-use common::{maps_dir, queries, root, serve_command, start_with, MP};
+use common::{maps_dir, queries, root, start_with, MP};
 
 fn vm_rss_mib() -> f64 {
     let s = std::fs::read_to_string("/proc/self/status").unwrap();
@@ -268,20 +268,7 @@ async fn maps_changed_on_disk_change_no_answer() {
 /// exits 0 within 2 s of the localization's answer.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn sigterm_with_watchers_and_idle_connections_exits_0_soon_after_the_last_answer() {
-    use std::io::BufRead as _;
-    let mut child = serve_command(&root().join("maps/lund"))
-        .args(["--drain-timeout-s", "30"])
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .unwrap();
-    let stdout = child.stdout.take().unwrap();
-    let (tx, rx) = std::sync::mpsc::channel::<String>();
-    std::thread::spawn(move || {
-        for line in std::io::BufReader::new(stdout).lines().map_while(Result::ok) {
-            let _ = tx.send(line);
-        }
-    });
+    let (mut child, rx) = common::spawn_serve(&root().join("maps/lund"), &["--drain-timeout-s", "30"]);
     let wait_line = |prefix: &str| loop {
         let line = rx.recv_timeout(Duration::from_secs(120)).unwrap_or_else(|_| panic!("no {prefix:?} line"));
         if line.starts_with(prefix) {

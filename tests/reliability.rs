@@ -462,26 +462,13 @@ async fn a_panicking_request_is_a_500_and_the_server_keeps_serving() {
 /// version in the answers); a damaged one is refused and the serving set stays.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn sighup_reloads_the_maps_of_the_real_binary() {
-    use std::io::{BufRead, BufReader};
     let tmp = tempfile::tempdir().unwrap();
     let maps = tmp.path().join("maps");
     copy_bundle(&maps.join("lund"));
     let v2 = tmp.path().join("v2");
     copy_bundle(&v2);
     edit_manifest(&v2, |m| m["build"]["tool"] = "sensloc 0.1.0 (rebuilt)".into());
-    let mut child = serve_command(&maps)
-        .args(["--drain-timeout-s", "10"])
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .unwrap();
-    let stdout = child.stdout.take().unwrap();
-    let (tx, rx) = std::sync::mpsc::channel::<String>();
-    std::thread::spawn(move || {
-        for line in BufReader::new(stdout).lines().map_while(Result::ok) {
-            let _ = tx.send(line);
-        }
-    });
+    let (mut child, rx) = common::spawn_serve(&maps, &["--drain-timeout-s", "10"]);
     let wait_line = |prefix: &str| -> String {
         loop {
             let line = rx.recv_timeout(Duration::from_secs(120)).unwrap_or_else(|_| panic!("no {prefix:?} line"));

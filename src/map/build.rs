@@ -671,8 +671,10 @@ fn extract_one(cfg: &BuildConfig, queue: &FeatureQueue, index: usize, name: &str
             };
             let matching = kps.iter().map(|k| k.descriptor).collect();
             // Stored descriptors at the query's scale: XFeat's are not scale-invariant.
-            for k in &mut kps {
-                k.descriptor = f.sample_descriptor(k.xy);
+            if side != cfg.long_side {
+                for k in &mut kps {
+                    k.descriptor = f.sample_descriptor(k.xy);
+                }
             }
             (kps, matching)
         }

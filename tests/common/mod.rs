@@ -58,3 +58,19 @@ pub fn serve_command(maps: &std::path::Path) -> std::process::Command {
     c.args(["serve", "--maps"]).arg(maps).args(["--http-addr", "127.0.0.1:0", "--grpc-addr", "127.0.0.1:0"]).current_dir(root());
     c
 }
+
+/// `sensloc serve` with `extra` arguments as a child process, its stdout lines on a channel
+/// (stderr discarded).
+#[allow(dead_code)]
+pub fn spawn_serve(maps: &std::path::Path, extra: &[&str]) -> (std::process::Child, std::sync::mpsc::Receiver<String>) {
+    use std::io::BufRead as _;
+    let mut child = serve_command(maps).args(extra).stdout(std::process::Stdio::piped()).stderr(std::process::Stdio::null()).spawn().unwrap();
+    let stdout = child.stdout.take().unwrap();
+    let (tx, rx) = std::sync::mpsc::channel::<String>();
+    std::thread::spawn(move || {
+        for line in std::io::BufReader::new(stdout).lines().map_while(Result::ok) {
+            let _ = tx.send(line);
+        }
+    });
+    (child, rx)
+}

@@ -106,9 +106,8 @@ fn view<'a>(r: &Reference<'a>) -> matches::View<'a> {
 pub fn triangulate(rec: &Reconstruction, refs: &[Reference], cfg: &TriangulationConfig) -> Result<(Vec<TriPoint>, TriangulationStats), TriangulationError> {
     let colmap = engine::Colmap::find()?;
     let mut stats = TriangulationStats::default();
-    let images: Vec<MapImage> = refs.iter().map(|r| r.image.clone()).collect();
-    let global: Vec<Vec<f32>> = refs.iter().map(|r| r.global.to_vec()).collect();
-    let pairs = pairs::select(&images, &global, &cfg.pairs);
+    let views: Vec<(&MapImage, &[f32])> = refs.iter().map(|r| (r.image, r.global)).collect();
+    let pairs = pairs::select(&views, &cfg.pairs);
     stats.pairs = pairs.len();
 
     let t = Instant::now();

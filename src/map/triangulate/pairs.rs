@@ -24,17 +24,17 @@ impl Default for PairConfig {
     }
 }
 
-/// Unordered pairs (i < j) of image indices, sorted. `global[i]` is image i's unit global
-/// descriptor (any length, all equal).
-pub fn select(images: &[MapImage], global: &[Vec<f32>], cfg: &PairConfig) -> Vec<(usize, usize)> {
+/// Unordered pairs (i < j) of image indices, sorted. Each reference is its image and its unit
+/// global descriptor (any length, all equal).
+pub fn select(refs: &[(&MapImage, &[f32])], cfg: &PairConfig) -> Vec<(usize, usize)> {
     let cos_max = cfg.max_axis_angle_deg.to_radians().cos();
     let mut pairs = BTreeSet::new();
-    for (i, a) in images.iter().enumerate() {
-        let mut cand: Vec<(f32, usize)> = images
+    for (i, &(a, ga)) in refs.iter().enumerate() {
+        let mut cand: Vec<(f32, usize)> = refs
             .iter()
             .enumerate()
-            .filter(|&(j, b)| j != i && (a.centre - b.centre).norm() <= cfg.max_distance_m && a.axis.dot(&b.axis) >= cos_max)
-            .map(|(j, _)| (global[i].iter().zip(&global[j]).map(|(x, y)| x * y).sum::<f32>(), j))
+            .filter(|&(j, &(b, _))| j != i && (a.centre - b.centre).norm() <= cfg.max_distance_m && a.axis.dot(&b.axis) >= cos_max)
+            .map(|(j, &(_, gb))| (ga.iter().zip(gb).map(|(x, y)| x * y).sum::<f32>(), j))
             .collect();
         cand.sort_by(|x, y| y.0.total_cmp(&x.0).then(x.1.cmp(&y.1)));
         pairs.extend(cand.into_iter().take(cfg.per_image).map(|(_, j)| (i.min(j), i.max(j))));
@@ -62,11 +62,12 @@ mod tests {
         let imgs = vec![image(0.0, 0.0), image(5.0, 0.0), image(10.0, 0.0), image(100.0, 0.0), image(2.0, std::f64::consts::PI)];
         let g = vec![vec![1.0, 0.0], vec![0.6, 0.8], vec![0.9, 0.436], vec![1.0, 0.0], vec![1.0, 0.0]];
         let cfg = PairConfig { per_image: 1, ..Default::default() };
-        let p = select(&imgs, &g, &cfg);
+        let refs: Vec<(&MapImage, &[f32])> = imgs.iter().zip(&g).map(|(i, g)| (i, g.as_slice())).collect();
+        let p = select(&refs, &cfg);
         // 0's best candidate is 2 (more similar than 1); 3 is too far, 4 faces the other way.
         assert!(p.contains(&(0, 2)) && !p.contains(&(0, 1)), "{p:?}");
         assert!(!p.iter().any(|&(i, j)| i == 3 || j == 3 || i == 4 || j == 4), "{p:?}");
-        let all = select(&imgs, &g, &PairConfig::default());
+        let all = select(&refs, &PairConfig::default());
         assert_eq!(all, vec![(0, 1), (0, 2), (1, 2)]);
     }
 }
