@@ -43,6 +43,12 @@ fn outcome(cond: &str, status: &str, t: Option<f64>, r: Option<f64>, has_gt: boo
         num_inliers: 40,
         timing_ms: BTreeMap::from([("total".to_string(), 100.0)]),
         has_gt,
+        matcher: Some("direct".into()),
+        candidate_t_err_m: t,
+        candidate_r_err_deg: r,
+        candidate_h_err_m: t,
+        accuracy: None,
+        num_matches: 100,
     }
 }
 

@@ -211,7 +211,7 @@ async fn maps_changed_on_disk_change_no_answer() {
     cfg.admin_keys = ApiKeys::parse(&format!("ops {ADMIN_KEY}")).unwrap();
     let engine = {
         let d = dir.path().to_path_buf();
-        tokio::task::spawn_blocking(move || sensloc::server::engine::localizer_engine(&d)).await.unwrap().unwrap()
+        tokio::task::spawn_blocking(move || sensloc::server::engine::localizer_engine(&d, Default::default())).await.unwrap().unwrap()
     };
     let srv = sensloc::server::start(cfg, Box::new(move || Ok(engine))).await.unwrap();
     srv.wait_ready(Duration::from_secs(60)).await.unwrap();

@@ -65,7 +65,7 @@ async fn start_over(cfg: ServerConfig, wrap_faults: bool) -> (RunningServer, Opt
     let switch: Arc<Mutex<Option<common::faults::FaultSwitch>>> = Arc::default();
     let s = switch.clone();
     let loader: server::Loader = Box::new(move || {
-        let e = server::engine::localizer_engine(&dir)?;
+        let e = server::engine::localizer_engine(&dir, Default::default())?;
         if !wrap_faults {
             return Ok(e);
         }
@@ -153,7 +153,7 @@ async fn no_good_bundle_fails_start_up() {
     copy_bundle(&maps.join("lund"));
     flip_byte(&maps.join("lund/images.safetensors"));
     let dir = maps.clone();
-    let srv = server::start(common::server_config(&maps), Box::new(move || server::engine::localizer_engine(&dir)))
+    let srv = server::start(common::server_config(&maps), Box::new(move || server::engine::localizer_engine(&dir, Default::default())))
         .await
         .unwrap();
     let e = srv.wait_ready(Duration::from_secs(30)).await.unwrap_err().to_string();

@@ -29,7 +29,7 @@ pub struct EvalArgs {
     /// Run the standard ablation grid and print one combined table.
     #[arg(long)]
     pub ablate: bool,
-    /// Query degradations, each a run of its own: none, dark (e.g. `none,dark` for both).
+    /// Query degradations, each a run of its own: none, dark, night (e.g. `none,dark,night`).
     #[arg(long, value_delimiter = ',')]
     pub degrade: Vec<Degradation>,
     /// Seed of the degradation noise.
@@ -51,6 +51,18 @@ pub struct EvalArgs {
     /// Measure the harness against a bare loop of localizer calls, this many times each.
     #[arg(long)]
     pub overhead: Option<usize>,
+    /// JSON file of pipeline settings (the `LocalizerConfig` keys, e.g.
+    /// `{"lighterglue": {"query_keypoints": 1024}}`); keys left out keep their defaults.
+    #[arg(long)]
+    pub pipeline: Option<PathBuf>,
+}
+
+/// The calibrated defaults, with a `--pipeline` file's keys over them.
+pub fn pipeline_config(path: Option<&std::path::Path>) -> anyhow::Result<LocalizerConfig> {
+    let Some(p) = path else { return Ok(LocalizerConfig::default()) };
+    let text = std::fs::read_to_string(p).map_err(|e| anyhow::anyhow!("reading {}: {e}", p.display()))?;
+    let mut de = serde_json::Deserializer::from_str(&text);
+    serde_path_to_error::deserialize(&mut de).map_err(|e| anyhow::anyhow!("{}: not pipeline settings: {e}", p.display()))
 }
 
 pub fn run(a: EvalArgs) -> anyhow::Result<()> {
@@ -71,7 +83,7 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
     let report = match &a.from {
         Some(p) => EvalReport::read(p)?,
         None => {
-            let loc = Localizer::from_maps_dir(&a.input.map, LocalizerConfig::default())?;
+            let loc = Localizer::from_maps_dir(&a.input.map, pipeline_config(a.pipeline.as_deref())?)?;
             loc.warm_up()?;
             if a.ablate {
                 let rows = ablate::run_grid(&loc, &queries, &o)?;
@@ -98,6 +110,7 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
         }
     };
     println!("{}", report::condition_tables(&report));
+    println!("{}", report::risk_tables(&report));
     if let Some(p) = &a.json {
         std::fs::write(p, serde_json::to_string_pretty(&report)?).map_err(|e| anyhow::anyhow!("writing {}: {e}", p.display()))?;
         eprintln!("wrote {}", p.display());

@@ -8,7 +8,7 @@ use anyhow::Context;
 use crate::eval::ablate::{Ablation, RetrievalMode};
 use crate::eval::demo::run_queries;
 use crate::eval::read_queries;
-use crate::localizer::{Localizer, LocalizerConfig, Status};
+use crate::localizer::{Localizer, LocalizerConfig, Matcher, Status};
 use crate::pose::PoseMode;
 use crate::sensor::{RequestMetadata, DEFAULT_MAX_METADATA_BYTES};
 
@@ -49,6 +49,12 @@ pub struct AblationArgs {
     /// Retrieval gate: none, axis, gps, axis+gps (default) or gt (ground-truth covisibility).
     #[arg(long)]
     pub retrieval: Option<RetrievalMode>,
+    /// 2D-3D matcher: direct, lighterglue or auto (default: the request's, else the server's).
+    #[arg(long)]
+    pub matcher: Option<Matcher>,
+    /// Query long side in pixels for the feature network (default: the request's, else 800).
+    #[arg(long)]
+    pub long_side: Option<u32>,
 }
 
 impl AblationArgs {
@@ -60,6 +66,8 @@ impl AblationArgs {
             topk: self.topk,
             threshold_px: self.threshold_px,
             retrieval: self.retrieval,
+            matcher: self.matcher,
+            long_side: self.long_side,
         }
     }
 }

@@ -27,8 +27,8 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
 
 /// The production loader: every bundle below the maps directory.
 pub fn localizer_loader(cfg: &ServerConfig) -> Loader {
-    let dir = cfg.maps_dir.clone();
-    Box::new(move || server::engine::localizer_engine(&dir))
+    let (dir, localizer) = (cfg.maps_dir.clone(), cfg.localizer.clone());
+    Box::new(move || server::engine::localizer_engine(&dir, localizer.clone()))
 }
 
 async fn serve(cfg: ServerConfig) -> anyhow::Result<()> {

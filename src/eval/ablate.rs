@@ -4,7 +4,7 @@
 
 use std::path::Path;
 
-use crate::localizer::{Gate, LocalizeError, LocalizeResult, Localizer, Observation, Observed, QueryOptions};
+use crate::localizer::{Gate, LocalizeError, LocalizeResult, Localizer, Matcher, Observation, Observed, QueryOptions};
 use crate::map::Map;
 use crate::pose::{self, CamFromWorld, PoseMode};
 use crate::sensor::RequestMetadata;
@@ -57,6 +57,8 @@ pub struct Ablation {
     /// RANSAC inlier threshold, px at a 1024-pixel long side.
     pub threshold_px: Option<f64>,
     pub retrieval: Option<RetrievalMode>,
+    pub matcher: Option<Matcher>,
+    pub long_side: Option<u32>,
 }
 
 impl Ablation {
@@ -80,6 +82,8 @@ impl Ablation {
                 Some(RetrievalMode::Gt) | None => Gate::default(),
             },
             references: None,
+            matcher: self.matcher,
+            long_side: self.long_side,
         }
     }
 

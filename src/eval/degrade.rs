@@ -8,6 +8,9 @@
 //!    value v, drawn from a PCG stream seeded with `seed` and the query id (reproducible).
 //!
 //! The result is re-encoded as PNG (lossless, no EXIF: the request must carry the camera).
+//!
+//! `--degrade night` is the much harder model of [`super::night`] (light pools, lit windows,
+//! 6.5 stops under-exposure, motion blur, strong noise, JPEG 70).
 
 use image::{ImageEncoder, RgbImage};
 use rand::{Rng, SeedableRng};
@@ -19,6 +22,8 @@ pub enum Degradation {
     None,
     #[serde(rename = "dark")]
     Dark,
+    #[serde(rename = "night")]
+    Night,
 }
 
 impl Degradation {
@@ -26,6 +31,7 @@ impl Degradation {
         match self {
             Degradation::None => "none",
             Degradation::Dark => "dark",
+            Degradation::Night => "night",
         }
     }
 
@@ -33,7 +39,7 @@ impl Degradation {
     pub fn label(self, condition: &str) -> String {
         match self {
             Degradation::None => condition.to_string(),
-            Degradation::Dark => format!("{condition}-dark"),
+            Degradation::Dark | Degradation::Night => format!("{condition}-{}", self.name()),
         }
     }
 }
@@ -44,7 +50,8 @@ impl std::str::FromStr for Degradation {
         match s {
             "none" => Ok(Self::None),
             "dark" => Ok(Self::Dark),
-            other => Err(format!("unknown degradation '{other}'; allowed: none, dark")),
+            "night" => Ok(Self::Night),
+            other => Err(format!("unknown degradation '{other}'; allowed: none, dark, night")),
         }
     }
 }
@@ -55,7 +62,7 @@ pub const BLUR_SIGMA_PX: f32 = 1.5;
 pub const READ_NOISE: f32 = 3.0;
 pub const SHOT_NOISE: f32 = 0.8;
 
-fn to_linear(v: f32) -> f32 {
+pub(super) fn to_linear(v: f32) -> f32 {
     if v <= 0.04045 {
         v / 12.92
     } else {
@@ -63,7 +70,7 @@ fn to_linear(v: f32) -> f32 {
     }
 }
 
-fn to_srgb(v: f32) -> f32 {
+pub(super) fn to_srgb(v: f32) -> f32 {
     if v <= 0.003_130_8 {
         v * 12.92
     } else {
@@ -72,7 +79,7 @@ fn to_srgb(v: f32) -> f32 {
 }
 
 /// 64-bit FNV-1a, so that each query gets its own noise stream.
-fn fnv1a(s: &str) -> u64 {
+pub(super) fn fnv1a(s: &str) -> u64 {
     s.bytes().fold(0xcbf2_9ce4_8422_2325, |h, b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3))
 }
 
@@ -102,18 +109,21 @@ pub fn darken(img: &RgbImage, seed: u64, id: &str) -> RgbImage {
 }
 
 /// A standard normal sample (Box–Muller).
-fn gaussian(rng: &mut impl Rng) -> f32 {
+pub(super) fn gaussian(rng: &mut impl Rng) -> f32 {
     let u1: f32 = rng.random::<f32>().max(1e-7);
     let u2: f32 = rng.random::<f32>();
     (-2.0 * u1.ln()).sqrt() * (std::f32::consts::TAU * u2).cos()
 }
 
-/// Decodes an encoded image, degrades it, and re-encodes it as PNG.
+/// Decodes an encoded image, degrades it, and re-encodes it (PNG; JPEG 70 for night).
 pub fn degrade_bytes(bytes: &[u8], how: Degradation, seed: u64, id: &str) -> Result<Vec<u8>, String> {
     if how == Degradation::None {
         return Ok(bytes.to_vec());
     }
     let img = image::load_from_memory(bytes).map_err(|e| format!("cannot decode the image to degrade it: {e}"))?.to_rgb8();
+    if how == Degradation::Night {
+        return super::night::encode_jpeg(&super::night::night(&img, seed, id));
+    }
     let out = darken(&img, seed, id);
     let mut png = Vec::new();
     image::codecs::png::PngEncoder::new_with_quality(&mut png, image::codecs::png::CompressionType::Fast, Default::default())
@@ -131,7 +141,7 @@ pub fn export(queries: &[super::Query], how: Degradation, seed: u64, dir: &std::
     for (i, q) in queries.iter().enumerate() {
         let raw = std::fs::read(&q.image_path).map_err(|e| anyhow::anyhow!("line {}: reading {}: {e}", q.line, q.image_path.display()))?;
         let png = degrade_bytes(&raw, how, seed, &q.record.id).map_err(|e| anyhow::anyhow!("line {}: {e}", q.line))?;
-        let name = format!("{:04}.png", i + 1);
+        let name = format!("{:04}.{}", i + 1, if how == Degradation::Night { "jpg" } else { "png" });
         std::fs::write(dir.join(&name), png).map_err(|e| anyhow::anyhow!("writing {}: {e}", dir.join(&name).display()))?;
         let mut rec = q.record.clone();
         rec.image = name;

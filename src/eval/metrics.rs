@@ -32,6 +32,23 @@ pub struct QueryOutcome {
     /// Whether the query has ground truth (scored); absent in files that predate it → true.
     #[serde(default = "yes")]
     pub has_gt: bool,
+    /// The matcher whose result this is ("direct", "lighterglue"); null when none ran.
+    #[serde(default)]
+    pub matcher: Option<String>,
+    /// The error of RANSAC's pose whether the decision trusted it or not (LOCALIZED, or refused
+    /// as LOW_CONFIDENCE / POSE_NOT_FOUND after RANSAC); null without a candidate or ground truth.
+    #[serde(default)]
+    pub candidate_t_err_m: Option<f64>,
+    #[serde(default)]
+    pub candidate_r_err_deg: Option<f64>,
+    /// The candidate's horizontal (East-North) camera-centre error.
+    #[serde(default)]
+    pub candidate_h_err_m: Option<f64>,
+    /// The candidate's predicted 68 % accuracies, and its 2D-3D matches (RANSAC's input).
+    #[serde(default)]
+    pub accuracy: Option<crate::localizer::Accuracy>,
+    #[serde(default)]
+    pub num_matches: usize,
 }
 
 fn yes() -> bool {
@@ -69,6 +86,12 @@ pub struct ConditionSummary {
     pub median_t_err_m: Option<f64>,
     pub median_r_err_deg: Option<f64>,
     pub timing_ms: BTreeMap<String, Percentiles>,
+    /// Over the localized queries with ground truth: % whose `accuracy.horizontal_m` is at least
+    /// the true horizontal error, and the median of predicted / true.
+    #[serde(default)]
+    pub accuracy_covers_pct: Option<f64>,
+    #[serde(default)]
+    pub accuracy_ratio_median: Option<f64>,
 }
 
 /// A line of the queries file that was skipped, and why.
@@ -119,6 +142,7 @@ pub fn recall(queries: &[&QueryOutcome]) -> BTreeMap<String, Option<f64>> {
 
 pub fn summarize(queries: &[&QueryOutcome]) -> ConditionSummary {
     let errs: Vec<(f64, f64)> = queries.iter().filter(|q| q.localized()).filter_map(|q| q.t_err_m.zip(q.r_err_deg)).collect();
+    let acc: Vec<(f64, f64)> = queries.iter().filter(|q| q.localized()).filter_map(|q| q.accuracy.map(|a| a.horizontal_m).zip(q.candidate_h_err_m)).collect();
     let mut stages: BTreeMap<String, Vec<f64>> = BTreeMap::new();
     for q in queries {
         for (k, v) in &q.timing_ms {
@@ -132,6 +156,8 @@ pub fn summarize(queries: &[&QueryOutcome]) -> ConditionSummary {
         median_t_err_m: median(errs.iter().map(|e| e.0).collect()),
         median_r_err_deg: median(errs.iter().map(|e| e.1).collect()),
         timing_ms: stages.into_iter().map(|(k, v)| (k, Percentiles { p50: percentile(&v, 0.5), p90: percentile(&v, 0.9) })).collect(),
+        accuracy_covers_pct: (!acc.is_empty()).then(|| 100.0 * acc.iter().filter(|(p, e)| p >= e).count() as f64 / acc.len() as f64),
+        accuracy_ratio_median: median(acc.iter().map(|(p, e)| p / e.max(1e-3)).collect()),
     }
 }
 

@@ -6,10 +6,12 @@ pub mod ablate;
 pub mod degrade;
 pub mod demo;
 pub mod metrics;
+pub mod night;
 pub mod plot;
 pub mod queries;
 pub mod report;
 pub mod retrieval;
+pub mod risk;
 pub mod run;
 
 pub use metrics::{ConditionSummary, EvalReport, LineError, QueryOutcome, THRESHOLDS};

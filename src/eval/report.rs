@@ -123,3 +123,32 @@ pub fn compare_tables(this: &EvalReport, other: &EvalReport, this_name: &str, ot
     }
     s
 }
+
+/// Inlier thresholds of the risk-coverage tables.
+pub const RISK_INLIER_THRESHOLDS: [f64; 9] = [0.0, 20.0, 40.0, 60.0, 80.0, 100.0, 150.0, 200.0, 300.0];
+
+/// Per condition: the served decision, then every candidate accepted at an inlier threshold,
+/// with the coverage and the share of accepted poses outside (0.5 m, 5°) and (5 m, 10°); and
+/// how well `accuracy.horizontal_m` covers the true horizontal error.
+pub fn risk_tables(r: &EvalReport) -> String {
+    use super::risk::{decided, inliers, risk_coverage, GROSS, WRONG};
+    let mut s = String::new();
+    for (name, c) in &r.conditions {
+        let qs: Vec<&super::QueryOutcome> = r.queries.iter().filter(|q| &q.condition == name).collect();
+        let _ = writeln!(s, "**{name}**: risk-coverage over {} queries with ground truth\n", qs.iter().filter(|q| q.has_gt).count());
+        let _ = writeln!(s, "| accepted when | accepted | coverage (%) | outside ({} m, {}°) (%) | outside ({} m, {}°) (%) |", WRONG.0, WRONG.1, GROSS.0, GROSS.1);
+        let _ = writeln!(s, "|---|---|---|---|---|");
+        let rows = risk_coverage(&qs, decided, &[1.0]).into_iter().map(|r| ("LOCALIZED (the decision)".to_string(), r));
+        let sweep = risk_coverage(&qs, inliers, &RISK_INLIER_THRESHOLDS).into_iter().map(|r| (format!("≥ {} inliers", r.threshold), r));
+        for (label, row) in rows.chain(sweep) {
+            let _ = writeln!(s, "| {label} | {} | {:.1} | {:.1} | {:.1} |", row.accepted, row.coverage_pct, row.risk_pct, row.gross_pct);
+        }
+        let _ = writeln!(
+            s,
+            "\naccuracy.horizontal_m ≥ true horizontal error: {} % of the localized; median predicted / true: {}\n",
+            num(c.accuracy_covers_pct, 1),
+            num(c.accuracy_ratio_median, 2)
+        );
+    }
+    s
+}

@@ -63,7 +63,7 @@ pub fn evaluate_retrieval(loc: &Localizer, queries: &[Query], o: &EvalOptions) -
             let list = match loc.observe(&p.image, crate::sensor::validate(&p.meta)?, &ablation.options())? {
                 Observed::NoCoverage(..) => Vec::new(),
                 Observed::Ready(obs) => {
-                    let (_, info) = loc.retrieve(&obs, &ablation.options_for(loc, &obs, Some(&gt)));
+                    let info = loc.retrieve(&obs, &ablation.options_for(loc, &obs, Some(&gt))).info;
                     let map = obs.map();
                     info.reference_ids
                         .iter()

@@ -68,6 +68,8 @@ pub fn prepare(q: &Query, how: Degradation, o: &EvalOptions) -> Result<Prepared,
 pub fn score(p: &Prepared, res: &LocalizeResult) -> QueryOutcome {
     let est = res.cam_from_world.and_then(|c| CamFromWorld::from_wxyz(c.rotation_wxyz, c.translation));
     let err = if res.status == Status::Localized { est.zip(p.gt).map(|(e, g)| pose_error(&e, &g)) } else { None };
+    let cand = res.candidate.and_then(|c| CamFromWorld::from_wxyz(c.rotation_wxyz, c.translation)).zip(p.gt);
+    let cand_err = cand.map(|(e, g)| pose_error(&e, &g));
     QueryOutcome {
         id: p.id.clone(),
         condition: p.condition.clone(),
@@ -78,6 +80,12 @@ pub fn score(p: &Prepared, res: &LocalizeResult) -> QueryOutcome {
         num_inliers: res.inliers.num_inliers,
         timing_ms: res.timing_ms.clone(),
         has_gt: p.gt.is_some(),
+        matcher: (!res.matcher.is_empty()).then(|| res.matcher.clone()),
+        candidate_t_err_m: cand_err.map(|e| e.0),
+        candidate_r_err_deg: cand_err.map(|e| e.1),
+        candidate_h_err_m: cand.map(|(e, g)| (e.centre() - g.centre()).xy().norm()),
+        accuracy: res.accuracy,
+        num_matches: res.inliers.num_matches,
     }
 }
 

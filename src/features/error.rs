@@ -36,7 +36,7 @@ pub enum FeatureError {
     RuntimeLoad { path: PathBuf, message: String },
     #[error("model file {path} not found or unreadable: {message}")]
     ModelFile { path: PathBuf, message: String },
-    #[error("model {path} does not look like XFeat: {message}")]
+    #[error("model {path} has the wrong inputs or outputs: {message}")]
     ModelShape { path: PathBuf, message: String },
     #[error("ONNX Runtime unavailable: {0}")]
     Runtime(String),

@@ -372,7 +372,7 @@ fn batcher_loop(rx: Receiver<Request>, btx: Sender<Vec<Request>>, cfg: QueueConf
 }
 
 /// Raises the calling thread's nice value by `nice` (best effort: a failure only logs).
-fn lower_thread_priority(nice: i32) {
+pub(crate) fn lower_thread_priority(nice: i32) {
     if nice == 0 {
         return;
     }

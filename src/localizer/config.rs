@@ -7,7 +7,8 @@ use serde::{Deserialize, Serialize};
 
 use super::decision::DecisionConfig;
 use crate::features;
-use crate::matching::MatcherConfig;
+use crate::matching::lighterglue::LighterGlueConfig;
+use crate::matching::{Matcher, MatcherConfig};
 use crate::pose::PoseMode;
 use crate::sensor::PriorConfig;
 
@@ -31,6 +32,11 @@ pub struct LocalizerConfig {
     pub top_k: usize,
     pub max_points: usize,
     pub matcher: MatcherConfig,
+    /// The matcher a request without `matcher` gets.
+    pub default_matcher: Matcher,
+    pub lighterglue: LighterGlueConfig,
+    /// The LighterGlue model; None finds `models/lighterglue/lighterglue_L3.onnx`.
+    pub lighterglue_model: Option<PathBuf>,
     /// None: up2p when gravity is known, else p3p.
     pub pose_mode: Option<PoseMode>,
     /// RANSAC inlier threshold in pixels for a 1024-pixel long side; scaled with the image.
@@ -56,6 +62,9 @@ impl Default for LocalizerConfig {
             top_k: 10,
             max_points: 8000,
             matcher: MatcherConfig::default(),
+            default_matcher: Matcher::default(),
+            lighterglue: LighterGlueConfig::default(),
+            lighterglue_model: None,
             pose_mode: None,
             reproj_threshold_px: 12.0,
             ransac_seed: 0,
@@ -116,4 +125,8 @@ pub struct QueryOptions {
     pub gate: Gate,
     /// Use exactly these reference images (indices into the map) instead of gating and ranking.
     pub references: Option<Vec<usize>>,
+    /// Overrides the request's matcher.
+    pub matcher: Option<Matcher>,
+    /// Overrides the request's query long side.
+    pub long_side: Option<u32>,
 }

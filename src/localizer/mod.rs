@@ -23,6 +23,7 @@ use std::time::Instant;
 use nalgebra::{Rotation3, Vector2, Vector3};
 
 pub use config::{Gate, LocalizerConfig, QueryOptions, INFERENCE_NICE, QUERY_LONG_SIDE};
+pub use crate::matching::Matcher;
 pub use decision::DecisionConfig;
 pub use error::LocalizeError;
 pub use maps::{find_bundles, LoadedMap, MapLoadFailure, MapSet, MapSummary};
@@ -30,6 +31,7 @@ pub use result::{Accuracy, GeoPose, InlierStats, LocalizeResult, Reason, Retriev
 
 use crate::features::{self, runtime::RuntimeConfig, FeatureError, FeatureQueue, ImageLimits, QueueConfig};
 use crate::map::{vlad, LoadOptions, Map};
+use crate::matching::lighterglue::{self, GlueJob, GlueQueue};
 use crate::matching::{self, MatcherConfig};
 use crate::pose::{self, AbsolutePoseOptions, CamFromWorld, PoseMode};
 use crate::retrieval::{self, GateOutcome};
@@ -59,6 +61,13 @@ pub enum Observed<'a> {
     NoCoverage(LocalizeResult),
 }
 
+/// What retrieval chose: the sub-map's point ids, the references best first, and the report.
+pub struct Retrieved {
+    pub points: Vec<u32>,
+    pub references: Vec<usize>,
+    pub info: RetrievalInfo,
+}
+
 /// 2D-3D correspondences: refined pixels in the upright image, world points, and each match's
 /// dual-softmax confidence.
 pub struct Correspondences {
@@ -71,6 +80,7 @@ pub struct Correspondences {
 pub struct Localizer {
     maps: MapSet,
     queue: FeatureQueue,
+    glue: GlueQueue,
     cfg: LocalizerConfig,
     batches: Arc<BatchSizes>,
     /// sha256 of the feature model the queue runs; every map must have been built with it.
@@ -123,7 +133,8 @@ impl Localizer {
         let served = crate::map::build::file_sha256(&model)?;
         let maps = load(&Self::policy(&cfg, &served))?;
         let (queue, batches) = start_feature_queue(&model, &cfg)?;
-        Ok(Self { maps, queue, cfg, batches, served_model_sha256: served })
+        let glue = start_glue_queue(&cfg)?;
+        Ok(Self { maps, queue, glue, cfg, batches, served_model_sha256: served })
     }
 
     fn policy<'a>(cfg: &LocalizerConfig, served_model_sha256: &'a str) -> maps::LoadPolicy<'a> {
@@ -139,6 +150,7 @@ impl Localizer {
         Ok(Self {
             maps,
             queue: self.queue.clone(),
+            glue: self.glue.clone(),
             cfg: self.cfg.clone(),
             batches: self.batches.clone(),
             served_model_sha256: self.served_model_sha256.clone(),
@@ -218,9 +230,17 @@ impl Localizer {
             return Ok(Observed::NoCoverage(not_localized(None, Reason::NoMapCoverage, timing, t_start, &req)));
         };
         let prior = SensorPrior::from_request(&req, map.map.enu_frame(), &self.cfg.prior);
+        let matcher = opts.matcher.or(req.matcher).unwrap_or(self.cfg.default_matcher);
+        if matcher == Matcher::Lighterglue && !map.map.has_keypoints() {
+            return Err(LocalizeError::validation(
+                "matcher",
+                format!("map '{}' has no per-reference keypoints (bundle format 1), which lighterglue matches against", map.map.id()),
+                "direct or auto with this map; or rebuild it with `sensloc map build` (format 2)",
+            ));
+        }
 
         let t_pre = Instant::now();
-        let input = features::preprocess(&img, self.cfg.long_side);
+        let input = features::preprocess(&img, opts.long_side.or(req.query_long_side).unwrap_or(self.cfg.long_side));
         let brightness = matching::mean_brightness_chw(&input.chw);
         lap(&mut timing, "preprocess", t_pre);
         let ex = self.queue.extract(input).map_err(feature_error)?;
@@ -236,20 +256,64 @@ impl Localizer {
 
         // 4. Sensor-guided retrieval → sub-map.
         let t = Instant::now();
-        let (submap, info) = self.retrieve(&obs, opts);
+        let retrieved = self.retrieve(&obs, opts);
         lap(&mut obs.timing, "retrieval", t);
-        result.retrieval = info;
-        if submap.is_empty() {
+        result.retrieval = retrieved.info.clone();
+        if retrieved.points.is_empty() {
             result.timing_ms = finish(obs.timing, t_start);
             return Ok(result);
         }
 
-        // 5. Direct 2D-3D matching: dual-softmax + MNN over the sub-map, then sub-pixel refinement.
+        // 5–7. Matching, gravity-guided LO-RANSAC PnP, decision. `auto` runs direct first and
+        // LighterGlue only when direct gave no confident pose.
+        let matcher = self.matcher_for(&obs, opts);
+        let result = match matcher {
+            Matcher::Direct | Matcher::Lighterglue => self.match_and_solve(&mut obs, &retrieved, matcher, opts, result, "")?,
+            Matcher::Auto => {
+                let direct = self.match_and_solve(&mut obs, &retrieved, Matcher::Direct, opts, result.clone(), "")?;
+                if direct.status == Status::Localized || !obs.map().has_keypoints() {
+                    direct
+                } else {
+                    let glue = self.match_and_solve(&mut obs, &retrieved, Matcher::Lighterglue, opts, result, "fallback_")?;
+                    // The timing of both passes, whichever answers.
+                    let chosen = if glue.status == Status::Localized || glue.inliers.num_inliers > direct.inliers.num_inliers { glue } else { direct };
+                    LocalizeResult { timing_ms: finish(obs.timing.clone(), t_start), ..chosen }
+                }
+            }
+        };
+        Ok(result)
+    }
+
+    /// The request's matcher, unless evaluation overrides it, else the configured default.
+    pub fn matcher_for(&self, obs: &Observation, opts: &QueryOptions) -> Matcher {
+        opts.matcher.or(obs.req.matcher).unwrap_or(self.cfg.default_matcher)
+    }
+
+    /// Stages 5–7 with one matcher; stage timings are recorded as `{stage}matching`, `{stage}pose`.
+    fn match_and_solve(
+        &self,
+        obs: &mut Observation,
+        retrieved: &Retrieved,
+        matcher: Matcher,
+        opts: &QueryOptions,
+        mut result: LocalizeResult,
+        stage: &str,
+    ) -> Result<LocalizeResult, LocalizeError> {
+        let t_start = obs.t_start;
+        result.matcher = matcher.name().to_string();
+
+        // 5. 2D-3D matching: direct (dual-softmax + MNN over the sub-map, sub-pixel refinement)
+        // or LighterGlue against the best references' keypoints, lifted through their points.
         let t = Instant::now();
-        let theta = opts.theta.unwrap_or_else(|| self.cfg.matcher.threshold_for(obs.req.is_night(), obs.brightness));
-        let c = self.correspond(&obs, &submap, &self.cfg.matcher, theta)?;
+        let c = match matcher {
+            Matcher::Lighterglue => self.correspond_lighterglue(obs, &retrieved.references, stage)?,
+            _ => {
+                let theta = opts.theta.unwrap_or_else(|| self.cfg.matcher.threshold_for(obs.req.is_night(), obs.brightness));
+                self.correspond(obs, &retrieved.points, &self.cfg.matcher, theta)?
+            }
+        };
         let (p2, p3) = (c.points2d, c.points3d);
-        lap(&mut obs.timing, "matching", t);
+        lap(&mut obs.timing, &format!("{stage}matching"), t);
         result.inliers.num_matches = p2.len();
 
         // 6. Gravity-guided LO-RANSAC PnP.
@@ -261,7 +325,7 @@ impl Localizer {
         };
         if p2.len() < mode.sample_size().max(4) {
             result.reason = Some(Reason::TooFewMatches);
-            result.timing_ms = finish(obs.timing, t_start);
+            result.timing_ms = finish(obs.timing.clone(), t_start);
             return Ok(result);
         }
         let scale = obs.camera.width.max(obs.camera.height) as f64 / 1024.0;
@@ -269,12 +333,12 @@ impl Localizer {
         popts.gravity_threshold_deg = obs.prior.gravity_gate_deg.unwrap_or(self.cfg.prior.tau_eps_deg);
         popts.ransac.seed = self.cfg.ransac_seed;
         let est = pose::estimate_absolute_pose(&p2, &p3, &obs.camera, gravity, &popts);
-        lap(&mut obs.timing, "pose", t);
+        lap(&mut obs.timing, &format!("{stage}pose"), t);
         let est = match est {
             Ok(e) => e,
             Err(pose::PoseError::NoPoseFound(_)) | Err(pose::PoseError::DegeneratePoints(_)) => {
                 result.reason = Some(Reason::PoseNotFound);
-                result.timing_ms = finish(obs.timing, t_start);
+                result.timing_ms = finish(obs.timing.clone(), t_start);
                 return Ok(result);
             }
             Err(e) => return Err(internal(e)),
@@ -289,22 +353,24 @@ impl Localizer {
             gravity_rejected: s.gravity_rejected,
         };
 
-        // 7. Decision and response. A refused pose is never returned as if it were one.
+        // 7. Decision and response. A refused pose is never returned as if it were one, but it
+        // is kept as the candidate (`candidate_cam_from_world`) for evaluation.
         let accuracy = decision::accuracy(&est, self.cfg.decision.accuracy_inflation);
         let gps = obs.prior.position_enu.zip(obs.prior.radius_m);
         let verdict = decision::judge(&self.cfg.decision, s.num_inliers, p2.len(), accuracy.as_ref(), &est.pose.centre(), gps);
         result.accuracy = accuracy;
         result.reason = verdict;
+        result.candidate = Some(Rigid { rotation_wxyz: est.pose.to_wxyz(), translation: est.pose.translation.into() });
         if verdict.is_none() {
             result.status = Status::Localized;
             fill_pose(&mut result, &est.pose, &obs.map.map);
         }
-        result.timing_ms = finish(obs.timing, t_start);
+        result.timing_ms = finish(obs.timing.clone(), t_start);
         Ok(result)
     }
 
     /// Stage 4: the sensor gate, VLAD ranking, top-k, and the sub-map's point ids.
-    pub fn retrieve(&self, obs: &Observation, opts: &QueryOptions) -> (Vec<u32>, RetrievalInfo) {
+    pub fn retrieve(&self, obs: &Observation, opts: &QueryOptions) -> Retrieved {
         let map = &obs.map.map;
         let top_k = opts.top_k.unwrap_or(self.cfg.top_k);
         let gate = |prior: &SensorPrior| retrieval::sensor_gate(prior, &obs.map.axes, &|xy, r| map.images_within(xy, r));
@@ -332,7 +398,7 @@ impl Localizer {
             reference_ids: chosen.iter().map(|&i| map.images()[i].name.clone()).collect(),
             num_submap_points: submap.len(),
         };
-        (submap, info)
+        Retrieved { points: submap, references: chosen, info }
     }
 
     /// Stage 5: 2D-3D correspondences of the sub-map's points under `matcher` at θ = `theta`.
@@ -345,6 +411,36 @@ impl Localizer {
             points2d: corr.iter().map(|c| Vector2::new(c.xy[0], c.xy[1])).collect(),
             points3d: corr.iter().map(|c| map.point_position(submap[c.point as usize] as usize)).collect(),
             confidence: corr.iter().map(|c| c.confidence).collect(),
+        })
+    }
+
+    /// Stage 5 with LighterGlue: the query's strongest XFeat keypoints against the keypoints of
+    /// the best `lighterglue.references` references, one pair per network run, lifted to 2D-3D.
+    pub fn correspond_lighterglue(&self, obs: &mut Observation, references: &[usize], stage: &str) -> Result<Correspondences, LocalizeError> {
+        let map = &obs.map.map;
+        let cfg = &self.cfg.lighterglue;
+        let t = Instant::now();
+        let kcfg = features::KeypointConfig { max_keypoints: cfg.query_keypoints, ..Default::default() };
+        let query = lighterglue::query_set(&features::keypoints::detect(&obs.features, &kcfg), obs.camera.width, obs.camera.height, cfg.query_keypoints);
+        let mut sets = Vec::new();
+        let mut points = Vec::new();
+        for &i in references.iter().take(cfg.references) {
+            let Some(kps) = map.image_keypoints(i) else { continue };
+            let cam = map.camera_of(i);
+            let (set, ids) = lighterglue::reference_set(&kps, cam.width, cam.height, cfg.reference_keypoints);
+            sets.push(set);
+            points.push(ids);
+        }
+        lap(&mut obs.timing, &format!("{stage}keypoints"), t);
+        let qxy = query.xy.clone();
+        let out = self.glue.run(GlueJob { query, references: sets, min_score: cfg.min_score }).map_err(feature_error)?;
+        obs.timing.insert(format!("{stage}lighterglue_queue"), out.queue_ms);
+        obs.timing.insert(format!("{stage}lighterglue"), out.inference_ms);
+        let lifted = lighterglue::lift(&points, &out.matches);
+        Ok(Correspondences {
+            points2d: lifted.iter().map(|l| { let p = qxy[l.query as usize]; Vector2::new(p[0] as f64, p[1] as f64) }).collect(),
+            points3d: lifted.iter().map(|l| map.point_position(l.point as usize)).collect(),
+            confidence: lifted.iter().map(|l| l.score).collect(),
         })
     }
 }
@@ -389,6 +485,16 @@ fn feature_error(e: FeatureError) -> LocalizeError {
 
 fn internal(e: impl std::fmt::Display) -> LocalizeError {
     LocalizeError::Internal(e.to_string())
+}
+
+/// The LighterGlue queue: as many queries in flight as the feature queue admits.
+fn start_glue_queue(cfg: &LocalizerConfig) -> anyhow::Result<GlueQueue> {
+    let model = match &cfg.lighterglue_model {
+        Some(p) => p.clone(),
+        None => lighterglue::default_model_path()?,
+    };
+    let runtime = RuntimeConfig { intra_threads: cfg.intra_threads, ..Default::default() };
+    Ok(GlueQueue::start_loading(move || lighterglue::LighterGlue::load(&model, &runtime), cfg.queue_capacity, INFERENCE_NICE)?)
 }
 
 /// The XFeat batching queue of a new localizer, with its batch-size histogram.

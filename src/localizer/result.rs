@@ -91,6 +91,10 @@ pub struct LocalizeResult {
     /// 0, and left out, outside the server.
     #[serde(default, skip_serializing_if = "is_zero")]
     pub map_generation: u64,
+    /// The matcher whose correspondences gave this result ("direct", "lighterglue"); empty,
+    /// and left out, when no matcher ran.
+    #[serde(default, skip_serializing_if = "String::is_empty")]
+    pub matcher: String,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub cam_from_world: Option<Rigid>,
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -106,6 +110,10 @@ pub struct LocalizeResult {
     /// The capture time echoed from the request, so the pose is tied to its frame.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub capture_time: Option<String>,
+    /// RANSAC's pose whether or not the decision trusted it, for evaluation (the risk of a
+    /// decision rule is measured on the poses it refused too). Never sent to clients.
+    #[serde(skip)]
+    pub candidate: Option<Rigid>,
 }
 
 impl LocalizeResult {
@@ -117,6 +125,7 @@ impl LocalizeResult {
             map: map.to_string(),
             map_version: map_version.to_string(),
             map_generation: 0,
+            matcher: String::new(),
             cam_from_world: None,
             world_from_cam: None,
             geo: None,
@@ -125,6 +134,7 @@ impl LocalizeResult {
             retrieval: RetrievalInfo::default(),
             timing_ms: BTreeMap::new(),
             capture_time: None,
+            candidate: None,
         }
     }
 }

@@ -7,6 +7,7 @@ mod bf16;
 mod int8;
 pub mod dual_softmax;
 mod kernels;
+pub mod lighterglue;
 pub mod refine;
 
 pub use dual_softmax::{match_descriptors, DualSoftmaxParams, Match, MatchResult, PointDescriptors, Product, DESCRIPTOR_DIM};
@@ -20,6 +21,37 @@ pub enum MatchError {
     NonFinite(String),
     #[error("invalid matching configuration: {0}")]
     Config(String),
+}
+
+/// Which 2D-3D matcher runs: the paper's direct matcher, LighterGlue against the references'
+/// keypoints, or direct first and LighterGlue when direct is not confident.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Matcher {
+    #[default]
+    Direct,
+    Lighterglue,
+    Auto,
+}
+
+impl Matcher {
+    pub const ALL: [Matcher; 3] = [Matcher::Direct, Matcher::Lighterglue, Matcher::Auto];
+    pub const ALLOWED: &'static str = "direct, lighterglue, auto";
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Matcher::Direct => "direct",
+            Matcher::Lighterglue => "lighterglue",
+            Matcher::Auto => "auto",
+        }
+    }
+}
+
+impl std::str::FromStr for Matcher {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        Matcher::ALL.into_iter().find(|m| m.name() == s).ok_or_else(|| format!("unknown matcher {s:?}; allowed: {}", Matcher::ALLOWED))
+    }
 }
 
 /// Matcher settings; the defaults are the values calibrated for XFeat (README, "Calibration").

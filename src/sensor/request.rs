@@ -30,6 +30,13 @@ pub struct RequestMetadata {
     /// Free-form capture-condition hint; "night" lowers the matching threshold.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub condition: Option<String>,
+    /// The 2D-3D matcher: "direct", "lighterglue" or "auto"; absent = the server's default.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub matcher: Option<String>,
+    /// Long side (px) the query is resized to for the feature network; absent = the server's
+    /// default. Signed so that a negative value gets the range in its error.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub query_long_side: Option<i64>,
 }
 
 /// COLMAP camera in the pixels of the upright (EXIF-applied) image.
@@ -77,7 +84,7 @@ pub struct GravityMeta {
 }
 
 /// The top-level fields of the schema.
-pub const TOP_LEVEL_FIELDS: [&str; 7] = ["map", "camera", "gps", "heading", "gravity", "capture_time", "condition"];
+pub const TOP_LEVEL_FIELDS: [&str; 9] = ["map", "camera", "gps", "heading", "gravity", "capture_time", "condition", "matcher", "query_long_side"];
 
 /// Why the metadata bytes could not be read as the schema.
 #[derive(Debug, thiserror::Error, PartialEq)]

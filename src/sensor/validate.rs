@@ -9,6 +9,7 @@ use nalgebra::{Unit, Vector3};
 use super::request::{CameraMeta, RequestMetadata};
 use crate::geodesy::Geodetic;
 use crate::pose::camera::{Camera, CameraModel};
+use crate::matching::Matcher;
 
 /// A typed validation error: which field, what was wrong, what is allowed.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -80,7 +81,13 @@ pub struct ValidatedRequest {
     pub gravity: Option<ValidGravity>,
     pub capture_time: Option<String>,
     pub condition: Option<String>,
+    pub matcher: Option<Matcher>,
+    pub query_long_side: Option<u32>,
 }
+
+/// Bounds of `query_long_side`: below 320 px a coarse cell covers too much of the scene to
+/// match; above 1600 px the network's time and memory grow past a query's budget.
+pub const QUERY_LONG_SIDE_RANGE: (u32, u32) = (320, 1600);
 
 impl ValidatedRequest {
     /// True when the client hinted a night-time capture ("night", case-insensitive).
@@ -223,7 +230,17 @@ pub fn validate(meta: &RequestMetadata) -> Result<ValidatedRequest, ValidationEr
     if let Some(t) = &meta.capture_time {
         check_rfc3339(t)?;
     }
-    Ok(ValidatedRequest { map, camera, gps, heading, gravity, capture_time: meta.capture_time.clone(), condition: meta.condition.clone() })
+    let matcher = meta.matcher.as_deref().map(|m| m.parse::<Matcher>().map_err(|e| ValidationError::new("matcher", e, Matcher::ALLOWED))).transpose()?;
+    let query_long_side = meta.query_long_side.map(validate_long_side).transpose()?;
+    Ok(ValidatedRequest { map, camera, gps, heading, gravity, capture_time: meta.capture_time.clone(), condition: meta.condition.clone(), matcher, query_long_side })
+}
+
+fn validate_long_side(v: i64) -> Result<u32, ValidationError> {
+    let (lo, hi) = QUERY_LONG_SIDE_RANGE;
+    u32::try_from(v)
+        .ok()
+        .filter(|v| (lo..=hi).contains(v))
+        .ok_or_else(|| ValidationError::new("query_long_side", format!("{v} is out of range"), format!("[{lo}, {hi}] pixels (omit the field for the server's default)")))
 }
 
 /// A strict structural RFC 3339 check (date-time with 'T' and a Z or ±hh:mm offset), without a

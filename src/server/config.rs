@@ -151,6 +151,13 @@ pub struct ServeSettings {
     /// Origins allowed by CORS, comma-separated (`https://app.example.com`) [default: none, CORS off]
     #[arg(long, env = "SENSLOC_CORS_ALLOWED_ORIGINS", value_delimiter = ',')]
     pub cors_allowed_origins: Option<Vec<String>>,
+    /// The matcher of a request that names none: direct, lighterglue or auto [default: the
+    /// calibrated default, README "Night"]
+    #[arg(long, env = "SENSLOC_MATCHER")]
+    pub matcher: Option<crate::matching::Matcher>,
+    /// The query long side (px) of a request that names none, in [320, 1600] [default: 800]
+    #[arg(long, env = "SENSLOC_QUERY_LONG_SIDE")]
+    pub query_long_side: Option<u32>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -227,6 +234,8 @@ pub struct ServerConfig {
     pub tls: Option<TlsFiles>,
     /// CORS origins; empty: CORS off.
     pub cors_allowed_origins: Vec<axum::http::HeaderValue>,
+    /// The pipeline's configuration (matcher, query long side; the rest calibrated defaults).
+    pub localizer: crate::localizer::LocalizerConfig,
 }
 
 impl ServerConfig {
@@ -246,6 +255,7 @@ impl ServerConfig {
             rate_limit: RateLimitConfig::off(),
             tls: None,
             cors_allowed_origins: Vec::new(),
+            localizer: crate::localizer::LocalizerConfig::default(),
         }
     }
 }
@@ -290,6 +300,8 @@ impl ServeSettings {
             tls_cert: self.tls_cert.or(lower.tls_cert),
             tls_key: self.tls_key.or(lower.tls_key),
             cors_allowed_origins: self.cors_allowed_origins.or(lower.cors_allowed_origins),
+            matcher: self.matcher.or(lower.matcher),
+            query_long_side: self.query_long_side.or(lower.query_long_side),
         }
     }
 
@@ -399,6 +411,17 @@ impl ServeSettings {
             .map(super::cors::parse_origin)
             .collect::<Result<Vec<_>, _>>()
             .map_err(ConfigError::Cors)?;
+        let mut localizer = crate::localizer::LocalizerConfig::default();
+        if let Some(m) = self.matcher {
+            localizer.default_matcher = m;
+        }
+        if let Some(side) = self.query_long_side {
+            let (lo, hi) = crate::sensor::validate::QUERY_LONG_SIDE_RANGE;
+            if !(lo..=hi).contains(&side) {
+                return Err(ConfigError::Invalid { name: "query_long_side", problem: format!("{side} is out of range"), allowed: "[320, 1600] pixels" });
+            }
+            localizer.long_side = side;
+        }
         Ok(ServerConfig {
             maps_dir: self.maps.unwrap_or_else(|| PathBuf::from(DEFAULT_MAPS_DIR)),
             http_addr: self.http_addr.unwrap_or_else(|| parse_addr(DEFAULT_HTTP_ADDR)),
@@ -424,6 +447,7 @@ impl ServeSettings {
             rate_limit,
             tls,
             cors_allowed_origins,
+            localizer,
         })
     }
 }

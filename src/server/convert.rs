@@ -107,6 +107,8 @@ pub fn proto_request(req: pb::LocalizeRequest) -> Result<(Bytes, RequestMetadata
         gravity: req.gravity.map(|g| GravityMeta { x: g.x, y: g.y, z: g.z, accuracy_deg: g.accuracy_deg }),
         capture_time: req.capture_time,
         condition: req.condition,
+        matcher: req.matcher,
+        query_long_side: req.query_long_side.map(i64::from),
     };
     Ok((req.image, meta))
 }
@@ -145,6 +147,11 @@ pub fn metadata_to_proto(image: Bytes, meta: &RequestMetadata) -> Result<pb::Loc
         gravity: meta.gravity.as_ref().map(|g| pb::Gravity { x: g.x, y: g.y, z: g.z, accuracy_deg: g.accuracy_deg }),
         capture_time: meta.capture_time.clone(),
         condition: meta.condition.clone(),
+        matcher: meta.matcher.clone(),
+        query_long_side: meta
+            .query_long_side
+            .map(|v| u32::try_from(v).map_err(|_| ApiError::invalid("query_long_side", format!("{v} is out of range"), format!("[{}, {}] pixels", crate::sensor::validate::QUERY_LONG_SIDE_RANGE.0, crate::sensor::validate::QUERY_LONG_SIDE_RANGE.1))))
+            .transpose()?,
     })
 }
 
@@ -177,6 +184,7 @@ pub fn proto_result(r: &LocalizeResult) -> pb::LocalizeResult {
         map: r.map.clone(),
         map_version: r.map_version.clone(),
         map_generation: r.map_generation,
+        matcher: r.matcher.clone(),
         cam_from_world: r.cam_from_world.as_ref().map(rigid),
         world_from_cam: r.world_from_cam.as_ref().map(rigid),
         geo: r.geo.map(|g| pb::GeoPose {
@@ -392,6 +400,7 @@ mod tests {
             map: "lund".into(),
             map_version: "v".into(),
             map_generation: 0,
+            matcher: "direct".into(),
             cam_from_world: None,
             world_from_cam: None,
             geo: Some(GeoPose { latitude: lat, longitude: lon, altitude: 40.0, heading_deg: 0.0, pitch_deg: 0.0, roll_deg: 0.0 }),

@@ -109,10 +109,10 @@ impl Engine for crate::localizer::Localizer {
     }
 }
 
-/// The production engine: every map bundle at or below `dir`, default configuration. A bundle
-/// that fails its checks is refused (logged, and reported by `map_failures`); an error only
-/// when no bundle loads.
-pub fn localizer_engine(dir: &std::path::Path) -> anyhow::Result<std::sync::Arc<dyn Engine>> {
-    let l = crate::localizer::Localizer::from_maps_dir_tolerant(dir, crate::localizer::LocalizerConfig::default())?;
+/// The production engine: every map bundle at or below `dir`, with `cfg`. A bundle that fails
+/// its checks is refused (logged, and reported by `map_failures`); an error only when no
+/// bundle loads.
+pub fn localizer_engine(dir: &std::path::Path, cfg: crate::localizer::LocalizerConfig) -> anyhow::Result<std::sync::Arc<dyn Engine>> {
+    let l = crate::localizer::Localizer::from_maps_dir_tolerant(dir, cfg)?;
     Ok(std::sync::Arc::new(l))
 }

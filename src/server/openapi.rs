@@ -26,7 +26,8 @@ use super::http::DEEP_VALUES;
 use super::MAX_COVERAGE_RADIUS_M;
 use crate::pose::camera::CameraModel;
 use crate::sensor::request::DEFAULT_MAX_METADATA_BYTES;
-use crate::sensor::validate::{ALTITUDE_RANGE_M, HEADING_RANGE_DEG, MAX_ACCURACY_DEG, MAX_ACCURACY_M, MAX_CAMERA_SIDE};
+use crate::matching::Matcher;
+use crate::sensor::validate::{ALTITUDE_RANGE_M, HEADING_RANGE_DEG, MAX_ACCURACY_DEG, MAX_ACCURACY_M, MAX_CAMERA_SIDE, QUERY_LONG_SIDE_RANGE};
 
 const PACKAGE: &str = "sensloc.v1";
 
@@ -288,6 +289,9 @@ fn field_constraints() -> Vec<(&'static str, &'static str, Value)> {
     let n_params: Vec<usize> = CameraModel::ALL.iter().map(|m| m.num_params()).collect();
     let per_model: Vec<String> = CameraModel::ALL.iter().map(|m| format!("{} {}", m.name(), m.num_params())).collect();
     let map = json!({"pattern": MAP_ID_PATTERN, "description": "a map id (GET /v1/maps); omit to pick by GPS"});
+    let matcher = json!({"enum": Matcher::ALL.map(|m| m.name()), "description": "the 2D-3D matcher; lighterglue needs a map with keypoints (format 2); omit for the server's default"});
+    let (lo, hi) = QUERY_LONG_SIDE_RANGE;
+    let long_side = json!({"minimum": lo, "maximum": hi, "description": "pixels; the network input's long side; omit for the server's default"});
     vec![
         ("Camera", "model", json!({"enum": CameraModel::ALL.map(|m| m.name())})),
         ("Camera", "width", json!({"minimum": 1, "maximum": MAX_CAMERA_SIDE, "description": "pixels of the upright image"})),
@@ -312,6 +316,10 @@ fn field_constraints() -> Vec<(&'static str, &'static str, Value)> {
         ("RequestMetadata", "map", map),
         ("LocalizeRequest", "capture_time", json!({"format": "date-time", "description": "RFC 3339"})),
         ("RequestMetadata", "capture_time", json!({"format": "date-time", "description": "RFC 3339"})),
+        ("LocalizeRequest", "matcher", matcher.clone()),
+        ("RequestMetadata", "matcher", matcher),
+        ("LocalizeRequest", "query_long_side", long_side.clone()),
+        ("RequestMetadata", "query_long_side", long_side),
         ("LocalizeRequest", "image_base64", json!({"description": "the JPEG or PNG file (as for the multipart `image` part), standard or URL-safe base64, padding optional"})),
     ]
 }
@@ -795,6 +803,7 @@ mod tests {
             map: "lund".into(),
             map_version: "abc".into(),
             map_generation: 3,
+            matcher: "lighterglue".into(),
             cam_from_world: Some(rigid),
             world_from_cam: Some(rigid),
             geo: Some(GeoPose { latitude: 1.0, longitude: 2.0, altitude: 3.0, heading_deg: 4.0, pitch_deg: 5.0, roll_deg: 6.0 }),
@@ -813,6 +822,8 @@ mod tests {
             gravity: Some(GravityMeta { x: 0.0, y: 1.0, z: 0.0, accuracy_deg: Some(1.0) }),
             capture_time: Some("2026-12-13T10:00:00Z".into()),
             condition: Some("night".into()),
+            matcher: Some("auto".into()),
+            query_long_side: Some(1024),
         };
         same_names(&serde_json::to_value(&meta).unwrap(), "LocalizeRequest", &msgs, &["image"], "metadata");
         let map = crate::server::MapInfo {

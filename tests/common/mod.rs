@@ -34,7 +34,7 @@ pub fn maps_dir() -> PathBuf {
 pub fn engine() -> Arc<dyn Engine> {
     static ENGINE: OnceLock<Arc<dyn Engine>> = OnceLock::new();
     ENGINE
-        .get_or_init(|| server::engine::localizer_engine(&maps_dir()).expect("loading the lund demo map"))
+        .get_or_init(|| server::engine::localizer_engine(&maps_dir(), Default::default()).expect("loading the lund demo map"))
         .clone()
 }
 

@@ -35,7 +35,7 @@ pub fn run(a: CalibrateArgs) -> anyhow::Result<()> {
         let gt = q.gt.expect("filtered");
         let bytes = std::fs::read(&q.image_path)?;
         let Observed::Ready(obs) = loc.observe(&bytes, crate::sensor::validate(&q.record.request)?, &QueryOptions::default())? else { continue };
-        let (submap, _) = loc.retrieve(&obs, &QueryOptions::default());
+        let submap = loc.retrieve(&obs, &QueryOptions::default()).points;
         let truth = |x: &nalgebra::Vector3<f64>| obs.camera.project(&(gt.rotation * x + gt.translation));
         let close = |p: &Vector2<f64>, x: &nalgebra::Vector3<f64>| truth(x).is_some_and(|t| (t - p).norm() <= a.correct_px);
         for (ti, &tau) in a.tau.iter().enumerate() {

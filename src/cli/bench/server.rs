@@ -40,7 +40,7 @@ async fn bench(args: ServerBenchArgs) -> anyhow::Result<()> {
     let queries = load_queries(&queries_path)?;
     let engine = {
         let maps = args.maps.clone();
-        tokio::task::spawn_blocking(move || server::engine::localizer_engine(&maps)).await??
+        tokio::task::spawn_blocking(move || server::engine::localizer_engine(&maps, crate::localizer::LocalizerConfig::default())).await??
     };
     let e2 = engine.clone();
     let srv = server::start(ServerConfig::loopback(&args.maps), Box::new(move || Ok(e2))).await?;
