@@ -6,7 +6,7 @@
 #   env: SIDES="640:800"  map long side:query long side pairs, each a full run (the resolution
 #        study varies both together: SIDES="640:640 800:800 1024:1024 1280:1280")
 #        MATCHERS="direct lighterglue auto"   TRIANGULATE=colmap (or xfeat)
-#        PIPELINE=file.json  pipeline settings for `sensloc eval --pipeline`
+#        PIPELINE=file.json  pipeline settings for `sensloc eval --pipeline`, TAG=name for its records
 # - lund, 6-fold: fold f holds out frames f+1, f+7, f+13, ... and localizes each against a map
 #   built without it (and without the other held-out frames; its neighbours along the walk stay
 #   in the map, as in leave-one-out). Folds 0, 2, 4 hold the odd frames: the CALIBRATION half;
@@ -46,7 +46,7 @@ for s in $SIDES; do
     echo "== $(date +%T) lund fold $f ($(tr '\n' ' ' < "$d/holdout.txt")), map $ms px ($TRIANGULATE), query $qs px" >&2
     [ -f "$map/manifest.json" ] || "$BIN" map build --triangulate "$TRIANGULATE" --colmap "$LUND/colmap" --images "$LUND/images" --origin "$ORIGIN" \
       --exclude "$d/holdout.txt" --id lund --out "$map" --long-side "$ms" --seed 7 --no-progress > "$map.build.txt"
-    evaluate "$map" "$d/queries/queries.jsonl" "$d/eval-$TRIANGULATE-$ms-$qs" "$qs"
+    evaluate "$map" "$d/queries/queries.jsonl" "$d/eval-$TRIANGULATE-$ms-$qs${TAG:-}" "$qs"
   done
   if [ -d "$HJ" ]; then
     o=$(python3 -c "import json; d=json.load(open('$HJ/map/origin.json')); print(f\"{d['latitude']},{d['longitude']},{d['altitude']}\")")
@@ -54,7 +54,7 @@ for s in $SIDES; do
     echo "== $(date +%T) herzjesus-p8, map $ms px, query $qs px" >&2
     [ -f "$map/manifest.json" ] || "$BIN" map build --triangulate "$TRIANGULATE" --colmap "$HJ/map/colmap" --images "$HJ/map/images" --origin "$o" \
       --id herzjesus --out "$map" --long-side "$ms" --seed 7 --no-progress > "$map.build.txt"
-    evaluate "$map" "$HJ/queries.jsonl" "$W/herzjesus/eval-$TRIANGULATE-$ms-$qs" "$qs"
+    evaluate "$map" "$HJ/queries.jsonl" "$W/herzjesus/eval-$TRIANGULATE-$ms-$qs${TAG:-}" "$qs"
   else
     echo "($HJ not present: herzjesus-p8 skipped)" >&2
   fi

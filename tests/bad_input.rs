@@ -228,6 +228,10 @@ fn cases() -> Vec<Case> {
         case("capture time a number", mp_meta(meta_with(j!({"capture_time": 1765620000}))), H(400), "capture_time"),
         case("empty map id", mp_meta(meta_with(j!({"map": ""}))), H(422), "empty map id"),
         case("unknown map in metadata", mp_meta(meta_with(j!({"map": "atlantis"}))), H(404), "atlantis"),
+        case("unknown matcher", mp_meta(meta_with(j!({"matcher": "superglue"}))), H(422), "allowed: direct, lighterglue, auto"),
+        case("matcher a number", mp_meta(meta_with(j!({"matcher": 3}))), H(400), "matcher"),
+        case("query long side 100", mp_meta(meta_with(j!({"query_long_side": 100}))), H(422), "query_long_side"),
+        case("query long side 5000", mp_meta(meta_with(j!({"query_long_side": 5000}))), H(422), "[320, 1600] pixels"),
         // --- routes and headers ---
         case("unknown map on the map-addressed route", Req::Http { path: "/v1/maps/atlantis/localize", ctype: Some(mp_type()), body: multipart_parts(Some(img), Some(&meta_with(j!({"map": null})))), headers: vec![] }, H(404), "atlantis"),
         case("metadata map differs from the route's", Req::Http { path: "/v1/maps/lund/localize", ctype: Some(mp_type()), body: multipart_parts(Some(img), Some(&meta_with(j!({"map": "atlantis"})))), headers: vec![] }, H(422), "route"),
@@ -262,6 +266,8 @@ fn cases() -> Vec<Case> {
         case("gRPC zero gravity", grpc(proto(|r| r.gravity = Some(pb::Gravity { x: 0.0, y: 0.0, z: 0.0, accuracy_deg: None }))), G(Code::InvalidArgument), "no direction"),
         case("gRPC bad capture time", grpc(proto(|r| r.capture_time = Some("13/12/2026".into()))), G(Code::InvalidArgument), "capture_time"),
         case("gRPC unknown map", grpc(proto(|r| r.map = Some("atlantis".into()))), G(Code::NotFound), "atlantis"),
+        case("gRPC unknown matcher", grpc(proto(|r| r.matcher = Some("LightGlue".into()))), G(Code::InvalidArgument), "allowed: direct, lighterglue, auto"),
+        case("gRPC query long side 4000", grpc(proto(|r| r.query_long_side = Some(4000))), G(Code::InvalidArgument), "query_long_side"),
         case("gRPC grpc-timeout garbage", Req::Grpc { req: good_proto(), timeout: Some("abc") }, G(Code::InvalidArgument), "grpc-timeout"),
         case("gRPC grpc-timeout of 9 digits", Req::Grpc { req: good_proto(), timeout: Some("123456789m") }, G(Code::InvalidArgument), "grpc-timeout"),
         case("gRPC message over the limit", grpc(proto(|r| r.image = over_body.clone().into())), G(Code::OutOfRange), "too large"),
@@ -378,7 +384,7 @@ async fn send(c: &Client, grpc_addr: std::net::SocketAddr, req: Req) -> (Want, S
 }
 
 /// The number of cases in [`cases`], as README.md and SECURITY.md state it.
-const CASES: usize = 88;
+const CASES: usize = 94;
 
 /// Every "N cases" that README.md and SECURITY.md say of this suite (a mention within a few
 /// words after `bad-input` or `bad_input`, line breaks included).

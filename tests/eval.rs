@@ -218,8 +218,11 @@ fn topk_theta_and_sensor_drops_change_what_they_name() {
     let top3 = eval_with(Ablation { topk: Some(3), ..Default::default() }).results;
     assert!(top3.iter().all(|r| r.retrieval.reference_ids.len() <= 3));
     assert!(default.iter().any(|r| r.retrieval.reference_ids.len() > 3));
-    let strict = eval_with(Ablation { theta: Some(0.05), ..Default::default() }).results;
-    for (s, d) in strict.iter().zip(default) {
+    // θ is the direct matcher's (auto would fall through to LighterGlue's matches).
+    let direct = Some(sensloc::localizer::Matcher::Direct);
+    let loose = eval_with(Ablation { matcher: direct, ..Default::default() }).results;
+    let strict = eval_with(Ablation { theta: Some(0.05), matcher: direct, ..Default::default() }).results;
+    for (s, d) in strict.iter().zip(&loose) {
         assert!(s.inliers.num_matches < d.inliers.num_matches, "θ = 0.05 keeps fewer matches");
     }
     let no_gps = eval_with(Ablation { drop: vec!["gps".into()], ..Default::default() }).results;

@@ -1,6 +1,8 @@
 //! XFeat on the real model and real lund images.
 use std::path::PathBuf;
 
+mod common;
+
 use sensloc::features::preprocess::preprocess_exact;
 use sensloc::features::{decode_image, preprocess, ImageLimits, NetInput, RuntimeConfig, XFeat, DESC_DIM};
 
@@ -105,9 +107,5 @@ fn other_sizes_and_bad_inputs() {
 
 #[test]
 fn committed_model_matches_its_sha256sums() {
-    use sha2::Digest;
-    let sums = std::fs::read_to_string(root().join("models/xfeat/SHA256SUMS")).unwrap();
-    let (want, name) = sums.split_once("  ").expect("sha256sum format");
-    let bytes = std::fs::read(root().join("models/xfeat").join(name.trim())).unwrap();
-    assert_eq!(hex::encode(sha2::Sha256::digest(&bytes)), want);
+    common::assert_matches_sha256sums("models/xfeat");
 }

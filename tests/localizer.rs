@@ -222,3 +222,56 @@ fn bad_images_are_refused() {
         }
     }
 }
+
+#[test]
+fn the_request_chooses_the_matcher_and_the_query_long_side() {
+    let (img, mut meta) = query(0);
+    meta.matcher = Some("lighterglue".into());
+    let r = localizer().localize(&img, &meta).unwrap();
+    assert_eq!((r.status, r.matcher.as_str()), (Status::Localized, "lighterglue"), "{:?}", r.reason);
+    assert!(r.timing_ms.contains_key("lighterglue"), "{:?}", r.timing_ms.keys());
+    meta.matcher = Some("direct".into());
+    meta.query_long_side = Some(1024);
+    let r = localizer().localize(&img, &meta).unwrap();
+    assert_eq!((r.status, r.matcher.as_str()), (Status::Localized, "direct"));
+    for (m, side, field, allowed) in [(Some("superglue"), None, "matcher", "direct, lighterglue, auto"), (None, Some(100), "query_long_side", "[320, 1600]"), (None, Some(4000), "query_long_side", "[320, 1600]")] {
+        meta.matcher = m.map(String::from);
+        meta.query_long_side = side;
+        match localizer().localize(&img, &meta) {
+            Err(LocalizeError::Validation { field: f, allowed: a, .. }) => assert!(f == field && a.contains(allowed), "{f}: {a}"),
+            other => panic!("{m:?} {side:?}: {other:?}"),
+        }
+    }
+}
+
+/// A copy of the demo bundle as format 1: no keypoints file, no `num_keypoints`.
+fn version_1_bundle(dir: &std::path::Path) {
+    sensloc::map::bundle::copy_bundle(MAP.as_ref(), dir).unwrap();
+    std::fs::remove_file(dir.join("keypoints.safetensors")).unwrap();
+    let p = dir.join("manifest.json");
+    let mut v: serde_json::Value = serde_json::from_slice(&std::fs::read(&p).unwrap()).unwrap();
+    v["format_version"] = 1.into();
+    v.as_object_mut().unwrap().remove("num_keypoints");
+    v["files"].as_object_mut().unwrap().remove("keypoints.safetensors");
+    std::fs::write(&p, serde_json::to_vec_pretty(&v).unwrap()).unwrap();
+}
+
+#[test]
+fn lighterglue_on_a_version_1_bundle_is_refused_and_auto_runs_direct() {
+    let d = tempfile::tempdir().unwrap();
+    let bundle = d.path().join("lund");
+    version_1_bundle(&bundle);
+    let loc = Localizer::from_maps_dir(d.path(), LocalizerConfig::default()).expect("a format-1 bundle loads");
+    let (img, mut meta) = query(0);
+    meta.matcher = Some("lighterglue".into());
+    match loc.localize(&img, &meta) {
+        Err(LocalizeError::Validation { field, problem, allowed }) => {
+            assert_eq!(field, "matcher");
+            assert!(problem.contains("format 1") && allowed.contains("sensloc map build"), "{problem} / {allowed}");
+        }
+        other => panic!("{other:?}"),
+    }
+    meta.matcher = Some("auto".into());
+    let r = loc.localize(&img, &meta).unwrap();
+    assert_eq!((r.status, r.matcher.as_str()), (Status::Localized, "direct"));
+}

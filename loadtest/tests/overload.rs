@@ -112,7 +112,7 @@ async fn twice_capacity_is_shed_with_fast_429s_and_recovers() {
     let maps = root().join("maps/lund");
     let engine = {
         let m = maps.clone();
-        tokio::task::spawn_blocking(move || server::engine::localizer_engine(&m)).await.unwrap().expect("demo map + XFeat")
+        tokio::task::spawn_blocking(move || server::engine::localizer_engine(&m, Default::default())).await.unwrap().expect("demo map + XFeat")
     };
     // The production admission defaults: CPUs + 1 workers, a queue bounded by two service quanta.
     let cfg = ServerConfig::loopback(&maps);

@@ -32,7 +32,7 @@ pub struct QueryOutcome {
     /// Whether the query has ground truth (scored); absent in files that predate it → true.
     #[serde(default = "yes")]
     pub has_gt: bool,
-    /// The matcher whose result this is ("direct", "lighterglue"); null when none ran.
+    /// The matcher whose result this is ("direct", "lighterglue", "direct+lighterglue"); null when none ran.
     #[serde(default)]
     pub matcher: Option<String>,
     /// The error of RANSAC's pose whether the decision trusted it or not (LOCALIZED, or refused

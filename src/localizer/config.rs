@@ -32,8 +32,18 @@ pub struct LocalizerConfig {
     pub top_k: usize,
     pub max_points: usize,
     pub matcher: MatcherConfig,
-    /// The matcher a request without `matcher` gets.
+    /// The matcher a request without `matcher` gets. `auto`, chosen on the development
+    /// benchmark's calibration half (README, "Night"): direct alone by day, and the night
+    /// recall of direct + LighterGlue.
     pub default_matcher: Matcher,
+    /// What `auto` runs when direct is not confident: both matchers' correspondences in one
+    /// RANSAC (calibration half, night: 80/80/80 against 53/60/60 for LighterGlue's alone).
+    pub fallback: super::Correspond,
+    /// Mean luma in [0, 1] under which `auto` runs its fallback at once instead of direct first
+    /// (0: never). 0.3 lies between the brightest low-light query (0.22) and the darkest day
+    /// query (0.41) of the calibration half, where running both at once raised night from
+    /// 73/100/100 to 93/100/100 and dark from 80/100/100 to 93/100/100.
+    pub auto_both_below_brightness: f32,
     pub lighterglue: LighterGlueConfig,
     /// The LighterGlue model; None finds `models/lighterglue/lighterglue_L3.onnx`.
     pub lighterglue_model: Option<PathBuf>,
@@ -62,7 +72,9 @@ impl Default for LocalizerConfig {
             top_k: 10,
             max_points: 8000,
             matcher: MatcherConfig::default(),
-            default_matcher: Matcher::default(),
+            default_matcher: Matcher::Auto,
+            fallback: super::Correspond::Both,
+            auto_both_below_brightness: 0.3,
             lighterglue: LighterGlueConfig::default(),
             lighterglue_model: None,
             pose_mode: None,

@@ -1,6 +1,6 @@
 //! The LOCALIZED decision and the reported accuracy. A wrong pose reported as localized is the
-//! worst outcome, so a pose must clear every test here; the defaults are justified by the
-//! measurements in the README ("Decision rule").
+//! worst outcome, so a pose must clear every test here; the defaults were chosen on the
+//! development benchmark's calibration half (docs/eval.md, "Night").
 
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
@@ -9,6 +9,7 @@ use super::result::{Accuracy, Reason};
 use crate::pose::AbsolutePoseResult;
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
 pub struct DecisionConfig {
     /// Minimum RANSAC inliers, and inliers / matches.
     pub min_inliers: usize,
@@ -27,9 +28,9 @@ pub struct DecisionConfig {
 impl Default for DecisionConfig {
     fn default() -> Self {
         Self {
-            min_inliers: 40,
-            min_inlier_ratio: 0.3,
-            accuracy_inflation: 5.0,
+            min_inliers: 50,
+            min_inlier_ratio: 0.25,
+            accuracy_inflation: 3.0,
             max_horizontal_m: 1.0,
             max_vertical_m: 1.0,
             max_heading_deg: 5.0,
@@ -85,15 +86,15 @@ mod tests {
     fn each_test_can_refuse() {
         let cfg = DecisionConfig::default();
         let c = Vector3::new(0.0, 0.0, 1.5);
-        assert_eq!(judge(&cfg, 50, 100, Some(&acc(0.1)), &c, None), None);
-        assert_eq!(judge(&cfg, 39, 100, Some(&acc(0.1)), &c, None), Some(Reason::PoseNotFound));
-        // 50 inliers of 200 matches is under the 30 % ratio.
-        assert_eq!(judge(&cfg, 50, 200, Some(&acc(0.1)), &c, None), Some(Reason::PoseNotFound));
-        assert_eq!(judge(&cfg, 50, 100, Some(&acc(1.1)), &c, None), Some(Reason::LowConfidence));
-        assert_eq!(judge(&cfg, 50, 100, None, &c, None), Some(Reason::LowConfidence));
+        assert_eq!(judge(&cfg, 60, 100, Some(&acc(0.1)), &c, None), None);
+        assert_eq!(judge(&cfg, cfg.min_inliers - 1, 100, Some(&acc(0.1)), &c, None), Some(Reason::PoseNotFound));
+        // 60 inliers of 300 matches is under the 25 % ratio.
+        assert_eq!(judge(&cfg, 60, 300, Some(&acc(0.1)), &c, None), Some(Reason::PoseNotFound));
+        assert_eq!(judge(&cfg, 60, 100, Some(&acc(1.1)), &c, None), Some(Reason::LowConfidence));
+        assert_eq!(judge(&cfg, 60, 100, None, &c, None), Some(Reason::LowConfidence));
         // 45 m from a GPS fix with a 20 m gate: more than two radii away.
         let far = Some((Vector3::new(45.0, 0.0, 0.0), 20.0));
-        assert_eq!(judge(&cfg, 50, 100, Some(&acc(0.1)), &c, far), Some(Reason::LowConfidence));
-        assert_eq!(judge(&cfg, 50, 100, Some(&acc(0.1)), &c, Some((Vector3::new(30.0, 0.0, 0.0), 20.0))), None);
+        assert_eq!(judge(&cfg, 60, 100, Some(&acc(0.1)), &c, far), Some(Reason::LowConfidence));
+        assert_eq!(judge(&cfg, 60, 100, Some(&acc(0.1)), &c, Some((Vector3::new(30.0, 0.0, 0.0), 20.0))), None);
     }
 }

@@ -61,6 +61,28 @@ pub enum Observed<'a> {
     NoCoverage(LocalizeResult),
 }
 
+/// Where the 2D-3D correspondences of one pose estimate come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Correspond {
+    Direct,
+    #[serde(rename = "lighterglue")]
+    Glue,
+    /// Both matchers' correspondences in one RANSAC: more inliers where each alone has few.
+    #[serde(rename = "direct+lighterglue")]
+    Both,
+}
+
+impl Correspond {
+    pub fn name(self) -> &'static str {
+        match self {
+            Correspond::Direct => "direct",
+            Correspond::Glue => "lighterglue",
+            Correspond::Both => "direct+lighterglue",
+        }
+    }
+}
+
 /// What retrieval chose: the sub-map's point ids, the references best first, and the report.
 pub struct Retrieved {
     pub points: Vec<u32>,
@@ -268,13 +290,17 @@ impl Localizer {
         // LighterGlue only when direct gave no confident pose.
         let matcher = self.matcher_for(&obs, opts);
         let result = match matcher {
-            Matcher::Direct | Matcher::Lighterglue => self.match_and_solve(&mut obs, &retrieved, matcher, opts, result, "")?,
+            Matcher::Direct => self.match_and_solve(&mut obs, &retrieved, Correspond::Direct, opts, result, "")?,
+            Matcher::Lighterglue => self.match_and_solve(&mut obs, &retrieved, Correspond::Glue, opts, result, "")?,
+            Matcher::Auto if obs.map().has_keypoints() && obs.brightness.is_some_and(|b| b < self.cfg.auto_both_below_brightness) => {
+                self.match_and_solve(&mut obs, &retrieved, self.cfg.fallback, opts, result, "")?
+            }
             Matcher::Auto => {
-                let direct = self.match_and_solve(&mut obs, &retrieved, Matcher::Direct, opts, result.clone(), "")?;
+                let direct = self.match_and_solve(&mut obs, &retrieved, Correspond::Direct, opts, result.clone(), "")?;
                 if direct.status == Status::Localized || !obs.map().has_keypoints() {
                     direct
                 } else {
-                    let glue = self.match_and_solve(&mut obs, &retrieved, Matcher::Lighterglue, opts, result, "fallback_")?;
+                    let glue = self.match_and_solve(&mut obs, &retrieved, self.cfg.fallback, opts, result, "fallback_")?;
                     // The timing of both passes, whichever answers.
                     let chosen = if glue.status == Status::Localized || glue.inliers.num_inliers > direct.inliers.num_inliers { glue } else { direct };
                     LocalizeResult { timing_ms: finish(obs.timing.clone(), t_start), ..chosen }
@@ -294,22 +320,28 @@ impl Localizer {
         &self,
         obs: &mut Observation,
         retrieved: &Retrieved,
-        matcher: Matcher,
+        how: Correspond,
         opts: &QueryOptions,
         mut result: LocalizeResult,
         stage: &str,
     ) -> Result<LocalizeResult, LocalizeError> {
         let t_start = obs.t_start;
-        result.matcher = matcher.name().to_string();
+        result.matcher = how.name().to_string();
 
         // 5. 2D-3D matching: direct (dual-softmax + MNN over the sub-map, sub-pixel refinement)
         // or LighterGlue against the best references' keypoints, lifted through their points.
         let t = Instant::now();
-        let c = match matcher {
-            Matcher::Lighterglue => self.correspond_lighterglue(obs, &retrieved.references, stage)?,
-            _ => {
-                let theta = opts.theta.unwrap_or_else(|| self.cfg.matcher.threshold_for(obs.req.is_night(), obs.brightness));
-                self.correspond(obs, &retrieved.points, &self.cfg.matcher, theta)?
+        let theta = opts.theta.unwrap_or_else(|| self.cfg.matcher.threshold_for(obs.req.is_night(), obs.brightness));
+        let c = match how {
+            Correspond::Direct => self.correspond(obs, &retrieved.points, &self.cfg.matcher, theta)?,
+            Correspond::Glue => self.correspond_lighterglue(obs, &retrieved.references, stage)?,
+            Correspond::Both => {
+                let mut c = self.correspond(obs, &retrieved.points, &self.cfg.matcher, theta)?;
+                let g = self.correspond_lighterglue(obs, &retrieved.references, stage)?;
+                c.points2d.extend(g.points2d);
+                c.points3d.extend(g.points3d);
+                c.confidence.extend(g.confidence);
+                c
             }
         };
         let (p2, p3) = (c.points2d, c.points3d);
@@ -415,13 +447,15 @@ impl Localizer {
     }
 
     /// Stage 5 with LighterGlue: the query's strongest XFeat keypoints against the keypoints of
-    /// the best `lighterglue.references` references, one pair per network run, lifted to 2D-3D.
+    /// the best `lighterglue.references` references (one run per reference, or one joint run
+    /// over them side by side), lifted to 2D-3D.
     pub fn correspond_lighterglue(&self, obs: &mut Observation, references: &[usize], stage: &str) -> Result<Correspondences, LocalizeError> {
         let map = &obs.map.map;
         let cfg = &self.cfg.lighterglue;
         let t = Instant::now();
         let kcfg = features::KeypointConfig { max_keypoints: cfg.query_keypoints, ..Default::default() };
-        let query = lighterglue::query_set(&features::keypoints::detect(&obs.features, &kcfg), obs.camera.width, obs.camera.height, cfg.query_keypoints);
+        let kps = features::keypoints::detect(&obs.features, &kcfg);
+        let query = lighterglue::query_set(&kps, obs.camera.width, obs.camera.height, cfg.query_keypoints);
         let mut sets = Vec::new();
         let mut points = Vec::new();
         for &i in references.iter().take(cfg.references) {
@@ -431,14 +465,17 @@ impl Localizer {
             sets.push(set);
             points.push(ids);
         }
+        if cfg.joint && sets.len() > 1 {
+            sets = vec![lighterglue::KeypointSet::side_by_side(&sets)];
+            points = vec![points.concat()];
+        }
         lap(&mut obs.timing, &format!("{stage}keypoints"), t);
-        let qxy = query.xy.clone();
         let out = self.glue.run(GlueJob { query, references: sets, min_score: cfg.min_score }).map_err(feature_error)?;
         obs.timing.insert(format!("{stage}lighterglue_queue"), out.queue_ms);
         obs.timing.insert(format!("{stage}lighterglue"), out.inference_ms);
         let lifted = lighterglue::lift(&points, &out.matches);
         Ok(Correspondences {
-            points2d: lifted.iter().map(|l| { let p = qxy[l.query as usize]; Vector2::new(p[0] as f64, p[1] as f64) }).collect(),
+            points2d: lifted.iter().map(|l| Vector2::from(kps[l.query as usize].xy)).collect(),
             points3d: lifted.iter().map(|l| map.point_position(l.point as usize)).collect(),
             confidence: lifted.iter().map(|l| l.score).collect(),
         })

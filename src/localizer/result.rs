@@ -91,8 +91,8 @@ pub struct LocalizeResult {
     /// 0, and left out, outside the server.
     #[serde(default, skip_serializing_if = "is_zero")]
     pub map_generation: u64,
-    /// The matcher whose correspondences gave this result ("direct", "lighterglue"); empty,
-    /// and left out, when no matcher ran.
+    /// The matcher whose correspondences gave this result ("direct", "lighterglue",
+    /// "direct+lighterglue"); empty, and left out, when no matcher ran.
     #[serde(default, skip_serializing_if = "String::is_empty")]
     pub matcher: String,
     #[serde(skip_serializing_if = "Option::is_none")]

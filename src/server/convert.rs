@@ -386,6 +386,8 @@ mod tests {
             gravity: Some(GravityMeta { x: 0.0, y: 1.0, z: 0.0, accuracy_deg: Some(0.5) }),
             capture_time: Some("2026-12-13T10:00:00Z".into()),
             condition: Some("night".into()),
+            matcher: Some("lighterglue".into()),
+            query_long_side: Some(1024),
         };
         let req = metadata_to_proto(Bytes::from_static(b"img"), &meta).unwrap();
         let (img, back) = proto_request(req).unwrap();
@@ -409,6 +411,7 @@ mod tests {
             retrieval: RetrievalInfo::default(),
             timing_ms: Default::default(),
             capture_time: None,
+            candidate: None,
         }
     }
 

@@ -812,6 +812,7 @@ mod tests {
             retrieval: RetrievalInfo::default(),
             timing_ms: [("total".to_string(), 1.0)].into_iter().collect(),
             capture_time: Some("2026-12-13T10:00:00Z".into()),
+            candidate: None,
         };
         same_names(&serde_json::to_value(&result).unwrap(), "LocalizeResult", &msgs, &[], "result");
         let meta = RequestMetadata {

@@ -74,3 +74,15 @@ pub fn spawn_serve(maps: &std::path::Path, extra: &[&str]) -> (std::process::Chi
     });
     (child, rx)
 }
+
+/// Every `HASH  NAME` line of `DIR/SHA256SUMS` (relative to the repository) matches its file.
+pub fn assert_matches_sha256sums(dir: &str) {
+    use sha2::Digest;
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(dir);
+    let sums = std::fs::read_to_string(dir.join("SHA256SUMS")).unwrap();
+    for line in sums.lines().filter(|l| !l.trim().is_empty()) {
+        let (want, name) = line.split_once("  ").expect("sha256sum format");
+        let bytes = std::fs::read(dir.join(name.trim())).unwrap();
+        assert_eq!(hex::encode(sha2::Sha256::digest(&bytes)), want, "{}", name.trim());
+    }
+}

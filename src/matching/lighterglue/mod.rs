@@ -23,23 +23,21 @@ pub struct LighterGlueConfig {
     pub reference_keypoints: usize,
     /// Lowest match score kept (XFeat's LighterGlue default 0.1).
     pub min_score: f32,
+    /// Match the query against all references in one run, side by side on one canvas, instead
+    /// of one run per reference (the query's self-attention is then computed once).
+    pub joint: bool,
 }
 
 impl Default for LighterGlueConfig {
     fn default() -> Self {
-        Self { references: 3, query_keypoints: 2048, reference_keypoints: 2048, min_score: 0.1 }
+        Self { references: 3, query_keypoints: 2048, reference_keypoints: 2048, min_score: 0.1, joint: false }
     }
 }
 
 /// The query's keypoints as the network's input (they come strongest first from `detect`).
 pub fn query_set(kps: &[Keypoint], width: u32, height: u32, cap: usize) -> KeypointSet {
     let kps = &kps[..kps.len().min(cap)];
-    KeypointSet {
-        xy: kps.iter().map(|k| [k.xy[0] as f32, k.xy[1] as f32]).collect(),
-        descriptors: kps.iter().flat_map(|k| k.descriptor).collect(),
-        width,
-        height,
-    }
+    KeypointSet::from_pixels(kps.iter().map(|k| [k.xy[0] as f32, k.xy[1] as f32]), kps.iter().flat_map(|k| k.descriptor).collect(), width, height)
 }
 
 /// A reference's keypoints as the network's input, with the 3D point of each (or `NO_POINT`).
@@ -49,12 +47,7 @@ pub fn reference_set(kps: &ImageKeypoints, width: u32, height: u32, cap: usize) 
     let mut order: Vec<usize> = (0..kps.len()).collect();
     order.sort_by(|&i, &j| (kps.points[i] == NO_POINT).cmp(&(kps.points[j] == NO_POINT)).then(kps.scores[j].total_cmp(&kps.scores[i])).then(i.cmp(&j)));
     order.truncate(cap);
-    let set = KeypointSet {
-        xy: order.iter().map(|&i| kps.xy[i]).collect(),
-        descriptors: order.iter().flat_map(|&i| kps.descriptor(i).iter().map(|h| h.to_f32())).collect(),
-        width,
-        height,
-    };
+    let set = KeypointSet::from_pixels(order.iter().map(|&i| kps.xy[i]), order.iter().flat_map(|&i| kps.descriptor(i).iter().map(|h| h.to_f32())).collect(), width, height);
     (set, order.iter().map(|&i| kps.points[i]).collect())
 }
 
@@ -108,8 +101,8 @@ mod tests {
         let kps = ImageKeypoints { xy: &xy, descriptors: &desc, scores: &scores, points: &points };
         let (set, ids) = reference_set(&kps, 100, 50, 3);
         assert_eq!(ids, vec![9, 7, NO_POINT]);
-        assert_eq!(set.xy, vec![[4.0, 4.0], [2.0, 2.0], [1.0, 1.0]]);
+        assert_eq!(set.positions, vec![[-0.92, -0.42], [-0.96, -0.46], [-0.98, -0.48]]);
         assert_eq!(set.descriptors[3], 1.0, "row 0 is keypoint 3's descriptor");
-        assert_eq!((set.width, set.height, set.descriptors.len()), (100, 50, 3 * 64));
+        assert_eq!(set.descriptors.len(), 3 * 64);
     }
 }

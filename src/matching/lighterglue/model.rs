@@ -20,42 +20,55 @@ const OUT_SCORES: &str = "scores";
 /// Path of the project-owned model, relative to the repository root.
 pub const MODEL_REL_PATH: &str = "models/lighterglue/lighterglue_L3.onnx";
 
-/// One image's keypoints for the matcher: original-image pixels, `len × 64` unit descriptors,
-/// and the image size the positions are normalised by.
+/// Keypoints as the network takes them: LightGlue-normalised positions and `len × 64` unit
+/// descriptors.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct KeypointSet {
-    pub xy: Vec<[f32; 2]>,
+    pub positions: Vec<[f32; 2]>,
     pub descriptors: Vec<f32>,
-    pub width: u32,
-    pub height: u32,
 }
 
 impl KeypointSet {
+    /// From original-image pixels of a `width × height` image: centred, the long side spanning [−1, 1].
+    pub fn from_pixels(xy: impl IntoIterator<Item = [f32; 2]>, descriptors: Vec<f32>, width: u32, height: u32) -> Self {
+        let (cx, cy) = (width as f32 / 2.0, height as f32 / 2.0);
+        let s = width.max(height).max(1) as f32 / 2.0;
+        Self { positions: xy.into_iter().map(|p| [(p[0] - cx) / s, (p[1] - cy) / s]).collect(), descriptors }
+    }
+
+    /// Several images' keypoints as one canvas, side by side along x, `CANVAS_GAP` apart:
+    /// each keeps its own trained scale, and one network run matches a query against all.
+    pub fn side_by_side(sets: &[KeypointSet]) -> Self {
+        let mut out = KeypointSet::default();
+        for (i, s) in sets.iter().enumerate() {
+            let dx = i as f32 * (2.0 + CANVAS_GAP);
+            out.positions.extend(s.positions.iter().map(|p| [p[0] + dx, p[1]]));
+            out.descriptors.extend_from_slice(&s.descriptors);
+        }
+        out
+    }
+
     pub fn len(&self) -> usize {
-        self.xy.len()
+        self.positions.len()
     }
 
     pub fn is_empty(&self) -> bool {
-        self.xy.is_empty()
-    }
-
-    /// LightGlue's normalisation: centred, the long side spanning [−1, 1].
-    fn normalised(&self) -> Vec<f32> {
-        let (cx, cy) = (self.width as f32 / 2.0, self.height as f32 / 2.0);
-        let s = self.width.max(self.height).max(1) as f32 / 2.0;
-        self.xy.iter().flat_map(|p| [(p[0] - cx) / s, (p[1] - cy) / s]).collect()
+        self.positions.is_empty()
     }
 
     fn check(&self, which: &str) -> Result<(), FeatureError> {
-        if self.descriptors.len() != self.xy.len() * DIM {
-            return Err(FeatureError::BadInput(format!("{which}: {} descriptor values for {} keypoints of 64", self.descriptors.len(), self.xy.len())));
+        if self.descriptors.len() != self.positions.len() * DIM {
+            return Err(FeatureError::BadInput(format!("{which}: {} descriptor values for {} keypoints of 64", self.descriptors.len(), self.positions.len())));
         }
-        if self.xy.iter().flatten().chain(&self.descriptors).any(|v| !v.is_finite()) {
+        if self.positions.iter().flatten().chain(&self.descriptors).any(|v| !v.is_finite()) {
             return Err(FeatureError::BadInput(format!("{which}: keypoints or descriptors are not finite")));
         }
         Ok(())
     }
 }
+
+/// Normalised units between two images of a canvas (an image spans 2 along its long side).
+pub const CANVAS_GAP: f32 = 1.0;
 
 /// A match between keypoint `a` of the first set and `b` of the second, with its score in (0, 1].
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -100,11 +113,11 @@ impl LighterGlue {
         if a.is_empty() || b.is_empty() {
             return Ok(Vec::new());
         }
-        let (ka, kb) = (a.normalised(), b.normalised());
+        let (ka, kb) = (a.positions.as_flattened(), b.positions.as_flattened());
         let (na, nb) = (a.len() as i64, b.len() as i64);
         let outputs = self.session.run(ort::inputs![
-            IN_KPTS[0] => TensorRef::from_array_view(([1, na, 2], ka.as_slice()))?,
-            IN_KPTS[1] => TensorRef::from_array_view(([1, nb, 2], kb.as_slice()))?,
+            IN_KPTS[0] => TensorRef::from_array_view(([1, na, 2], ka))?,
+            IN_KPTS[1] => TensorRef::from_array_view(([1, nb, 2], kb))?,
             IN_DESC[0] => TensorRef::from_array_view(([1, na, DIM as i64], a.descriptors.as_slice()))?,
             IN_DESC[1] => TensorRef::from_array_view(([1, nb, DIM as i64], b.descriptors.as_slice()))?,
         ])?;
@@ -137,11 +150,13 @@ mod tests {
 
     #[test]
     fn normalisation_centres_and_scales_by_the_long_side() {
-        let k = KeypointSet { xy: vec![[0.0, 0.0], [512.0, 384.0], [1024.0, 768.0]], descriptors: vec![0.0; 3 * DIM], width: 1024, height: 768 };
-        assert_eq!(k.normalised(), vec![-1.0, -0.75, 0.0, 0.0, 1.0, 0.75]);
+        let k = KeypointSet::from_pixels([[0.0, 0.0], [512.0, 384.0], [1024.0, 768.0]], vec![0.0; 3 * DIM], 1024, 768);
+        assert_eq!(k.positions, vec![[-1.0, -0.75], [0.0, 0.0], [1.0, 0.75]]);
+        let two = KeypointSet::side_by_side(&[k.clone(), k.clone()]);
+        assert_eq!((two.len(), two.positions[3], two.positions[4]), (6, [2.0, -0.75], [3.0, 0.0]));
         let bad = KeypointSet { descriptors: vec![0.0; DIM], ..k.clone() };
         assert!(bad.check("q").is_err());
-        let nan = KeypointSet { xy: vec![[f32::NAN, 0.0]], descriptors: vec![0.0; DIM], ..k };
+        let nan = KeypointSet { positions: vec![[f32::NAN, 0.0]], descriptors: vec![0.0; DIM] };
         assert!(nan.check("q").unwrap_err().to_string().contains("not finite"));
     }
 }
