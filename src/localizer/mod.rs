@@ -252,8 +252,7 @@ impl Localizer {
             return Ok(Observed::NoCoverage(not_localized(None, Reason::NoMapCoverage, timing, t_start, &req)));
         };
         let prior = SensorPrior::from_request(&req, map.map.enu_frame(), &self.cfg.prior);
-        let matcher = opts.matcher.or(req.matcher).unwrap_or(self.cfg.default_matcher);
-        if matcher == Matcher::Lighterglue && !map.map.has_keypoints() {
+        if self.matcher_for(&req, opts) == Matcher::Lighterglue && !map.map.has_keypoints() {
             return Err(LocalizeError::validation(
                 "matcher",
                 format!("map '{}' has no per-reference keypoints (bundle format 1), which lighterglue matches against", map.map.id()),
@@ -286,9 +285,10 @@ impl Localizer {
             return Ok(result);
         }
 
-        // 5–7. Matching, gravity-guided LO-RANSAC PnP, decision. `auto` runs direct first and
-        // LighterGlue only when direct gave no confident pose.
-        let matcher = self.matcher_for(&obs, opts);
+        // 5–7. Matching, gravity-guided LO-RANSAC PnP, decision. `auto` runs direct and
+        // LighterGlue together on a dark frame; otherwise direct first, and both only when direct
+        // gave no confident pose.
+        let matcher = self.matcher_for(&obs.req, opts);
         let result = match matcher {
             Matcher::Direct => self.match_and_solve(&mut obs, &retrieved, Correspond::Direct, opts, result, "")?,
             Matcher::Lighterglue => self.match_and_solve(&mut obs, &retrieved, Correspond::Glue, opts, result, "")?,
@@ -311,8 +311,8 @@ impl Localizer {
     }
 
     /// The request's matcher, unless evaluation overrides it, else the configured default.
-    pub fn matcher_for(&self, obs: &Observation, opts: &QueryOptions) -> Matcher {
-        opts.matcher.or(obs.req.matcher).unwrap_or(self.cfg.default_matcher)
+    pub fn matcher_for(&self, req: &ValidatedRequest, opts: &QueryOptions) -> Matcher {
+        opts.matcher.or(req.matcher).unwrap_or(self.cfg.default_matcher)
     }
 
     /// Stages 5–7 with one matcher; stage timings are recorded as `{stage}matching`, `{stage}pose`.

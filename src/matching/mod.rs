@@ -1,7 +1,8 @@
 //! `matching`: the direct 2D-3D matcher (SensLoc §3.3). Query coarse XFeat descriptors are
 //! correlated with the sub-map's averaged 3D-point descriptors; dual-softmax, mutual nearest
 //! neighbours and a confidence threshold give cell ↔ point matches, then each matched cell is
-//! refined to a sub-pixel position ([`Refinement`]).
+//! refined to a sub-pixel position ([`Refinement`]). [`lighterglue`] is the attention matcher
+//! of query keypoints against the references' stored keypoints; [`Matcher`] picks between them.
 
 mod bf16;
 mod int8;

@@ -150,7 +150,10 @@ pub fn metadata_to_proto(image: Bytes, meta: &RequestMetadata) -> Result<pb::Loc
         matcher: meta.matcher.clone(),
         query_long_side: meta
             .query_long_side
-            .map(|v| u32::try_from(v).map_err(|_| ApiError::invalid("query_long_side", format!("{v} is out of range"), format!("[{}, {}] pixels", crate::sensor::validate::QUERY_LONG_SIDE_RANGE.0, crate::sensor::validate::QUERY_LONG_SIDE_RANGE.1))))
+            .map(|v| {
+                let (lo, hi) = crate::sensor::validate::QUERY_LONG_SIDE_RANGE;
+                u32::try_from(v).map_err(|_| ApiError::invalid("query_long_side", format!("{v} is out of range"), format!("[{lo}, {hi}] pixels")))
+            })
             .transpose()?,
     })
 }
