@@ -94,7 +94,7 @@ pub fn night(img: &RgbImage, seed: u64, id: &str) -> RgbImage {
     let exposure = (-EXPOSURE_STOPS).exp2();
     // 1–3: re-lit albedo, windows, exposure (linear, relative to full-exposure white).
     let mut buf = vec![0f32; (w * h * 3) as usize];
-    for (y, x, p) in img.enumerate_pixels().map(|(x, y, p)| (y, x, p)) {
+    for (x, y, p) in img.enumerate_pixels() {
         let (xf, yf) = (x as f32 + 0.5, y as f32 + 0.5);
         let mut e = [AMBIENT; 3];
         for pool in &scene.pools {

@@ -92,6 +92,7 @@ pub struct Retrieved {
 
 /// 2D-3D correspondences: refined pixels in the upright image, world points, and each match's
 /// dual-softmax confidence.
+#[derive(Clone)]
 pub struct Correspondences {
     pub points2d: Vec<Vector2<f64>>,
     pub points3d: Vec<Vector3<f64>>,
@@ -289,18 +290,21 @@ impl Localizer {
         // LighterGlue together on a dark frame; otherwise direct first, and both only when direct
         // gave no confident pose.
         let matcher = self.matcher_for(&obs.req, opts);
+        // The direct matcher's correspondences, computed once even when `auto` falls back.
+        let mut direct = None;
+        let mut solve = |obs: &mut Observation, how, result, stage| self.match_and_solve(obs, &retrieved, how, opts, result, stage, &mut direct);
         let result = match matcher {
-            Matcher::Direct => self.match_and_solve(&mut obs, &retrieved, Correspond::Direct, opts, result, "")?,
-            Matcher::Lighterglue => self.match_and_solve(&mut obs, &retrieved, Correspond::Glue, opts, result, "")?,
+            Matcher::Direct => solve(&mut obs, Correspond::Direct, result, "")?,
+            Matcher::Lighterglue => solve(&mut obs, Correspond::Glue, result, "")?,
             Matcher::Auto if obs.map().has_keypoints() && obs.brightness.is_some_and(|b| b < self.cfg.auto_both_below_brightness) => {
-                self.match_and_solve(&mut obs, &retrieved, self.cfg.fallback, opts, result, "")?
+                solve(&mut obs, self.cfg.fallback, result, "")?
             }
             Matcher::Auto => {
-                let direct = self.match_and_solve(&mut obs, &retrieved, Correspond::Direct, opts, result.clone(), "")?;
+                let direct = solve(&mut obs, Correspond::Direct, result.clone(), "")?;
                 if direct.status == Status::Localized || !obs.map().has_keypoints() {
                     direct
                 } else {
-                    let glue = self.match_and_solve(&mut obs, &retrieved, self.cfg.fallback, opts, result, "fallback_")?;
+                    let glue = solve(&mut obs, self.cfg.fallback, result, "fallback_")?;
                     // The timing of both passes, whichever answers.
                     let chosen = if glue.status == Status::Localized || glue.inliers.num_inliers > direct.inliers.num_inliers { glue } else { direct };
                     LocalizeResult { timing_ms: finish(obs.timing.clone(), t_start), ..chosen }
@@ -316,6 +320,8 @@ impl Localizer {
     }
 
     /// Stages 5–7 with one matcher; stage timings are recorded as `{stage}matching`, `{stage}pose`.
+    /// `direct` holds the direct matcher's correspondences once they have been computed.
+    #[allow(clippy::too_many_arguments)]
     fn match_and_solve(
         &self,
         obs: &mut Observation,
@@ -324,6 +330,7 @@ impl Localizer {
         opts: &QueryOptions,
         mut result: LocalizeResult,
         stage: &str,
+        direct: &mut Option<Correspondences>,
     ) -> Result<LocalizeResult, LocalizeError> {
         let t_start = obs.t_start;
         result.matcher = how.name().to_string();
@@ -331,16 +338,22 @@ impl Localizer {
         // 5. 2D-3D matching: direct (dual-softmax + MNN over the sub-map, sub-pixel refinement)
         // or LighterGlue against the best references' keypoints, lifted through their points.
         let t = Instant::now();
-        let theta = opts.theta.unwrap_or_else(|| self.cfg.matcher.threshold_for(obs.req.is_night(), obs.brightness));
         let c = match how {
-            Correspond::Direct => self.correspond(obs, &retrieved.points, &self.cfg.matcher, theta)?,
             Correspond::Glue => self.correspond_lighterglue(obs, &retrieved.references, stage)?,
-            Correspond::Both => {
-                let mut c = self.correspond(obs, &retrieved.points, &self.cfg.matcher, theta)?;
-                let g = self.correspond_lighterglue(obs, &retrieved.references, stage)?;
-                c.points2d.extend(g.points2d);
-                c.points3d.extend(g.points3d);
-                c.confidence.extend(g.confidence);
+            Correspond::Direct | Correspond::Both => {
+                let mut c = match direct {
+                    Some(d) => d.clone(),
+                    None => {
+                        let theta = opts.theta.unwrap_or_else(|| self.cfg.matcher.threshold_for(obs.req.is_night(), obs.brightness));
+                        direct.insert(self.correspond(obs, &retrieved.points, &self.cfg.matcher, theta)?).clone()
+                    }
+                };
+                if how == Correspond::Both {
+                    let g = self.correspond_lighterglue(obs, &retrieved.references, stage)?;
+                    c.points2d.extend(g.points2d);
+                    c.points3d.extend(g.points3d);
+                    c.confidence.extend(g.confidence);
+                }
                 c
             }
         };
@@ -386,7 +399,7 @@ impl Localizer {
         };
 
         // 7. Decision and response. A refused pose is never returned as if it were one, but it
-        // is kept as the candidate (`candidate_cam_from_world`) for evaluation.
+        // is kept as the `candidate` for evaluation.
         let accuracy = decision::accuracy(&est, self.cfg.decision.accuracy_inflation);
         let gps = obs.prior.position_enu.zip(obs.prior.radius_m);
         let verdict = decision::judge(&self.cfg.decision, s.num_inliers, p2.len(), accuracy.as_ref(), &est.pose.centre(), gps);
