@@ -5,6 +5,7 @@ A proxy until the map builder exists: the query is one lund image's 80x60 = 4800
 averaged 3D-point descriptors of a real sub-map). Reads data/lund and models/xfeat/xfeat.onnx.
 
 usage: .venv/bin/python scripts/matching_real_descriptors.py OUT_DIR [QUERY_INDEX] [NUM_POINTS]
+(NUM_POINTS up to 38,400: the most reliable cells of up to 8 neighbours)
 """
 import sys, os
 import numpy as np
@@ -30,7 +31,9 @@ def dense(name):
 
 q, _ = dense(imgs[qi])
 pts, rels = [], []
-for k in [qi - 2, qi - 1, qi + 1, qi + 2]:
+# Enough neighbours (nearest first) for NUM_POINTS at 4800 cells each, up to 4 on either side.
+reach = min(4, max(2, -(-num_points // (2 * 4800))))
+for k in [qi + d for r in range(1, reach + 1) for d in (-r, r)]:
     if 0 <= k < len(imgs):
         d, r = dense(imgs[k])
         pts.append(d)

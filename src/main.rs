@@ -28,6 +28,8 @@ enum Command {
 
 fn main() -> anyhow::Result<()> {
     sensloc::cli::init_tracing();
+    // A typo in the SIMD cap must not silently run the native kernels.
+    sensloc::matching::simd::cap_from_env().map_err(anyhow::Error::msg)?;
     match Cli::parse().command {
         Command::Bench(c) => sensloc::cli::bench::run(c),
         Command::Map(c) => sensloc::cli::map::run(c),

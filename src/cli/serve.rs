@@ -32,6 +32,7 @@ pub fn localizer_loader(cfg: &ServerConfig) -> Loader {
 }
 
 async fn serve(cfg: ServerConfig) -> anyhow::Result<()> {
+    tracing::info!(simd = %crate::matching::simd::isa().describe(), cap = crate::matching::simd::cap().name(), "matcher kernels");
     if cfg.api_keys.is_enabled() {
         tracing::info!(keys = ?cfg.api_keys.names(), "API keys required on /v1");
     } else {

@@ -11,14 +11,7 @@ pub(crate) const QUAD: usize = 4;
 const KPAIRS: usize = super::DESCRIPTOR_DIM / 2;
 
 pub(crate) fn available() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::arch::is_x86_feature_detected!("avx512f") && std::arch::is_x86_feature_detected!("avx512bf16")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
+    super::simd::isa().avx512_bf16
 }
 
 /// Round-to-nearest-even f32 → bf16 bits (inputs are finite).
@@ -73,7 +66,7 @@ pub(crate) fn correlate(q: &[u32], n_pad: usize, pts: &PackedPoints, tile: &mut 
     // Internal invariants (not input-derived): shapes come from pack_query/pack_points.
     assert!(n_pad.is_multiple_of(QUAD) && q.len() >= n_pad * KPAIRS);
     assert!(pts.p_pad.is_multiple_of(GROUP) && pts.pairs.len() == KPAIRS * pts.p_pad && tile.len() >= n_pad * pts.p_pad);
-    assert!(available());
+    assert!(super::simd::detected_isa().avx512_bf16);
     #[cfg(target_arch = "x86_64")]
     // SAFETY: AVX512F/BF16 present (asserted); every pointer offset stays inside the slices by the
     // shape assertions above.

@@ -12,10 +12,15 @@
 //!   any other column scores < 2(max_j C_ij - Δ) - min_j ln c_j, so when the best kept column
 //!   beats that bound the row argmax is certified exact. Uncertified rows (rare; counted in
 //!   `MatchResult::rows_recomputed`) get C recomputed by a second, small product.
+//!
+//! With an approximate product (int8, bf16) the sums come from it, but the decisions do not:
+//! pass 1 keeps each column's two best rows, and the kept columns, the top two and the matched
+//! pairs are scored again on exact f32 dot products, so a near-tie is settled as f32 would.
 
 use faer::{Accum, MatMut, MatRef, Par};
 
 use super::bf16::{self, PackedPoints};
+use super::f32_tile;
 use super::int8;
 use super::kernels;
 use super::MatchError;
@@ -31,8 +36,10 @@ pub struct PointDescriptors {
     data_t: Vec<f32>,
     /// bf16 pairs for the AVX512_BF16 kernel, when the CPU has it.
     bf16: Option<PackedPoints>,
-    /// int8 quads for the AVX512_VNNI kernel, when the CPU has it.
-    int8: Option<int8::PackedPoints>,
+    /// f32 packed for this crate's own kernels, used below AVX-512 (faer's product is used there).
+    f32_tile: Option<(f32_tile::Kernel, f32_tile::PackedPoints)>,
+    /// int8 quads and the int8 kernel that reads them, when the CPU has one.
+    int8: Option<(int8::Kernel, int8::PackedPoints)>,
 }
 
 impl PointDescriptors {
@@ -46,16 +53,22 @@ impl PointDescriptors {
     /// the per-query path: the sub-map changes with every query).
     pub fn for_product(desc: &[f32], product: Product) -> Result<Self, MatchError> {
         let data = normalised_rows(desc, "point descriptors", 1.0)?;
-        let (has_bf16, has_int8) = (bf16::available(), int8::available());
+        let isa = super::simd::isa();
+        let int8_kernel = int8::Kernel::best(&isa);
+        let has_bf16 = bf16::available();
         let chosen = match product {
-            Product::Int8 if has_int8 => Product::Int8,
+            Product::Int8 if int8_kernel.is_some() => Product::Int8,
             Product::Int8 | Product::Bf16 if has_bf16 => Product::Bf16,
             _ => Product::F32,
         };
-        let mut out = Self { data, data_t: Vec::new(), bf16: None, int8: None };
+        let mut out = Self { data, data_t: Vec::new(), f32_tile: None, bf16: None, int8: None };
         match chosen {
-            Product::Int8 => out.int8 = Some(int8::pack_points(&out.data)),
+            Product::Int8 => out.int8 = int8_kernel.map(|k| (k, int8::pack_points(&out.data))),
             Product::Bf16 => out.bf16 = Some(bf16::pack_points(&out.data)),
+            Product::F32 if !isa.avx512f => {
+                let k = f32_tile::Kernel::best(&isa);
+                out.f32_tile = Some((k, f32_tile::pack_points(&out.data)));
+            }
             Product::F32 => {
                 let p = out.data.len() / DESCRIPTOR_DIM;
                 out.data_t = vec![0.0f32; out.data.len()];
@@ -91,6 +104,16 @@ impl PointDescriptors {
             Product::Bf16
         } else {
             Product::F32
+        }
+    }
+
+    /// The kernel behind [`Self::product`], e.g. "int8 (AVX2 maddubs)".
+    pub fn kernel_name(&self) -> &'static str {
+        match (&self.int8, &self.bf16, &self.f32_tile) {
+            (Some((k, _)), _, _) => k.name(),
+            (None, Some(_), _) => "bf16 (AVX512_BF16)",
+            (None, None, Some((k, _))) => k.name(),
+            _ => "f32 (faer)",
         }
     }
 
@@ -138,6 +161,7 @@ pub struct MatchResult {
 
 /// How the product is tiled and threaded.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default)]
 pub struct DualSoftmaxParams {
     /// τ; C = <f2d, f3d>/τ. Allowed [0.01, 10]; exp(C - 1/τ) is clamped at e^-87 (the smallest
     /// normal f32), which only matters for entries that are negligible anyway.
@@ -147,14 +171,18 @@ pub struct DualSoftmaxParams {
     /// Worker threads; 0 = all available cores.
     pub threads: usize,
     /// Δ in cosine units: pass 1 keeps the columns within Δ/τ (in C) of each row's maximum. Larger
-    /// Δ keeps more columns but certifies more rows; results are exact for any Δ ≥ 0.
+    /// Δ keeps more columns but certifies more rows; results are exact for any Δ ≥ 0. 0.12: on
+    /// real XFeat descriptors at τ = 0.05 it keeps ~60 columns per row and leaves ~1 % of the
+    /// candidate rows to the recompute pass (0.15 keeps 130, 13 % over the cap; 0.08 recomputes 25 %).
     pub candidate_margin: f32,
+    /// The arithmetic of the product (the best the CPU has of it; see [`Product`]).
+    pub product: Product,
 }
 
 /// The arithmetic of the correlation product, chosen when the points are packed
 /// (`PointDescriptors::for_product`). Default int8: 2× faster than f32 here, and MNN and
 /// confident matches unchanged on the tests; it falls back to bf16, then f32, where the CPU
-/// lacks the instructions.
+/// (or the SIMD cap) lacks the instructions.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Product {
@@ -162,16 +190,21 @@ pub enum Product {
     F32,
     /// AVX512_BF16 `vdpbf16ps` (C within ~2e-3 at τ = 0.1).
     Bf16,
-    /// AVX512_VNNI `vpdpbusd` on per-vector-scaled int8 (C within ~1e-2 at τ = 0.1).
+    /// u8·i8 products on per-vector-scaled int8 (C within ~2e-2 at τ = 0.05): AVX512_VNNI,
+    /// AVX-VNNI or AVX2 `vpmaddubsw`, the best the CPU has.
     #[default]
     Int8,
 }
 
 impl Default for DualSoftmaxParams {
     fn default() -> Self {
-        Self { temperature: 0.1, row_block: 128, threads: 0, candidate_margin: 0.15 }
+        Self { temperature: super::CALIBRATED_TAU, row_block: 128, threads: 0, candidate_margin: 0.12, product: Product::default() }
     }
 }
+
+/// Cosine window below a row's maximum in which an approximate product's values are replaced by
+/// exact ones (measured on real XFeat descriptors: about 8 columns per row).
+const EXACT_MARGIN: f32 = 0.05;
 
 /// Most kept columns per row; beyond that the row is left to the recompute pass.
 const MAX_KEPT_PER_ROW: usize = 256;
@@ -179,8 +212,7 @@ const MAX_KEPT_PER_ROW: usize = 256;
 /// Per-thread state of pass 1: column accumulators and the kept columns of its rows.
 struct Pass1 {
     sum: Vec<f32>,
-    best: Vec<f32>,
-    arg: Vec<u32>,
+    top: kernels::ColumnTop2,
     /// Kept (column, C) of row k are kept[offsets[k]..offsets[k+1]]; `complete[k]` false when capped.
     kept: Vec<(u32, f32)>,
     offsets: Vec<usize>,
@@ -216,7 +248,8 @@ pub fn match_descriptors(query: &[f32], points: &PointDescriptors, params: &Dual
 
     let margin = if params.candidate_margin.is_finite() { params.candidate_margin.max(0.0) / tau } else { 0.0 };
 
-    // Pass 1: row sums, column sums, column argmax of 2C - ln r, kept columns per row.
+    let exact_points = (points.product() != Product::F32).then(|| points.as_slice());
+    // Pass 1: row sums, column sums, column top-2 of 2C - ln r, kept columns per row.
     let mut log_row = vec![0.0f32; m];
     let rows_per_thread = m.div_ceil(threads).div_ceil(block) * block;
     let states: Vec<Pass1> = std::thread::scope(|s| {
@@ -225,27 +258,26 @@ pub fn match_descriptors(query: &[f32], points: &PointDescriptors, params: &Dual
             .enumerate()
             .map(|(t, lr)| {
                 let q = &q;
-                s.spawn(move || pass1(q, corr, p, t * rows_per_thread, lr, block, shift, margin))
+                s.spawn(move || pass1(q, corr, exact_points, p, t * rows_per_thread, lr, block, shift, margin))
             })
             .collect();
         handles.into_iter().map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e))).collect()
     });
-    let (mut col_sum, mut col_best, mut col_arg) = (vec![0.0f32; p], vec![f32::NEG_INFINITY; p], vec![0u32; p]);
+    let mut col_sum = vec![0.0f32; p];
+    let mut top = kernels::ColumnTop2::new(p);
     for st in &states {
-        for j in 0..p {
-            col_sum[j] += st.sum[j];
-            // Later threads hold later rows: strictly greater keeps the earliest row on ties.
-            if st.best[j] > col_best[j] {
-                col_best[j] = st.best[j];
-                col_arg[j] = st.arg[j];
-            }
-        }
+        col_sum.iter_mut().zip(&st.sum).for_each(|(a, b)| *a += b);
+        // Later threads hold later rows.
+        top.merge(&st.top);
     }
     let log_col: Vec<f32> = col_sum.iter().map(|&c| c.max(f32::MIN_POSITIVE).ln()).collect();
     let min_log_col = log_col.iter().copied().fold(f32::INFINITY, f32::min);
+    // The sums are aggregates and robust to an approximate product; the argmax decisions are not,
+    // so every decision below is taken on exact f32 values of C.
+    let exact = |i: u32, j: u32| exact_c(&q, points.as_slice(), i as usize, j as usize);
 
-    // Row argmax for the rows that are some column's best.
-    let mut cand: Vec<u32> = col_arg.clone();
+    // Row argmax for the rows that are some column's best or second best.
+    let mut cand: Vec<u32> = top.arg.iter().copied().chain(top.arg2.iter().zip(&top.second).filter(|(_, s)| s.is_finite()).map(|(a, _)| *a)).collect();
     cand.sort_unstable();
     cand.dedup();
     let mut row_best: Vec<(u32, u32, f32)> = Vec::with_capacity(cand.len());
@@ -255,6 +287,7 @@ pub fn match_descriptors(query: &[f32], points: &PointDescriptors, params: &Dual
         let st = &states[t];
         let certified = st.complete[k].then(|| {
             let (mut bj, mut bv) = (0u32, f32::NEG_INFINITY);
+            // The kept values near the maximum are exact already (pass 1 replaced them).
             for &(j, c) in &st.kept[st.offsets[k]..st.offsets[k + 1]] {
                 let v = 2.0 * c - log_col[j as usize];
                 if v > bv {
@@ -284,14 +317,28 @@ pub fn match_descriptors(query: &[f32], points: &PointDescriptors, params: &Dual
                 .collect();
             handles.into_iter().flat_map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e))).collect()
         });
-        row_best.extend(extra);
+        row_best.extend(extra.into_iter().map(|(i, j, _)| (i, j, 2.0 * exact(i, j) - log_col[j as usize])));
         row_best.sort_unstable_by_key(|r| r.0);
     }
 
+    // Mutual: the row is its column's best on exact values among the column's top two.
+    let col_winner = |j: usize| {
+        let a1 = top.arg[j];
+        if !top.second[j].is_finite() {
+            return a1;
+        }
+        let a2 = top.arg2[j];
+        let (s1, s2) = (2.0 * exact(a1, j as u32) - log_row[a1 as usize], 2.0 * exact(a2, j as u32) - log_row[a2 as usize]);
+        if s1 > s2 || (s1 == s2 && a1 < a2) {
+            a1
+        } else {
+            a2
+        }
+    };
     let mut matches = Vec::new();
     let mut num_mutual = 0;
     for (i, j, score) in row_best {
-        if col_arg[j as usize] != i {
+        if col_winner(j as usize) != i {
             continue;
         }
         num_mutual += 1;
@@ -304,6 +351,19 @@ pub fn match_descriptors(query: &[f32], points: &PointDescriptors, params: &Dual
     Ok(MatchResult { matches, num_mutual, threshold, rows_recomputed })
 }
 
+/// C_ij in f32 from the normalised rows (the query rows carry 1/τ).
+fn exact_c(q: &[f32], p: &[f32], i: usize, j: usize) -> f32 {
+    let (a, b) = (&q[i * DESCRIPTOR_DIM..(i + 1) * DESCRIPTOR_DIM], &p[j * DESCRIPTOR_DIM..(j + 1) * DESCRIPTOR_DIM]);
+    // Eight independent partial sums, so that the loop vectorises.
+    let mut acc = [0.0f32; 8];
+    for (x, y) in a.chunks_exact(8).zip(b.chunks_exact(8)) {
+        for l in 0..8 {
+            acc[l] += x[l] * y[l];
+        }
+    }
+    acc.iter().sum()
+}
+
 fn effective_threads(requested: usize, m: usize, block: usize) -> usize {
     let avail = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
     let t = if requested == 0 { avail } else { requested };
@@ -314,22 +374,25 @@ fn effective_threads(requested: usize, m: usize, block: usize) -> usize {
 #[derive(Default)]
 struct Scratch {
     packed: Vec<u32>,
-    scales: Vec<f32>,
+    padded: Vec<f32>,
+    query: int8::PackedQuery,
 }
 
 /// The matrix product behind the tiles.
 enum Correlator<'a> {
     /// faer f32 product with the column-major points.
     F32(&'a [f32]),
+    F32Tile(f32_tile::Kernel, &'a f32_tile::PackedPoints),
     Bf16(&'a PackedPoints),
-    Int8(&'a int8::PackedPoints),
+    Int8(int8::Kernel, &'a int8::PackedPoints),
 }
 
 impl<'a> Correlator<'a> {
     fn of(points: &'a PointDescriptors) -> Self {
-        match (&points.int8, &points.bf16) {
-            (Some(b), _) => Correlator::Int8(b),
-            (None, Some(b)) => Correlator::Bf16(b),
+        match (&points.int8, &points.bf16, &points.f32_tile) {
+            (Some((k, b)), _, _) => Correlator::Int8(*k, b),
+            (None, Some(b), _) => Correlator::Bf16(b),
+            (None, None, Some((k, b))) => Correlator::F32Tile(*k, b),
             _ => Correlator::F32(points.data_t.as_slice()),
         }
     }
@@ -339,7 +402,8 @@ impl<'a> Correlator<'a> {
         match self {
             Correlator::F32(_) => p,
             Correlator::Bf16(b) => b.p_pad,
-            Correlator::Int8(b) => b.p_pad,
+            Correlator::Int8(_, b) => b.p_pad,
+            Correlator::F32Tile(_, b) => b.p_pad,
         }
     }
 
@@ -358,25 +422,26 @@ impl<'a> Correlator<'a> {
                 let rhs = MatRef::from_column_major_slice(q_rows, DESCRIPTOR_DIM, rows);
                 faer::linalg::matmul::matmul(dst, Accum::Replace, lhs, rhs, 1.0f32, Par::Seq);
             }
+            Correlator::F32Tile(k, b) => f32_tile::correlate(*k, q_rows, &mut scratch.padded, b, tile),
             Correlator::Bf16(b) => {
                 let n_pad = bf16::pack_query(q_rows, &mut scratch.packed);
                 bf16::correlate(&scratch.packed, n_pad, b, tile);
             }
-            Correlator::Int8(b) => {
-                let n_pad = int8::pack_query(q_rows, &mut scratch.packed, &mut scratch.scales);
-                int8::correlate(&scratch.packed, &scratch.scales, n_pad, b, tile);
+            Correlator::Int8(k, b) => {
+                int8::pack_query(*k, q_rows, &mut scratch.query);
+                int8::correlate(*k, &scratch.query, b, tile);
             }
         }
     }
 }
 
 #[allow(clippy::too_many_arguments)]
-fn pass1(q: &[f32], corr: &Correlator, p: usize, row0: usize, log_row: &mut [f32], block: usize, shift: f32, margin: f32) -> Pass1 {
+/// `exact_points`: the f32 point rows when the product is approximate (None when it is f32).
+fn pass1(q: &[f32], corr: &Correlator, exact_points: Option<&[f32]>, p: usize, row0: usize, log_row: &mut [f32], block: usize, shift: f32, margin: f32) -> Pass1 {
     let n = log_row.len();
     let mut st = Pass1 {
         sum: vec![0.0; p],
-        best: vec![f32::NEG_INFINITY; p],
-        arg: vec![0; p],
+        top: kernels::ColumnTop2::new(p),
         kept: Vec::with_capacity(n * 16),
         offsets: Vec::with_capacity(n + 1),
         complete: Vec::with_capacity(n),
@@ -390,13 +455,26 @@ fn pass1(q: &[f32], corr: &Correlator, p: usize, row0: usize, log_row: &mut [f32
         corr.run(&q[r0 * DESCRIPTOR_DIM..(r0 + rows) * DESCRIPTOR_DIM], p, &mut tile, &mut scratch);
         for (k, lr) in lr_block.iter_mut().enumerate() {
             let c = &tile[k * stride..k * stride + p];
-            let (r, max) = kernels::exp_row_col_sums(c, shift, &mut st.sum);
-            *lr = r.max(f32::MIN_POSITIVE).ln();
+            let (mut r, max) = kernels::exp_row_col_sums(c, shift, &mut st.sum);
+            let i = r0 + k;
             let before = st.kept.len();
-            let complete = kernels::col_argmax_collect(c, *lr, (r0 + k) as u32, &mut st.best, &mut st.arg, max - margin, MAX_KEPT_PER_ROW, &mut st.kept);
+            let complete = kernels::col_argmax_collect(c, r.max(f32::MIN_POSITIVE).ln(), i as u32, &mut st.top, max - margin, MAX_KEPT_PER_ROW, &mut st.kept);
             if !complete {
                 st.kept.truncate(before);
+            } else if let Some(pts) = exact_points {
+                // The row's largest terms (within EXACT_MARGIN of its maximum) get exact values,
+                // in the row's and their columns' sums and for the argmax: these are the terms a
+                // near-tie and most of a sum's mass come from.
+                let top = max - EXACT_MARGIN * shift;
+                for kc in st.kept[before..].iter_mut().filter(|kc| kc.1 >= top) {
+                    let ce = exact_c(q, pts, i, kc.0 as usize);
+                    let d = kernels::exp_nonpositive(ce - shift) - kernels::exp_nonpositive(kc.1 - shift);
+                    r += d;
+                    st.sum[kc.0 as usize] += d;
+                    kc.1 = ce;
+                }
             }
+            *lr = r.max(f32::MIN_POSITIVE).ln();
             st.complete.push(complete);
             st.row_max.push(max);
             st.offsets.push(st.kept.len());

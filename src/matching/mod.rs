@@ -5,6 +5,8 @@
 //! of query keypoints against the references' stored keypoints; [`Matcher`] picks between them.
 
 mod bf16;
+mod f32_tile;
+pub mod simd;
 mod int8;
 pub mod dual_softmax;
 mod kernels;
@@ -70,6 +72,9 @@ pub struct MatcherConfig {
     pub refinement: Refinement,
     /// Soft-argmax temperature of [`Refinement::Heatmap`], on the log-heatmap (see `refine`).
     pub refine_temperature: f32,
+    /// Cells whose XFeat reliability is below this (sky, blur, blank walls) are left out of the
+    /// dual-softmax altogether: fewer rows to correlate. 0 keeps every cell.
+    pub min_cell_reliability: f32,
 }
 
 /// τ for XFeat. The paper's τ = 0.1 leaves XFeat's dual-softmax so flat that its peak
@@ -80,15 +85,21 @@ pub const CALIBRATED_THETA_DAY: f32 = 0.005;
 /// θ at night: 20 % more matches at a lower precision, as the paper's night threshold does.
 pub const CALIBRATED_THETA_NIGHT: f32 = 0.002;
 
+/// Cells below this XFeat reliability are not matched: chosen on the development benchmark's
+/// calibration half (docs/results.md, "Speed on every CPU"); it keeps about 55 % of a day query's
+/// cells, and the recall there went up, not down.
+pub const CALIBRATED_MIN_CELL_RELIABILITY: f32 = 0.1;
+
 impl Default for MatcherConfig {
     fn default() -> Self {
         Self {
-            dual_softmax: DualSoftmaxParams { temperature: CALIBRATED_TAU, ..DualSoftmaxParams::default() },
+            dual_softmax: DualSoftmaxParams::default(),
             threshold: CALIBRATED_THETA_DAY,
             low_light_threshold: CALIBRATED_THETA_NIGHT,
             low_light_brightness: 0.15,
             refinement: Refinement::Descriptor,
             refine_temperature: 0.25,
+            min_cell_reliability: CALIBRATED_MIN_CELL_RELIABILITY,
         }
     }
 }
@@ -151,8 +162,17 @@ pub fn match_and_refine(
     threshold: f32,
 ) -> Result<Vec<Correspondence>, MatchError> {
     let f = features;
-    let packed = PointDescriptors::from_f32(points)?;
-    let res = match_descriptors(&f.descriptors, &packed, &cfg.dual_softmax, threshold)?;
+    let packed = PointDescriptors::for_product(points, cfg.dual_softmax.product)?;
+    // `kept` is increasing, so the matches stay sorted by cell.
+    let res = if cfg.min_cell_reliability > 0.0 {
+        let kept: Vec<u32> = (0..f.reliability.len() as u32).filter(|&c| f.reliability[c as usize] >= cfg.min_cell_reliability).collect();
+        let rows: Vec<f32> = kept.iter().flat_map(|&c| f.descriptors[c as usize * DESCRIPTOR_DIM..(c as usize + 1) * DESCRIPTOR_DIM].iter().copied()).collect();
+        let mut r = match_descriptors(&rows, &packed, &cfg.dual_softmax, threshold)?;
+        r.matches.iter_mut().for_each(|m| m.cell = kept[m.cell as usize]);
+        r
+    } else {
+        match_descriptors(&f.descriptors, &packed, &cfg.dual_softmax, threshold)?
+    };
     let heat = KeypointHeatmap::new(&f.heatmap, f.cells_w, f.cells_h)?;
     res.matches
         .iter()

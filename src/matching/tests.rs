@@ -221,7 +221,7 @@ fn degenerate_and_bad_inputs() {
         assert!(matches!(match_descriptors(&q, &pts, &params(0, 32), th), Err(MatchError::Config(_))));
     }
     // Block of 0 and absurd thread counts are clamped, not fatal.
-    let r = match_descriptors(&q, &pts, &DualSoftmaxParams { temperature: 0.1, row_block: 0, threads: 64, candidate_margin: f32::NAN }, 0.0).unwrap();
+    let r = match_descriptors(&q, &pts, &DualSoftmaxParams { temperature: 0.1, row_block: 0, threads: 64, candidate_margin: f32::NAN, ..Default::default() }, 0.0).unwrap();
     assert_eq!(pairs(&r), vec![(0, 0)]);
 }
 
@@ -301,4 +301,24 @@ fn match_and_refine_end_to_end() {
     let centre = MatcherConfig { refinement: Refinement::CellCentre, ..MatcherConfig::default() };
     assert_eq!(match_and_refine(&f, &pts, &centre, 0.0).unwrap()[0].xy, [24.0, 24.0]);
     assert!(matches!(match_and_refine(&f, &pts[..32], &heat, 0.0), Err(MatchError::Shape(_))));
+}
+
+#[test]
+fn unreliable_cells_are_left_out_and_indices_map_back() {
+    // Cells 0 and 3 both match points; cell 3 is unreliable, so only cell 0's match survives,
+    // and it keeps its own cell index (not its row among the kept cells).
+    let heatmap = gaussian_heatmap(2, 2, 4.0, 4.0, 1.5);
+    let descriptors = rows(&[&[1.0], &[0.0, 0.0, 1.0], &[0.0, 0.0, 0.0, 0.0, 1.0], &[0.0, 1.0]]);
+    let reliability = vec![0.9, 0.5, 0.05, 0.01];
+    let f = crate::features::DenseFeatures { cells_w: 2, cells_h: 2, descriptors, heatmap, reliability, scale_x: 1.0, scale_y: 1.0 };
+    let pts = rows(&[&[1.0], &[0.0, 1.0]]);
+    let all = MatcherConfig { refinement: Refinement::CellCentre, min_cell_reliability: 0.0, ..MatcherConfig::default() };
+    // θ = 0.5 keeps only the confident pairs (a tie between orthogonal vectors has P ≤ 0.25).
+    let got: Vec<(u32, u32)> = match_and_refine(&f, &pts, &all, 0.5).unwrap().iter().map(|c| (c.cell, c.point)).collect();
+    assert_eq!(got, vec![(0, 0), (3, 1)]);
+    let reliable = MatcherConfig { min_cell_reliability: 0.1, ..all };
+    let kept = match_and_refine(&f, &pts, &reliable, 0.5).unwrap();
+    assert_eq!(kept.iter().map(|c| (c.cell, c.point)).collect::<Vec<_>>(), vec![(0, 0)]);
+    assert_eq!(kept[0].xy, [4.0, 4.0]);
+    assert_eq!(MatcherConfig::default().min_cell_reliability, CALIBRATED_MIN_CELL_RELIABILITY);
 }

@@ -43,7 +43,16 @@ pub fn bench(a: BenchLocalizeArgs) -> anyhow::Result<()> {
     }
     bar.finish_and_clear();
     let n = stages.get("total").map_or(0, Vec::len);
-    println!("{n} warm runs over {} queries, sequential, {} intra-op threads\n", inputs.len(), loc.config().intra_threads);
+    println!("{n} warm runs over {} queries, sequential, {} intra-op threads", inputs.len(), loc.config().intra_threads);
+    let isa = crate::matching::simd::isa();
+    let product = crate::matching::PointDescriptors::for_product(&[], loc.config().matcher.dual_softmax.product)?.kernel_name();
+    println!(
+        "CPU: {}; matcher kernels use {} (SIMD cap {}; SENSLOC_SIMD), product {product}; ONNX Runtime picks its own instructions\n",
+        crate::cli::bench::cpu_model(),
+        isa.describe(),
+        crate::matching::simd::cap().name()
+    );
+
     println!("| stage | p50 ms | p90 ms | p99 ms |");
     println!("|---|---|---|---|");
     for (k, v) in stages {

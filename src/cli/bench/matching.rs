@@ -36,17 +36,18 @@ pub struct MatchingBenchArgs {
     pub threads: usize,
     #[arg(long, default_value_t = 128)]
     pub row_block: usize,
-    /// Correlation product: f32 (faer), bf16 (AVX512_BF16) or int8 (AVX512_VNNI).
+    /// Correlation product: f32 (faer), bf16 (AVX512_BF16) or int8 (the best int8 kernel the
+    /// SIMD cap allows: AVX512_VNNI, AVX-VNNI or AVX2).
     #[arg(long, default_value = "int8", value_parser = ["f32", "bf16", "int8"])]
     pub product: String,
     /// Δ: columns kept per row in pass 1 (cosine units).
-    #[arg(long, default_value_t = 0.15)]
+    #[arg(long, default_value_t = crate::matching::DualSoftmaxParams::default().candidate_margin)]
     pub margin: f32,
-    /// τ of the dual-softmax.
-    #[arg(long, default_value_t = 0.1)]
+    /// τ of the dual-softmax (default: the calibrated value).
+    #[arg(long, default_value_t = crate::matching::CALIBRATED_TAU)]
     pub temperature: f32,
-    /// θ used for the reported match count.
-    #[arg(long, default_value_t = 0.05)]
+    /// θ used for the reported match count (default: the calibrated day value).
+    #[arg(long, default_value_t = crate::matching::CALIBRATED_THETA_DAY)]
     pub threshold: f32,
     /// Real query descriptors: raw little-endian f32 [M × 64].
     #[arg(long, requires = "points_f32")]
@@ -56,6 +57,10 @@ pub struct MatchingBenchArgs {
     pub points_f32: Option<std::path::PathBuf>,
     #[arg(long, default_value_t = 7)]
     pub seed: u64,
+    /// Most SIMD the kernels may use: native, avx2-vnni, avx2 or baseline (default: SENSLOC_SIMD,
+    /// else native). `avx2` runs this machine like an AVX2-only CPU (AMD Zen 2/3).
+    #[arg(long)]
+    pub simd: Option<crate::matching::simd::Cap>,
 }
 
 fn read_f32(path: &std::path::Path) -> anyhow::Result<Vec<f32>> {
@@ -82,6 +87,9 @@ fn unit_rows(rng: &mut impl Rng, n: usize) -> Vec<f32> {
 }
 
 pub fn run(a: MatchingBenchArgs) -> anyhow::Result<()> {
+    if let Some(c) = a.simd {
+        crate::matching::simd::set_cap(c);
+    }
     let mut planted_truth: Vec<(u32, u32)> = Vec::new();
     let (query, pts_raw, source) = match (&a.query_f32, &a.points_f32) {
         (Some(q), Some(p)) => (read_f32(q)?, read_f32(p)?, "real descriptors from files"),
@@ -118,7 +126,7 @@ pub fn run(a: MatchingBenchArgs) -> anyhow::Result<()> {
     }
     let points = packed.unwrap_or_default();
     let m = query.len() / DESCRIPTOR_DIM;
-    let params = DualSoftmaxParams { temperature: a.temperature, row_block: a.row_block, threads: a.threads, candidate_margin: a.margin };
+    let params = DualSoftmaxParams { temperature: a.temperature, row_block: a.row_block, threads: a.threads, candidate_margin: a.margin, product };
     let threads = if a.threads == 0 { std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1) } else { a.threads };
     println!("matching bench: {source}");
     println!(
@@ -126,13 +134,17 @@ pub fn run(a: MatchingBenchArgs) -> anyhow::Result<()> {
         points.len(),
         a.temperature,
         a.row_block,
-        match points.product() {
-            Product::F32 => "f32 (faer)",
-            Product::Bf16 => "bf16 (AVX512_BF16)",
-            Product::Int8 => "int8 (AVX512_VNNI)",
-        }
+        points.kernel_name()
     );
 
+    let isa = crate::matching::simd::isa();
+    println!(
+        "  CPU: {}; detected {}; kernels use {} (SIMD cap {})",
+        crate::cli::bench::cpu_model(),
+        crate::matching::simd::detected_isa().describe(),
+        isa.describe(),
+        crate::matching::simd::cap().name()
+    );
     println!("  packing the sub-map points (normalise + layout, once per query; best of 5): {pack_ms:.2} ms");
     for _ in 0..a.warmup {
         match_descriptors(&query, &points, &params, a.threshold)?;
@@ -179,6 +191,24 @@ pub fn run(a: MatchingBenchArgs) -> anyhow::Result<()> {
     let kept = conf.iter().filter(|&&c| c >= a.threshold).count();
     println!("  mutual nearest neighbours: {}; with confidence >= {}: {kept}; rows recomputed in pass 2: {}", r.num_mutual, a.threshold, r.rows_recomputed);
     println!("  {}", ConfidenceStats::from_confidences(&conf, &THRESHOLD_GRID).to_string().replace('\n', "\n  "));
+    if points.product() != Product::F32 {
+        // Agreement with the f32 product on the same inputs.
+        let f32_points = PointDescriptors::for_product(&pts_raw, Product::F32)?;
+        let reference = match_descriptors(&query, &f32_points, &params, 0.0)?;
+        let pairs = |r: &crate::matching::MatchResult, thr: f32| -> std::collections::HashSet<(u32, u32)> {
+            r.matches.iter().filter(|m| m.confidence >= thr).map(|m| (m.cell, m.point)).collect()
+        };
+        for (label, thr) in [("all mutual nearest neighbours", 0.0), ("confidence >= threshold", a.threshold)] {
+            let (want, got) = (pairs(&reference, thr), pairs(&r, thr));
+            let shared = want.intersection(&got).count();
+            println!(
+                "  agreement with the f32 product, {label}: {shared}/{} of f32's kept ({:.2} %), {} extra",
+                want.len(),
+                100.0 * shared as f64 / want.len().max(1) as f64,
+                got.len() - shared
+            );
+        }
+    }
     if !planted_truth.is_empty() {
         let found: std::collections::HashSet<(u32, u32)> = r.matches.iter().map(|m| (m.cell, m.point)).collect();
         let hit = planted_truth.iter().filter(|t| found.contains(t)).count();

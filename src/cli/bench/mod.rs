@@ -168,3 +168,11 @@ fn run_features(a: FeaturesArgs) -> anyhow::Result<()> {
         target: if a.cuda { crate::features::ExecutionTarget::Cuda { device_id: 0 } } else { crate::features::ExecutionTarget::Cpu },
     })
 }
+
+/// The CPU's model name (Linux /proc/cpuinfo), for benchmark headers.
+pub(crate) fn cpu_model() -> String {
+    std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|s| s.lines().find(|l| l.starts_with("model name")).and_then(|l| l.split_once(':')).map(|(_, v)| v.trim().to_string()))
+        .unwrap_or_else(|| std::env::consts::ARCH.to_string())
+}
