@@ -15,33 +15,35 @@ BIN=${SENSLOC_BIN:-target/release/sensloc}
 mkdir -p "$W"
 [ -f "$W/points.f32" ] || .venv/bin/python scripts/matching_real_descriptors.py "$W" 10 32000 >&2
 for n in $SIZES; do head -c $((n * 256)) "$W/points.f32" > "$W/points-$n.f32"; done
-run() {  # cap product points_file -> "kernel|p50|p90|product p50|agree all|agree confident"
+run() {  # cap product points_file -> "kernel|min|p50|p90|product p50|agree all|agree confident"
   "$BIN" bench matching --simd "$1" --product "$2" --repeats "$REPEATS" --query-f32 "$W/query.f32" --points-f32 "$3" 2>&1 | python3 -c '
 import re, sys
 t = sys.stdin.read()
 g = lambda p: (re.search(p, t) or [None, "-"])[1]
-print("|".join([g(r"product=(.*)"), g(r"p50 ([\d.]+)"), g(r"p90 ([\d.]+)"), g(r"product alone ms: min [\d.]+  p50 ([\d.]+)"),
+print("|".join([g(r"product=(.*)"), g(r"time ms: min ([\d.]+)"), g(r"p50 ([\d.]+)"), g(r"p90 ([\d.]+)"), g(r"product alone ms: min [\d.]+  p50 ([\d.]+)"),
                 g(r"all mutual nearest neighbours: .*\(([\d.]+ %)\)"), g(r"confidence >= threshold: .*\(([\d.]+ %)\)")]))'
 }
 echo "CPU: $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | xargs); $(nproc) cores; load average $(cut -d' ' -f1-3 /proc/loadavg)"
 echo
 echo "4800 cells x 8000 points (real descriptors), 2 threads; agreement = share of the f32 product's pairs found"
 echo
-echo "| SIMD cap | kernel | p50 ms | p90 ms | product alone p50 ms | agreement, all MNN | agreement, confidence ≥ θ |"
-echo "|---|---|---|---|---|---|---|"
+echo "| SIMD cap | kernel | min ms | p50 ms | p90 ms | product alone p50 ms | agreement, all MNN | agreement, confidence ≥ θ |"
+echo "|---|---|---|---|---|---|---|---|"
 for c in $CAPS; do
   for p in int8 f32; do
-    IFS="|" read -r k a b d e f <<< "$(run "$c" "$p" "$W/points-8000.f32")"
-    echo "| $c | $k | $a | $b | $d | $e | $f |"
+    # Below AVX2 there is no int8 kernel: the int8 row would repeat the f32 one.
+    [ "$c:$p" != "baseline:int8" ] || continue
+    IFS="|" read -r k mn a b d e f <<< "$(run "$c" "$p" "$W/points-8000.f32")"
+    echo "| $c | $k | $mn | $a | $b | $d | $e | $f |"
   done
 done
 echo
-echo "Matching time against the sub-map size (4800 cells, default product on each cap)"
+echo "Matching time against the sub-map size (4800 cells, default product on each cap; min / p50 ms)"
 echo
-echo "| points | $(echo $CAPS | sed 's/ / p50 ms | /g') p50 ms |"
+echo "| points | $(echo $CAPS | sed 's/ / | /g') |"
 echo "|---|$(for c in $CAPS; do printf -- '---|'; done)"
 for n in $SIZES; do
   row="| $n |"
-  for c in $CAPS; do IFS='|' read -r k a b d e f <<< "$(run "$c" int8 "$W/points-$n.f32")"; row="$row $a |"; done
+  for c in $CAPS; do IFS='|' read -r k mn a b d e f <<< "$(run "$c" int8 "$W/points-$n.f32")"; row="$row $mn / $a |"; done
   echo "$row"
 done

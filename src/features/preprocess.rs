@@ -149,86 +149,56 @@ fn resize_to_net(img: &UprightImage, w: u32, h: u32) -> NetInput {
     }
 }
 
-/// Per output sample: first input index and normalised weights of a triangle (bilinear) filter
-/// whose support widens with the shrink factor (area-like antialiasing), with the pixel-centre
-/// convention x_in + 0.5 = (x_out + 0.5) * ratio. Same filter as `image`'s `FilterType::Triangle`.
-fn triangle_taps(inp: usize, out: usize) -> Vec<(usize, Vec<f32>)> {
-    let ratio = inp as f64 / out as f64;
-    let sratio = ratio.max(1.0);
-    (0..out)
-        .map(|o| {
-            let centre = (o as f64 + 0.5) * ratio;
-            let left = ((centre - sratio).floor().max(0.0) as usize).min(inp - 1);
-            let right = ((centre + sratio).ceil() as usize).clamp(left + 1, inp);
-            let c = centre - 0.5;
-            let mut w: Vec<f32> = (left..right).map(|i| (1.0 - ((i as f64 - c) / sratio).abs()).max(0.0) as f32).collect();
-            let sum: f32 = w.iter().sum();
-            if sum > 0.0 {
-                w.iter_mut().for_each(|x| *x /= sum);
-            } else {
-                w.iter_mut().for_each(|x| *x = 0.0);
-                let nearest = (c.round().max(left as f64) as usize).min(right - 1) - left;
-                w[nearest] = 1.0;
-            }
-            (left, w)
-        })
-        .collect()
-}
-
-/// Separable resize of RGB8 straight into CHW floats in [0, 1]: horizontal pass per input row,
-/// then vertical pass per output row, writing the three planes.
+/// Antialiased bilinear resize of RGB8 (the support widens with the shrink factor: the filter of
+/// `image`'s `FilterType::Triangle`, within one level) by `fast_image_resize`'s SIMD
+/// convolution, then the three planes in [0, 1]. Its instructions follow the matcher's SIMD cap.
 fn resize_rgb8_to_chw(src: &RgbImage, w: usize, h: usize) -> Vec<f32> {
-    let (sw, sh) = (src.width() as usize, src.height() as usize);
-    let raw = src.as_raw();
+    use fast_image_resize as fr;
+    let (sw, sh) = (src.width(), src.height());
     let plane = w * h;
     let mut chw = vec![0f32; 3 * plane];
-    if sw == 0 || sh == 0 {
+    if sw == 0 || sh == 0 || w == 0 || h == 0 {
         // Only reachable through `UprightImage::from_rgb` of an empty image (decode refuses it).
         tracing::warn!("preprocess: empty source image; network input is all zero");
         return chw;
     }
-    if (sw, sh) == (w, h) {
-        for (i, p) in raw.chunks_exact(3).enumerate() {
-            chw[i] = p[0] as f32 / 255.0;
-            chw[plane + i] = p[1] as f32 / 255.0;
-            chw[2 * plane + i] = p[2] as f32 / 255.0;
+    let resized;
+    let raw: &[u8] = if (sw as usize, sh as usize) == (w, h) {
+        src.as_raw()
+    } else {
+        let from = fr::images::ImageRef::new(sw, sh, src.as_raw(), fr::PixelType::U8x3);
+        let mut to = fr::images::Image::new(w as u32, h as u32, fr::PixelType::U8x3);
+        let mut resizer = fr::Resizer::new();
+        #[cfg(target_arch = "x86_64")]
+        {
+            let isa = crate::matching::simd::isa();
+            let ext = if crate::matching::simd::cap() == crate::matching::simd::Cap::Native {
+                fr::CpuExtensions::default()
+            } else if isa.avx2_fma {
+                fr::CpuExtensions::Avx2
+            } else {
+                fr::CpuExtensions::None
+            };
+            // SAFETY: the extension is one the CPU has (the default is detected; AVX2 only when
+            // `isa` reports it; None is plain Rust).
+            unsafe { resizer.set_cpu_extensions(ext) };
         }
-        return chw;
-    }
-    let htaps = triangle_taps(sw, w);
-    let vtaps = triangle_taps(sh, h);
-    // Horizontal: [sh, w, 3].
-    let mut tmp = vec![0f32; sh * w * 3];
-    for y in 0..sh {
-        let row = &raw[y * sw * 3..(y + 1) * sw * 3];
-        let out = &mut tmp[y * w * 3..(y + 1) * w * 3];
-        for (x, (left, ws)) in htaps.iter().enumerate() {
-            let mut acc = [0f32; 3];
-            for (k, &wk) in ws.iter().enumerate() {
-                let p = &row[(left + k) * 3..(left + k) * 3 + 3];
-                acc[0] += wk * p[0] as f32;
-                acc[1] += wk * p[1] as f32;
-                acc[2] += wk * p[2] as f32;
-            }
-            out[x * 3..x * 3 + 3].copy_from_slice(&acc);
-        }
-    }
-    // Vertical, then de-interleave into planes.
-    let mut acc = vec![0f32; w * 3];
-    for (y, (top, ws)) in vtaps.iter().enumerate() {
-        acc.iter_mut().for_each(|a| *a = 0.0);
-        for (k, &wk) in ws.iter().enumerate() {
-            let r = &tmp[(top + k) * w * 3..(top + k + 1) * w * 3];
-            for (a, &v) in acc.iter_mut().zip(r) {
-                *a += wk * v;
+        let opts = fr::ResizeOptions::new().resize_alg(fr::ResizeAlg::Convolution(fr::FilterType::Bilinear));
+        match from.map_err(|e| e.to_string()).and_then(|from| resizer.resize(&from, &mut to, &opts).map_err(|e| e.to_string())) {
+            Ok(()) => {}
+            Err(e) => {
+                // The sizes are checked above, so this is not reachable from input.
+                tracing::error!("preprocess: resize failed ({e}); network input is all zero");
+                return chw;
             }
         }
-        for x in 0..w {
-            let i = y * w + x;
-            chw[i] = acc[x * 3] / 255.0;
-            chw[plane + i] = acc[x * 3 + 1] / 255.0;
-            chw[2 * plane + i] = acc[x * 3 + 2] / 255.0;
-        }
+        resized = to.into_vec();
+        &resized
+    };
+    for (i, p) in raw.chunks_exact(3).enumerate().take(plane) {
+        chw[i] = p[0] as f32 / 255.0;
+        chw[plane + i] = p[1] as f32 / 255.0;
+        chw[2 * plane + i] = p[2] as f32 / 255.0;
     }
     chw
 }
