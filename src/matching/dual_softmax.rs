@@ -28,18 +28,65 @@ use super::MatchError;
 /// Descriptor dimension of XFeat.
 pub const DESCRIPTOR_DIM: usize = 64;
 
-/// A sub-map's point descriptors, L2-normalised once, row-major [P × 64] in f32.
+/// The kernel a product resolves to on this CPU (within the SIMD cap).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Kernel {
+    Int8(int8::Kernel),
+    Bf16,
+    /// This crate's f32 tile, below AVX-512.
+    F32Tile(f32_tile::Kernel),
+    /// faer's f32 product, which picks AVX-512 by itself.
+    Faer,
+}
+
+impl Kernel {
+    fn resolve(product: Product) -> Kernel {
+        let isa = super::simd::isa();
+        match (product, int8::Kernel::best(&isa)) {
+            (Product::Int8, Some(k)) => Kernel::Int8(k),
+            (Product::Int8 | Product::Bf16, _) if bf16::available() => Kernel::Bf16,
+            _ if !isa.avx512f => Kernel::F32Tile(f32_tile::Kernel::best(&isa)),
+            _ => Kernel::Faer,
+        }
+    }
+
+    fn name(self) -> &'static str {
+        match self {
+            Kernel::Int8(k) => k.name(),
+            Kernel::Bf16 => "bf16 (AVX512_BF16)",
+            Kernel::F32Tile(k) => k.name(),
+            Kernel::Faer => "f32 (faer)",
+        }
+    }
+}
+
+/// The points in the layout of their kernel.
+#[derive(Debug, Clone)]
+enum Packed {
+    Int8(int8::Kernel, int8::PackedPoints),
+    Bf16(PackedPoints),
+    F32Tile(f32_tile::Kernel, f32_tile::PackedPoints),
+    /// Column-major [P × 64] (64 runs of P): the layout faer reads fastest.
+    Faer(Vec<f32>),
+}
+
+impl Default for Packed {
+    fn default() -> Self {
+        Packed::Faer(Vec::new())
+    }
+}
+
+/// A sub-map's point descriptors, L2-normalised once, row-major [P × 64] in f32, and packed for
+/// the kernel of one product.
 #[derive(Debug, Clone, Default)]
 pub struct PointDescriptors {
     data: Vec<f32>,
-    /// The same, column-major [P × 64] (64 runs of P): the layout the matrix kernel reads fastest.
-    data_t: Vec<f32>,
-    /// bf16 pairs for the AVX512_BF16 kernel, when the CPU has it.
-    bf16: Option<PackedPoints>,
-    /// f32 packed for this crate's own kernels, used below AVX-512 (faer's product is used there).
-    f32_tile: Option<(f32_tile::Kernel, f32_tile::PackedPoints)>,
-    /// int8 quads and the int8 kernel that reads them, when the CPU has one.
-    int8: Option<(int8::Kernel, int8::PackedPoints)>,
+    packed: Packed,
+}
+
+/// The kernel `product` runs on this CPU now, e.g. "int8 (AVX2 maddubs)" (for reports).
+pub fn kernel_name(product: Product) -> &'static str {
+    Kernel::resolve(product).name()
 }
 
 impl PointDescriptors {
@@ -53,33 +100,22 @@ impl PointDescriptors {
     /// the per-query path: the sub-map changes with every query).
     pub fn for_product(desc: &[f32], product: Product) -> Result<Self, MatchError> {
         let data = normalised_rows(desc, "point descriptors", 1.0)?;
-        let isa = super::simd::isa();
-        let int8_kernel = int8::Kernel::best(&isa);
-        let has_bf16 = bf16::available();
-        let chosen = match product {
-            Product::Int8 if int8_kernel.is_some() => Product::Int8,
-            Product::Int8 | Product::Bf16 if has_bf16 => Product::Bf16,
-            _ => Product::F32,
-        };
-        let mut out = Self { data, data_t: Vec::new(), f32_tile: None, bf16: None, int8: None };
-        match chosen {
-            Product::Int8 => out.int8 = int8_kernel.map(|k| (k, int8::pack_points(&out.data))),
-            Product::Bf16 => out.bf16 = Some(bf16::pack_points(&out.data)),
-            Product::F32 if !isa.avx512f => {
-                let k = f32_tile::Kernel::best(&isa);
-                out.f32_tile = Some((k, f32_tile::pack_points(&out.data)));
-            }
-            Product::F32 => {
-                let p = out.data.len() / DESCRIPTOR_DIM;
-                out.data_t = vec![0.0f32; out.data.len()];
-                for (j, row) in out.data.chunks_exact(DESCRIPTOR_DIM).enumerate() {
+        let packed = match Kernel::resolve(product) {
+            Kernel::Int8(k) => Packed::Int8(k, int8::pack_points(&data)),
+            Kernel::Bf16 => Packed::Bf16(bf16::pack_points(&data)),
+            Kernel::F32Tile(k) => Packed::F32Tile(k, f32_tile::pack_points(&data)),
+            Kernel::Faer => {
+                let p = data.len() / DESCRIPTOR_DIM;
+                let mut t = vec![0.0f32; data.len()];
+                for (j, row) in data.chunks_exact(DESCRIPTOR_DIM).enumerate() {
                     for (k, &v) in row.iter().enumerate() {
-                        out.data_t[k * p + j] = v;
+                        t[k * p + j] = v;
                     }
                 }
+                Packed::Faer(t)
             }
-        }
-        Ok(out)
+        };
+        Ok(Self { data, packed })
     }
 
     /// From the map's f16 storage, converted once.
@@ -96,25 +132,27 @@ impl PointDescriptors {
         self.data.is_empty()
     }
 
+    fn kernel(&self) -> Kernel {
+        match &self.packed {
+            Packed::Int8(k, _) => Kernel::Int8(*k),
+            Packed::Bf16(_) => Kernel::Bf16,
+            Packed::F32Tile(k, _) => Kernel::F32Tile(*k),
+            Packed::Faer(_) => Kernel::Faer,
+        }
+    }
+
     /// The product these points were packed for (`for_product`); matching uses it.
     pub fn product(&self) -> Product {
-        if self.int8.is_some() {
-            Product::Int8
-        } else if self.bf16.is_some() {
-            Product::Bf16
-        } else {
-            Product::F32
+        match self.kernel() {
+            Kernel::Int8(_) => Product::Int8,
+            Kernel::Bf16 => Product::Bf16,
+            Kernel::F32Tile(_) | Kernel::Faer => Product::F32,
         }
     }
 
     /// The kernel behind [`Self::product`], e.g. "int8 (AVX2 maddubs)".
     pub fn kernel_name(&self) -> &'static str {
-        match (&self.int8, &self.bf16, &self.f32_tile) {
-            (Some((k, _)), _, _) => k.name(),
-            (None, Some(_), _) => "bf16 (AVX512_BF16)",
-            (None, None, Some((k, _))) => k.name(),
-            _ => "f32 (faer)",
-        }
+        self.kernel().name()
     }
 
     pub fn as_slice(&self) -> &[f32] {
@@ -389,11 +427,11 @@ enum Correlator<'a> {
 
 impl<'a> Correlator<'a> {
     fn of(points: &'a PointDescriptors) -> Self {
-        match (&points.int8, &points.bf16, &points.f32_tile) {
-            (Some((k, b)), _, _) => Correlator::Int8(*k, b),
-            (None, Some(b), _) => Correlator::Bf16(b),
-            (None, None, Some((k, b))) => Correlator::F32Tile(*k, b),
-            _ => Correlator::F32(points.data_t.as_slice()),
+        match &points.packed {
+            Packed::Int8(k, b) => Correlator::Int8(*k, b),
+            Packed::Bf16(b) => Correlator::Bf16(b),
+            Packed::F32Tile(k, b) => Correlator::F32Tile(*k, b),
+            Packed::Faer(t) => Correlator::F32(t),
         }
     }
 

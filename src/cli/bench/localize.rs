@@ -45,7 +45,7 @@ pub fn bench(a: BenchLocalizeArgs) -> anyhow::Result<()> {
     let n = stages.get("total").map_or(0, Vec::len);
     println!("{n} warm runs over {} queries, sequential, {} intra-op threads", inputs.len(), loc.config().intra_threads);
     let isa = crate::matching::simd::isa();
-    let product = crate::matching::PointDescriptors::for_product(&[], loc.config().matcher.dual_softmax.product)?.kernel_name();
+    let product = crate::matching::dual_softmax::kernel_name(loc.config().matcher.dual_softmax.product);
     println!(
         "CPU: {}; matcher kernels use {} (SIMD cap {}; SENSLOC_SIMD), product {product}; ONNX Runtime picks its own instructions\n",
         crate::cli::bench::cpu_model(),
