@@ -1,13 +1,14 @@
 //! sensloc: visual localization with mobile sensor priors (SensLoc, CVPR 2023).
 //!
 //! The modules follow the pipeline, one stage each:
-//! request → `sensor` prior → `retrieval` → `matching` → `pose` → response.
+//! request → `sensor` prior → `retrieval` → `matching` → `pose` → (`fusion` over a sequence) → response.
 
 pub mod cli;
 pub mod client;
 pub mod draw;
 pub mod eval;
 pub mod features;
+pub mod fusion;
 pub mod geodesy;
 pub mod localizer;
 pub mod map;

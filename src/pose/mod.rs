@@ -30,6 +30,8 @@ pub mod p3p;
 pub mod ransac;
 pub mod refine;
 pub mod rotation;
+pub mod generalized;
+pub mod ugp2p;
 pub mod up2p;
 
 #[cfg(test)]
