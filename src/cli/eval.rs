@@ -51,6 +51,34 @@ pub struct EvalArgs {
     /// Measure the harness against a bare loop of localizer calls, this many times each.
     #[arg(long)]
     pub overhead: Option<usize>,
+    /// Localize the queries as one sequence, alone and fused through simulated odometry
+    /// (docs/eval.md, "Sequences"); needs ground truth.
+    #[arg(long)]
+    pub sequence: bool,
+    /// More frames of the sequence: `MAP,QUERIES` (repeatable), each localized against its own
+    /// map; every map must share one frame (e.g. the fold maps of one reconstruction).
+    #[arg(long, value_name = "MAP,QUERIES")]
+    pub sequence_part: Vec<String>,
+    /// Order of the frames: id, or position along the walk's main axis.
+    #[arg(long, value_enum, default_value = "id")]
+    pub order: crate::eval::sequence::Order,
+    /// Seconds between frames on the odometry clock.
+    #[arg(long, default_value_t = 4.0)]
+    pub frame_interval_s: f64,
+    /// Simulated VIO: translation drift as a fraction of distance travelled.
+    #[arg(long, default_value_t = 0.01)]
+    pub vio_drift: f64,
+    /// Simulated VIO: yaw drift, degrees per minute.
+    #[arg(long, default_value_t = 1.0)]
+    pub vio_yaw_drift: f64,
+    /// Simulated VIO: per-frame noise, metres and degrees.
+    #[arg(long, default_value_t = 0.01)]
+    pub vio_noise_m: f64,
+    #[arg(long, default_value_t = 0.1)]
+    pub vio_noise_deg: f64,
+    /// Simulated VIO: tilt of the odometry frame against true gravity, degrees.
+    #[arg(long, default_value_t = 0.2)]
+    pub vio_tilt: f64,
     /// JSON file of pipeline settings (the `LocalizerConfig` keys, e.g.
     /// `{"lighterglue": {"query_keypoints": 1024}}`); keys left out keep their defaults.
     #[arg(long)]
@@ -79,6 +107,9 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
             eprintln!("wrote {n} {} queries to {}", d.name(), sub.join("queries.jsonl").display());
         }
         return Ok(());
+    }
+    if a.sequence {
+        return sequence(&a, o);
     }
     let report = match &a.from {
         Some(p) => EvalReport::read(p)?,
@@ -123,6 +154,41 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
         let other = EvalReport::read(p)?;
         let name = p.file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_else(|| "other".into());
         println!("{}", report::compare_tables(&report, &other, "sensloc", &name));
+    }
+    Ok(())
+}
+
+fn sequence(a: &EvalArgs, o: EvalOptions) -> anyhow::Result<()> {
+    use crate::eval::sequence::{evaluate_sequence, table, SequenceOptions};
+    let cfg = pipeline_config(a.pipeline.as_deref())?;
+    let first = Localizer::from_maps_dir(&a.input.map, cfg.clone())?;
+    first.warm_up()?;
+    let mut parts = vec![(a.input.map.clone(), a.input.queries_path())];
+    for p in &a.sequence_part {
+        let (m, q) = p.split_once(',').ok_or_else(|| anyhow::anyhow!("--sequence-part {p:?}: expected MAP,QUERIES"))?;
+        parts.push((m.into(), q.into()));
+    }
+    // Further maps share the first localizer's feature network.
+    let mut locs = vec![first];
+    for (m, _) in &parts[1..] {
+        let l = locs[0].reload_maps_dir(m)?;
+        locs.push(l);
+    }
+    let pairs: Vec<_> = locs.iter().zip(&parts).map(|(l, (_, q))| (l, q.as_path())).collect();
+    let vio = crate::eval::vio::VioNoise {
+        drift_per_m: a.vio_drift,
+        yaw_drift_deg_per_min: a.vio_yaw_drift,
+        noise_m: a.vio_noise_m,
+        noise_deg: a.vio_noise_deg,
+        tilt_deg: a.vio_tilt,
+        seed: a.seed,
+    };
+    let so = SequenceOptions { eval: o, vio, fusion: cfg.fusion.clone(), order: a.order, frame_interval_s: a.frame_interval_s };
+    let r = evaluate_sequence(&pairs, &so)?;
+    println!("{}", table(&r));
+    if let Some(p) = &a.json {
+        std::fs::write(p, serde_json::to_string_pretty(&r)?).map_err(|e| anyhow::anyhow!("writing {}: {e}", p.display()))?;
+        eprintln!("wrote {}", p.display());
     }
     Ok(())
 }

@@ -13,6 +13,8 @@ pub mod report;
 pub mod retrieval;
 pub mod risk;
 pub mod run;
+pub mod sequence;
+pub mod vio;
 
 pub use metrics::{ConditionSummary, EvalReport, LineError, QueryOutcome, THRESHOLDS};
 pub use queries::{drop_sensors, pose_error, read_queries, Query, QueryRecord};

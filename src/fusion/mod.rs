@@ -6,5 +6,12 @@
 //! gravity-aware solver in LO-RANSAC (`pose::generalized`). gRPC keeps the window inside the
 //! stream; HTTP clients carry the anchor between requests in a signed [`state`] blob.
 
+pub mod anchor;
+pub mod config;
 pub mod odometry;
 pub mod state;
+pub mod window;
+
+pub use anchor::Anchor;
+pub use config::{DriftModel, FusionConfig};
+pub use window::{FrameInput, Fused, FusionError, Window};

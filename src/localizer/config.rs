@@ -53,6 +53,11 @@ pub struct LocalizerConfig {
     pub reproj_threshold_px: f64,
     pub ransac_seed: u64,
     pub decision: DecisionConfig,
+    /// Sequence fusion of frames that carry odometry.
+    pub fusion: crate::fusion::FusionConfig,
+    /// Secret of the `fusion_state` signature (`SENSLOC_FUSION_SECRET`); never serialized.
+    #[serde(skip)]
+    pub fusion_secret: Option<String>,
     /// Network input long side.
     pub long_side: u32,
     pub max_pixels: u64,
@@ -81,6 +86,8 @@ impl Default for LocalizerConfig {
             reproj_threshold_px: 12.0,
             ransac_seed: 0,
             decision: DecisionConfig::default(),
+            fusion: crate::fusion::FusionConfig::default(),
+            fusion_secret: None,
             long_side: QUERY_LONG_SIDE,
             max_pixels: features::preprocess::DEFAULT_MAX_PIXELS,
             queue_capacity: 64,

@@ -43,7 +43,12 @@ impl Default for DecisionConfig {
 /// `inflation`. Horizontal: the radius of the 68 % circle of an isotropic 2-D Gaussian with the
 /// same mean variance (1.515 σ).
 pub fn accuracy(pose: &AbsolutePoseResult, inflation: f64) -> Option<Accuracy> {
-    let c = pose.covariance? * (inflation * inflation);
+    accuracy_from_covariance(&pose.covariance?, inflation)
+}
+
+/// `accuracy` of any [ω, C] covariance (a fused pose's too).
+pub fn accuracy_from_covariance(covariance: &nalgebra::Matrix6<f64>, inflation: f64) -> Option<Accuracy> {
+    let c = covariance * (inflation * inflation);
     let (vx, vy, vz) = (c[(3, 3)], c[(4, 4)], c[(5, 5)]);
     let horizontal_m = 1.515 * ((vx + vy) / 2.0).sqrt();
     let acc = Accuracy { horizontal_m, vertical_m: vz.sqrt(), heading_deg: c[(2, 2)].sqrt().to_degrees() };

@@ -167,6 +167,10 @@ impl MapSet {
         }
     }
 
+    pub fn by_id(&self, id: &str) -> Option<&LoadedMap> {
+        self.maps.iter().find(|m| m.map.id() == id)
+    }
+
     /// The first map (warm-up and tests).
     pub fn first(&self) -> &LoadedMap {
         &self.maps[0]

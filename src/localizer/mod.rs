@@ -13,6 +13,7 @@ pub mod decision;
 pub mod error;
 pub mod maps;
 pub mod result;
+pub mod sequence;
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -27,7 +28,7 @@ pub use crate::matching::Matcher;
 pub use decision::DecisionConfig;
 pub use error::LocalizeError;
 pub use maps::{find_bundles, LoadedMap, MapLoadFailure, MapSet, MapSummary};
-pub use result::{Accuracy, GeoPose, InlierStats, LocalizeResult, Reason, RetrievalInfo, Rigid, Status};
+pub use result::{Accuracy, FusedPose, GeoPose, InlierStats, LocalizeResult, Reason, RetrievalInfo, Rigid, Status};
 
 use crate::features::{self, runtime::RuntimeConfig, FeatureError, FeatureQueue, ImageLimits, QueueConfig};
 use crate::map::{vlad, LoadOptions, Map};
@@ -99,6 +100,25 @@ pub struct Correspondences {
     pub confidence: Vec<f32>,
 }
 
+/// What a frame's answering pass matched and estimated, for fusion over a sequence: every
+/// correspondence (not only the inliers: a frame that does not localize alone still feeds the
+/// window) and, when the frame localized alone, its pose with the covariance.
+#[derive(Clone)]
+pub struct FrameMatches {
+    pub camera: pose::Camera,
+    pub correspondences: Correspondences,
+    pub single: Option<(CamFromWorld, Option<nalgebra::Matrix6<f64>>)>,
+}
+
+/// One frame's result with its inputs to fusion.
+pub struct FrameOutcome {
+    pub result: LocalizeResult,
+    pub matches: Option<FrameMatches>,
+    /// The GPS fix in map ENU and its gate radius.
+    pub gps: Option<(Vector3<f64>, f64)>,
+    pub reproj_threshold_px: f64,
+}
+
 /// The stateless core shared by the CLI, HTTP and gRPC. Send + Sync; share it as `Arc`.
 pub struct Localizer {
     maps: MapSet,
@@ -108,6 +128,8 @@ pub struct Localizer {
     batches: Arc<BatchSizes>,
     /// sha256 of the feature model the queue runs; every map must have been built with it.
     served_model_sha256: String,
+    /// Signs the `fusion_state` of stateless sequence calls.
+    fusion_key: Arc<crate::fusion::state::StateKey>,
 }
 
 /// Counts of feature-network runs by batch size (index = frames per run), for metrics.
@@ -157,7 +179,8 @@ impl Localizer {
         let maps = load(&Self::policy(&cfg, &served))?;
         let (queue, batches) = start_feature_queue(&model, &cfg)?;
         let glue = start_glue_queue(&cfg)?;
-        Ok(Self { maps, queue, glue, cfg, batches, served_model_sha256: served })
+        let fusion_key = Arc::new(fusion_key(&cfg)?);
+        Ok(Self { maps, queue, glue, cfg, batches, served_model_sha256: served, fusion_key })
     }
 
     fn policy<'a>(cfg: &LocalizerConfig, served_model_sha256: &'a str) -> maps::LoadPolicy<'a> {
@@ -177,6 +200,7 @@ impl Localizer {
             cfg: self.cfg.clone(),
             batches: self.batches.clone(),
             served_model_sha256: self.served_model_sha256.clone(),
+            fusion_key: self.fusion_key.clone(),
         })
     }
 
@@ -236,6 +260,21 @@ impl Localizer {
         }
     }
 
+    /// The whole pipeline on one frame of a sequence: the result, and what fusion needs (the
+    /// answering pass's correspondences, the GPS gate, the inlier threshold for this frame).
+    pub fn localize_frame(&self, image: &[u8], req: ValidatedRequest, opts: &QueryOptions) -> Result<FrameOutcome, LocalizeError> {
+        match self.observe(image, req, opts)? {
+            Observed::NoCoverage(result) => Ok(FrameOutcome { result, matches: None, gps: None, reproj_threshold_px: 0.0 }),
+            Observed::Ready(obs) => {
+                let gps = obs.prior.position_enu.zip(obs.prior.radius_m);
+                let scale = obs.camera.width.max(obs.camera.height) as f64 / 1024.0;
+                let reproj_threshold_px = opts.reproj_threshold_px.unwrap_or(self.cfg.reproj_threshold_px) * scale;
+                let (result, matches) = self.localize_observed_matches(obs, opts)?;
+                Ok(FrameOutcome { result, matches, gps, reproj_threshold_px })
+            }
+        }
+    }
+
     /// Stages 1–3: decoded frame, camera, map, sensor prior and features.
     pub fn observe(&self, image: &[u8], mut req: ValidatedRequest, opts: &QueryOptions) -> Result<Observed<'_>, LocalizeError> {
         let t_start = Instant::now();
@@ -272,7 +311,12 @@ impl Localizer {
     }
 
     /// Stages 4–7 on an observed query.
-    pub fn localize_observed(&self, mut obs: Observation, opts: &QueryOptions) -> Result<LocalizeResult, LocalizeError> {
+    pub fn localize_observed(&self, obs: Observation, opts: &QueryOptions) -> Result<LocalizeResult, LocalizeError> {
+        self.localize_observed_matches(obs, opts).map(|(r, _)| r)
+    }
+
+    /// Stages 4–7, and the answering pass's correspondences (for fusion).
+    pub fn localize_observed_matches(&self, mut obs: Observation, opts: &QueryOptions) -> Result<(LocalizeResult, Option<FrameMatches>), LocalizeError> {
         let t_start = obs.t_start;
         let mut result = not_localized(Some(obs.map), Reason::NoCandidates, BTreeMap::new(), t_start, &obs.req);
 
@@ -283,7 +327,7 @@ impl Localizer {
         result.retrieval = retrieved.info.clone();
         if retrieved.points.is_empty() {
             result.timing_ms = finish(obs.timing, t_start);
-            return Ok(result);
+            return Ok((result, None));
         }
 
         // 5–7. Matching, gravity-guided LO-RANSAC PnP, decision. `auto` runs direct and
@@ -301,13 +345,13 @@ impl Localizer {
             }
             Matcher::Auto => {
                 let direct = solve(&mut obs, Correspond::Direct, result.clone(), "")?;
-                if direct.status == Status::Localized || !obs.map().has_keypoints() {
+                if direct.0.status == Status::Localized || !obs.map().has_keypoints() {
                     direct
                 } else {
                     let glue = solve(&mut obs, self.cfg.fallback, result, "fallback_")?;
                     // The timing of both passes, whichever answers.
-                    let chosen = if glue.status == Status::Localized || glue.inliers.num_inliers > direct.inliers.num_inliers { glue } else { direct };
-                    LocalizeResult { timing_ms: finish(obs.timing.clone(), t_start), ..chosen }
+                    let chosen = if glue.0.status == Status::Localized || glue.0.inliers.num_inliers > direct.0.inliers.num_inliers { glue } else { direct };
+                    (LocalizeResult { timing_ms: finish(obs.timing.clone(), t_start), ..chosen.0 }, chosen.1)
                 }
             }
         };
@@ -331,7 +375,7 @@ impl Localizer {
         mut result: LocalizeResult,
         stage: &str,
         direct: &mut Option<Correspondences>,
-    ) -> Result<LocalizeResult, LocalizeError> {
+    ) -> Result<(LocalizeResult, Option<FrameMatches>), LocalizeError> {
         let t_start = obs.t_start;
         result.matcher = how.name().to_string();
 
@@ -357,7 +401,7 @@ impl Localizer {
                 c
             }
         };
-        let (p2, p3) = (c.points2d, c.points3d);
+        let (p2, p3) = (&c.points2d, &c.points3d);
         lap(&mut obs.timing, &format!("{stage}matching"), t);
         result.inliers.num_matches = p2.len();
 
@@ -371,20 +415,20 @@ impl Localizer {
         if p2.len() < mode.sample_size().max(4) {
             result.reason = Some(Reason::TooFewMatches);
             result.timing_ms = finish(obs.timing.clone(), t_start);
-            return Ok(result);
+            return Ok((result, frame_matches(&obs.camera, &c, None)));
         }
         let scale = obs.camera.width.max(obs.camera.height) as f64 / 1024.0;
         let mut popts = AbsolutePoseOptions::with_threshold(mode, opts.reproj_threshold_px.unwrap_or(self.cfg.reproj_threshold_px) * scale);
         popts.gravity_threshold_deg = obs.prior.gravity_gate_deg.unwrap_or(self.cfg.prior.tau_eps_deg);
         popts.ransac.seed = self.cfg.ransac_seed;
-        let est = pose::estimate_absolute_pose(&p2, &p3, &obs.camera, gravity, &popts);
+        let est = pose::estimate_absolute_pose(p2, p3, &obs.camera, gravity, &popts);
         lap(&mut obs.timing, &format!("{stage}pose"), t);
         let est = match est {
             Ok(e) => e,
             Err(pose::PoseError::NoPoseFound(_)) | Err(pose::PoseError::DegeneratePoints(_)) => {
                 result.reason = Some(Reason::PoseNotFound);
                 result.timing_ms = finish(obs.timing.clone(), t_start);
-                return Ok(result);
+                return Ok((result, frame_matches(&obs.camera, &c, None)));
             }
             Err(e) => return Err(internal(e)),
         };
@@ -411,7 +455,8 @@ impl Localizer {
             fill_pose(&mut result, &est.pose, &obs.map.map);
         }
         result.timing_ms = finish(obs.timing.clone(), t_start);
-        Ok(result)
+        let single = verdict.is_none().then_some((est.pose, est.covariance));
+        Ok((result, frame_matches(&obs.camera, &c, single)))
     }
 
     /// Stage 4: the sensor gate, VLAD ranking, top-k, and the sub-map's point ids.
@@ -495,6 +540,10 @@ impl Localizer {
     }
 }
 
+fn frame_matches(camera: &pose::Camera, c: &Correspondences, single: Option<(CamFromWorld, Option<nalgebra::Matrix6<f64>>)>) -> Option<FrameMatches> {
+    Some(FrameMatches { camera: camera.clone(), correspondences: c.clone(), single })
+}
+
 fn not_localized(map: Option<&LoadedMap>, reason: Reason, timing: BTreeMap<String, f64>, t_start: Instant, req: &ValidatedRequest) -> LocalizeResult {
     let (id, version) = map.map_or(("", ""), |m| (m.map.id(), m.version.as_str()));
     LocalizeResult { timing_ms: finish(timing, t_start), capture_time: req.capture_time.clone(), ..LocalizeResult::not_localized(reason, id, version) }
@@ -504,7 +553,7 @@ fn lap(timing: &mut BTreeMap<String, f64>, name: &str, t: Instant) {
     timing.insert(name.to_string(), t.elapsed().as_secs_f64() * 1e3);
 }
 
-fn fill_pose(result: &mut LocalizeResult, pose: &CamFromWorld, map: &Map) {
+pub(crate) fn fill_pose(result: &mut LocalizeResult, pose: &CamFromWorld, map: &Map) {
     let centre = pose.centre();
     let inv = pose.rotation.inverse();
     result.cam_from_world = Some(Rigid { rotation_wxyz: pose.to_wxyz(), translation: pose.translation.into() });
@@ -535,6 +584,16 @@ fn feature_error(e: FeatureError) -> LocalizeError {
 
 fn internal(e: impl std::fmt::Display) -> LocalizeError {
     LocalizeError::Internal(e.to_string())
+}
+
+/// The key of `fusion_state`: from the configured secret, so that states survive a restart and
+/// are shared by replicas; else a random one (states then last until the process ends).
+fn fusion_key(cfg: &LocalizerConfig) -> anyhow::Result<crate::fusion::state::StateKey> {
+    use crate::fusion::state::StateKey;
+    match &cfg.fusion_secret {
+        Some(s) => StateKey::from_secret(s.as_bytes()).map_err(|e| anyhow::anyhow!("fusion secret: {e}")),
+        None => Ok(StateKey::random()),
+    }
 }
 
 /// The LighterGlue queue: as many queries in flight as the feature queue admits.

@@ -26,6 +26,9 @@ pub enum Reason {
     PoseNotFound,
     /// A pose was found, but its predicted accuracy is outside the configured limits.
     LowConfidence,
+    /// Fused results only: the client's odometry reported limited tracking, so this frame is
+    /// not fused and the sequence starts over.
+    TrackingLimited,
 }
 
 /// A rigid transform; `rotation_wxyz` is a unit quaternion written w, x, y, z.
@@ -114,6 +117,40 @@ pub struct LocalizeResult {
     /// decision rule is measured on the poses it refused too). Never sent to clients.
     #[serde(skip)]
     pub candidate: Option<Rigid>,
+    /// The pose from the sequence's anchor, when the request carried odometry.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fused: Option<FusedPose>,
+    /// HTTP: the state to send with the next frame of the sequence.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fusion_state: Option<String>,
+}
+
+/// The frame's pose from `map_from_odom`, estimated over the sequence's recent frames.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FusedPose {
+    pub status: Status,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub reason: Option<Reason>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub cam_from_world: Option<Rigid>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub world_from_cam: Option<Rigid>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub geo: Option<GeoPose>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub accuracy: Option<Accuracy>,
+    /// X_map = R·X_odom + t (odometry frame z up, as the server converts it).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub map_from_odom: Option<Rigid>,
+    /// 6×6 row-major covariance of [rotation (rad, map axes), translation (m)]; empty without
+    /// an anchor.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub map_from_odom_covariance: Vec<f64>,
+    pub frames_used: usize,
+    pub num_inliers: usize,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub agreed: Option<bool>,
+    pub solve_ms: f64,
 }
 
 impl LocalizeResult {
@@ -135,6 +172,8 @@ impl LocalizeResult {
             timing_ms: BTreeMap::new(),
             capture_time: None,
             candidate: None,
+            fused: None,
+            fusion_state: None,
         }
     }
 }

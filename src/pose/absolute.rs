@@ -189,6 +189,10 @@ pub enum PoseError {
     InvalidGravityThreshold(f64),
     #[error("invalid RANSAC options: {0}")]
     InvalidOptions(String),
+    #[error("frame {frame}: {reason}")]
+    InvalidFrame { frame: usize, reason: &'static str },
+    #[error("observation {index} refers to frame {frame}, but there are {frames} frames")]
+    FrameOutOfRange { index: usize, frame: usize, frames: usize },
     #[error("no pose found: no hypothesis had more than {0} inliers")]
     NoPoseFound(usize),
 }

@@ -13,6 +13,10 @@
 //!   [`AbsolutePoseResult`]: pose, inlier mask, [`AbsolutePoseStats`], and a 6×6 covariance of
 //!   [ω (rad, world-frame rotation perturbation), C (m, camera centre)], with
 //!   `position_std_m()` and `rotation_std_deg()`.
+//! - [`estimate_generalized_pose`]`(&[RigFrame], &[RigObservation], &opts)`: one z-up
+//!   `rig_from_world` for frames with known `cam_from_rig` (tilt σ, optional [`PosePrior`]);
+//!   [`GeneralizedPoseResult`] has inliers per frame and the same [ω, C] covariance.
+//! - [`ugp2p::ugp2p`]`(origins, dirs, world_points, &mut out)`: upright generalized 2-point solver.
 //!
 //! # Choices
 //! - Solvers work on undistorted unit bearings; scoring and refinement measure the error in the
@@ -43,6 +47,9 @@ pub use absolute::{
     estimate_absolute_pose, AbsolutePoseOptions, AbsolutePoseResult, AbsolutePoseStats, PoseError, PoseMode,
 };
 pub use camera::{Camera, CameraError, CameraModel};
+pub use generalized::{
+    estimate_generalized_pose, GeneralizedPoseOptions, GeneralizedPoseResult, PosePrior, RigFrame, RigObservation,
+};
 
 /// A pose as a plain rotation matrix and translation (the solvers' and RANSAC's model type).
 #[derive(Debug, Clone, Copy, PartialEq)]

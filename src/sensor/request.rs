@@ -37,6 +37,30 @@ pub struct RequestMetadata {
     /// default. Signed so that a negative value gets the range in its error.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub query_long_side: Option<i64>,
+    /// The frame's pose in the client's odometry; frames that carry it are fused.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub odometry: Option<OdometryMeta>,
+    /// The `fusion_state` of the previous answer of this sequence (HTTP).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fusion_state: Option<String>,
+}
+
+/// A camera pose in the client's visual-inertial odometry, in the client's convention.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OdometryMeta {
+    /// ARKIT, ARCORE or COLMAP.
+    pub convention: String,
+    pub rotation_wxyz: Vec<f64>,
+    pub translation: Vec<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub session_id: Option<String>,
+    /// NORMAL (default) or LIMITED.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tracking_state: Option<String>,
+    /// Odometry clock, seconds.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub timestamp_s: Option<f64>,
 }
 
 /// COLMAP camera in the pixels of the upright (EXIF-applied) image.
@@ -84,7 +108,8 @@ pub struct GravityMeta {
 }
 
 /// The top-level fields of the schema.
-pub const TOP_LEVEL_FIELDS: [&str; 9] = ["map", "camera", "gps", "heading", "gravity", "capture_time", "condition", "matcher", "query_long_side"];
+pub const TOP_LEVEL_FIELDS: [&str; 11] =
+    ["map", "camera", "gps", "heading", "gravity", "capture_time", "condition", "matcher", "query_long_side", "odometry", "fusion_state"];
 
 /// Why the metadata bytes could not be read as the schema.
 #[derive(Debug, thiserror::Error, PartialEq)]

@@ -83,6 +83,16 @@ pub struct ValidatedRequest {
     pub condition: Option<String>,
     pub matcher: Option<Matcher>,
     pub query_long_side: Option<u32>,
+    pub odometry: Option<ValidOdometry>,
+    /// Opened (and its signature checked) by fusion, which holds the key.
+    pub fusion_state: Option<String>,
+}
+
+/// The frame's odometry in the server's convention, and its time on the odometry clock.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ValidOdometry {
+    pub odometry: crate::fusion::odometry::Odometry,
+    pub timestamp_s: Option<f64>,
 }
 
 /// Bounds of `query_long_side`: below 320 px a coarse cell covers too much of the scene to
@@ -232,7 +242,51 @@ pub fn validate(meta: &RequestMetadata) -> Result<ValidatedRequest, ValidationEr
     }
     let matcher = meta.matcher.as_deref().map(|m| m.parse::<Matcher>().map_err(|e| ValidationError::new("matcher", e, Matcher::ALLOWED))).transpose()?;
     let query_long_side = meta.query_long_side.map(validate_long_side).transpose()?;
-    Ok(ValidatedRequest { map, camera, gps, heading, gravity, capture_time: meta.capture_time.clone(), condition: meta.condition.clone(), matcher, query_long_side })
+    let odometry = meta.odometry.as_ref().map(validate_odometry).transpose()?;
+    if meta.fusion_state.is_some() && odometry.is_none() {
+        return Err(ValidationError::new("fusion_state", "sent without odometry", "fusion_state together with the frame's odometry"));
+    }
+    Ok(ValidatedRequest {
+        map,
+        camera,
+        gps,
+        heading,
+        gravity,
+        capture_time: meta.capture_time.clone(),
+        condition: meta.condition.clone(),
+        matcher,
+        query_long_side,
+        odometry,
+        fusion_state: meta.fusion_state.clone(),
+    })
+}
+
+fn validate_odometry(o: &crate::sensor::request::OdometryMeta) -> Result<ValidOdometry, ValidationError> {
+    use crate::fusion::odometry::{Convention, Odometry, OdometryError, TrackingState};
+    let convention: Convention = o.convention.parse().map_err(|e: OdometryError| ValidationError::new("odometry.convention", e.to_string(), Convention::ALLOWED))?;
+    let q: [f64; 4] = o.rotation_wxyz.as_slice().try_into().map_err(|_| {
+        ValidationError::new("odometry.rotation_wxyz", format!("{} numbers", o.rotation_wxyz.len()), "4 numbers: a unit quaternion w, x, y, z")
+    })?;
+    let t: [f64; 3] = o.translation.as_slice().try_into().map_err(|_| {
+        ValidationError::new("odometry.translation", format!("{} numbers", o.translation.len()), "3 numbers, metres")
+    })?;
+    let tracking = match &o.tracking_state {
+        None => TrackingState::Normal,
+        Some(s) => s.parse().map_err(|e: OdometryError| ValidationError::new("odometry.tracking_state", e.to_string(), TrackingState::ALLOWED))?,
+    };
+    if let Some(ts) = o.timestamp_s {
+        finite("odometry.timestamp_s", ts)?;
+    }
+    let odometry = Odometry::new(convention, q, t, o.session_id.clone(), tracking).map_err(|e| {
+        let (field, allowed) = match e {
+            OdometryError::BadSession { .. } => ("odometry.session_id", "1 to 64 printable ASCII characters"),
+            OdometryError::NotUnitQuaternion { .. } => ("odometry.rotation_wxyz", "a unit quaternion w, x, y, z (norm 1 within 1e-3)"),
+            OdometryError::NonFinite { field: "translation" } => ("odometry.translation", "finite numbers, metres"),
+            _ => ("odometry.rotation_wxyz", "finite numbers: a unit quaternion w, x, y, z"),
+        };
+        ValidationError::new(field, e.to_string(), allowed)
+    })?;
+    Ok(ValidOdometry { odometry, timestamp_s: o.timestamp_s })
 }
 
 fn validate_long_side(v: i64) -> Result<u32, ValidationError> {

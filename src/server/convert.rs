@@ -12,10 +12,10 @@ use base64::Engine as _;
 use super::engine::{GeoPoint, MapInfo};
 use super::error::ApiError;
 use super::proto::v1 as pb;
-use crate::localizer::{LocalizeResult, Reason, Rigid, Status};
+use crate::localizer::{Accuracy, FusedPose, GeoPose, LocalizeResult, Reason, Rigid, Status};
 use crate::pose::camera::CameraModel;
 use crate::sensor::{RequestMetadata, ValidationError};
-use crate::sensor::request::{CameraMeta, GpsMeta, GravityMeta, HeadingMeta};
+use crate::sensor::request::{CameraMeta, GpsMeta, GravityMeta, HeadingMeta, OdometryMeta};
 
 /// The JSON body field that carries the image.
 pub const IMAGE_BASE64_FIELD: &str = "image_base64";
@@ -109,6 +109,15 @@ pub fn proto_request(req: pb::LocalizeRequest) -> Result<(Bytes, RequestMetadata
         condition: req.condition,
         matcher: req.matcher,
         query_long_side: req.query_long_side.map(i64::from),
+        odometry: req.odometry.map(|o| OdometryMeta {
+            convention: o.convention,
+            rotation_wxyz: o.rotation_wxyz,
+            translation: o.translation,
+            session_id: o.session_id,
+            tracking_state: o.tracking_state,
+            timestamp_s: o.timestamp_s,
+        }),
+        fusion_state: req.fusion_state,
     };
     Ok((req.image, meta))
 }
@@ -155,6 +164,15 @@ pub fn metadata_to_proto(image: Bytes, meta: &RequestMetadata) -> Result<pb::Loc
                 u32::try_from(v).map_err(|_| ApiError::invalid("query_long_side", format!("{v} is out of range"), format!("[{lo}, {hi}] pixels")))
             })
             .transpose()?,
+        odometry: meta.odometry.as_ref().map(|o| pb::Odometry {
+            convention: o.convention.clone(),
+            rotation_wxyz: o.rotation_wxyz.clone(),
+            translation: o.translation.clone(),
+            session_id: o.session_id.clone(),
+            tracking_state: o.tracking_state.clone(),
+            timestamp_s: o.timestamp_s,
+        }),
+        fusion_state: meta.fusion_state.clone(),
     })
 }
 
@@ -174,15 +192,46 @@ fn reason(r: Reason) -> pb::Reason {
         Reason::TooFewMatches => pb::Reason::TooFewMatches,
         Reason::PoseNotFound => pb::Reason::PoseNotFound,
         Reason::LowConfidence => pb::Reason::LowConfidence,
+        Reason::TrackingLimited => pb::Reason::TrackingLimited,
+    }
+}
+
+fn status(s: Status) -> i32 {
+    let s = match s {
+        Status::Localized => pb::Status::Localized,
+        Status::NotLocalized => pb::Status::NotLocalized,
+    };
+    s as i32
+}
+
+fn geo(g: &GeoPose) -> pb::GeoPose {
+    pb::GeoPose { latitude: g.latitude, longitude: g.longitude, altitude: g.altitude, heading_deg: g.heading_deg, pitch_deg: g.pitch_deg, roll_deg: g.roll_deg }
+}
+
+fn accuracy(a: &Accuracy) -> pb::Accuracy {
+    pb::Accuracy { horizontal_m: a.horizontal_m, vertical_m: a.vertical_m, heading_deg: a.heading_deg }
+}
+
+fn fused(f: &FusedPose) -> pb::FusedPose {
+    pb::FusedPose {
+        status: status(f.status),
+        reason: f.reason.map(|x| reason(x) as i32),
+        cam_from_world: f.cam_from_world.as_ref().map(rigid),
+        world_from_cam: f.world_from_cam.as_ref().map(rigid),
+        geo: f.geo.as_ref().map(geo),
+        accuracy: f.accuracy.as_ref().map(accuracy),
+        map_from_odom: f.map_from_odom.as_ref().map(rigid),
+        map_from_odom_covariance: f.map_from_odom_covariance.clone(),
+        frames_used: u32_sat(f.frames_used),
+        num_inliers: u32_sat(f.num_inliers),
+        agreed: f.agreed,
+        solve_ms: f.solve_ms,
     }
 }
 
 pub fn proto_result(r: &LocalizeResult) -> pb::LocalizeResult {
     pb::LocalizeResult {
-        status: match r.status {
-            Status::Localized => pb::Status::Localized,
-            Status::NotLocalized => pb::Status::NotLocalized,
-        } as i32,
+        status: status(r.status),
         reason: r.reason.map(|x| reason(x) as i32),
         map: r.map.clone(),
         map_version: r.map_version.clone(),
@@ -190,19 +239,8 @@ pub fn proto_result(r: &LocalizeResult) -> pb::LocalizeResult {
         matcher: r.matcher.clone(),
         cam_from_world: r.cam_from_world.as_ref().map(rigid),
         world_from_cam: r.world_from_cam.as_ref().map(rigid),
-        geo: r.geo.map(|g| pb::GeoPose {
-            latitude: g.latitude,
-            longitude: g.longitude,
-            altitude: g.altitude,
-            heading_deg: g.heading_deg,
-            pitch_deg: g.pitch_deg,
-            roll_deg: g.roll_deg,
-        }),
-        accuracy: r.accuracy.map(|a| pb::Accuracy {
-            horizontal_m: a.horizontal_m,
-            vertical_m: a.vertical_m,
-            heading_deg: a.heading_deg,
-        }),
+        geo: r.geo.as_ref().map(geo),
+        accuracy: r.accuracy.as_ref().map(accuracy),
         inliers: Some(pb::InlierStats {
             num_matches: u32_sat(r.inliers.num_matches),
             num_inliers: u32_sat(r.inliers.num_inliers),
@@ -220,6 +258,8 @@ pub fn proto_result(r: &LocalizeResult) -> pb::LocalizeResult {
             num_submap_points: u32_sat(r.retrieval.num_submap_points),
         }),
         timing_ms: r.timing_ms.iter().map(|(k, v)| (k.clone(), *v)).collect(),
+        fused: r.fused.as_ref().map(fused),
+        fusion_state: r.fusion_state.clone(),
         capture_time: r.capture_time.clone(),
     }
 }
@@ -391,6 +431,8 @@ mod tests {
             condition: Some("night".into()),
             matcher: Some("lighterglue".into()),
             query_long_side: Some(1024),
+            odometry: None,
+            fusion_state: None,
         };
         let req = metadata_to_proto(Bytes::from_static(b"img"), &meta).unwrap();
         let (img, back) = proto_request(req).unwrap();
@@ -415,6 +457,8 @@ mod tests {
             timing_ms: Default::default(),
             capture_time: None,
             candidate: None,
+            fused: None,
+            fusion_state: None,
         }
     }
 

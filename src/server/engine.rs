@@ -7,6 +7,7 @@ use serde::{Deserialize, Serialize};
 pub use crate::localizer::MapLoadFailure;
 use crate::localizer::{LocalizeError, LocalizeResult};
 use crate::sensor::ValidatedRequest;
+pub use crate::fusion::Window;
 
 /// A WGS84 position.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -35,8 +36,9 @@ pub struct MapInfo {
 pub trait Engine: Send + Sync + 'static {
     /// Blocking and CPU-bound: the server calls it on the blocking pool, with the metadata it
     /// validated before admission. Returns `Overloaded` at once when the localizer's own queue
-    /// is full.
-    fn localize(&self, image: &[u8], req: &ValidatedRequest) -> Result<LocalizeResult, LocalizeError>;
+    /// is full. A frame with odometry is fused with `window` (a stream's; or, `stateless`, one
+    /// resumed from the request's `fusion_state`, answered with the next state).
+    fn localize(&self, image: &[u8], req: &ValidatedRequest, window: &mut Window, stateless: bool) -> Result<LocalizeResult, LocalizeError>;
     fn maps(&self) -> Vec<MapInfo>;
     /// Ids of the maps whose coverage intersects the circle.
     fn coverage(&self, latitude: f64, longitude: f64, radius_m: f64) -> Vec<String>;
@@ -82,8 +84,8 @@ impl From<&crate::localizer::MapSummary> for MapInfo {
 }
 
 impl Engine for crate::localizer::Localizer {
-    fn localize(&self, image: &[u8], req: &ValidatedRequest) -> Result<LocalizeResult, LocalizeError> {
-        crate::localizer::Localizer::localize_validated(self, image, req.clone(), &Default::default())
+    fn localize(&self, image: &[u8], req: &ValidatedRequest, window: &mut Window, stateless: bool) -> Result<LocalizeResult, LocalizeError> {
+        crate::localizer::Localizer::localize_in_sequence(self, image, req.clone(), &Default::default(), window, stateless)
     }
     fn maps(&self) -> Vec<MapInfo> {
         crate::localizer::Localizer::maps(self).iter().map(MapInfo::from).collect()

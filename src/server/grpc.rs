@@ -16,6 +16,7 @@ use super::deadline::Deadline;
 use super::error::{grpc_code_name, ApiError};
 use super::proto::v1 as pb;
 use super::proto::v1::localization_server::{Localization, LocalizationServer};
+use super::engine::Window;
 use super::{request_id, Core};
 
 pub fn router(
@@ -97,7 +98,7 @@ impl Localization for LocalizationService {
             self.authenticate(&req)?;
             let deadline = deadline_of(&req, &self.core);
             let (image, meta) = convert::proto_request(req.into_inner())?;
-            let result = self.core.localize("grpc", image, meta, None, deadline).await?;
+            let result = self.core.localize("grpc", image, meta, None, deadline, None).await?;
             Ok::<_, ApiError>(convert::proto_result(&result))
         }
         .await
@@ -131,6 +132,8 @@ impl Localization for LocalizationService {
         let mut shutdown = core.shutdown_signal();
         tokio::spawn(async move {
             let mut ctx = StreamContext::default();
+            // The stream's sequence: frames with odometry are fused with the ones before.
+            let mut window = Window::new();
             let mut frame: u32 = 0;
             let mut end: Result<(), Status> = Ok(());
             let idle = core.limits.stream_idle_timeout;
@@ -178,7 +181,7 @@ impl Localization for LocalizationService {
                     core.check_rate(&caller, peer)?;
                     let (image, meta) = convert::proto_request(msg)?;
                     let meta = ctx.frame_metadata(meta)?;
-                    core.localize("grpc", image, meta, None, deadline).await
+                    core.localize("grpc", image, meta, None, deadline, Some(&mut window)).await
                 }
                 .await;
                 let item = match outcome {

@@ -240,7 +240,7 @@ async fn localize_impl(core: Arc<Core>, route_map: Option<String>, req: Request)
         .copied()
         .unwrap_or_else(|| Deadline::after(core.limits.default_deadline));
     let (image, meta) = read_body(&core, req).await?;
-    let r = core.localize("http", image, meta, route_map.as_deref(), deadline).await?;
+    let r = core.localize("http", image, meta, route_map.as_deref(), deadline, None).await?;
     Ok(Json(r))
 }
 

@@ -42,7 +42,7 @@ use tonic_health::server::HealthReporter;
 use tonic_health::ServingStatus;
 
 pub use config::{Limits, ServeSettings, ServerConfig};
-pub use engine::{Engine, GeoPoint, MapInfo, MapLoadFailure};
+pub use engine::{Engine, GeoPoint, MapInfo, MapLoadFailure, Window};
 pub use error::{ApiError, ErrorKind};
 
 use crate::localizer::LocalizeResult;
@@ -192,8 +192,9 @@ impl Core {
         meta: RequestMetadata,
         route_map: Option<&str>,
         deadline: Deadline,
+        stream: Option<&mut engine::Window>,
     ) -> Result<LocalizeResult, ApiError> {
-        let r = self.localize_inner(protocol, image, meta, route_map, deadline).await;
+        let r = self.localize_inner(protocol, image, meta, route_map, deadline, stream).await;
         if let Err(e) = &r {
             if e.kind == ErrorKind::Internal {
                 // The client gets a generic message; the details go to the log, in the request's span.
@@ -210,6 +211,7 @@ impl Core {
         mut meta: RequestMetadata,
         route_map: Option<&str>,
         deadline: Deadline,
+        stream: Option<&mut engine::Window>,
     ) -> Result<LocalizeResult, ApiError> {
         // One snapshot for the whole request: a reload meanwhile does not change its maps.
         let served = self.served()?;
@@ -233,12 +235,19 @@ impl Core {
         let permit = self.admit(deadline).await?;
         self.metrics.in_flight.inc();
         let gauge = InFlight(self.metrics.in_flight.clone());
+        // A stream's window travels into the job and back; a stateless call starts from an
+        // empty one (resumed from its `fusion_state`). A frame that times out loses the window:
+        // the stream's next frame starts a new sequence.
+        let stateless = stream.is_none();
+        let mut stream = stream;
+        let mut window = stream.as_deref_mut().map(std::mem::take).unwrap_or_default();
         let job = tokio::task::spawn_blocking(move || {
             // The permit and gauge live until the localizer returns, even if the client's
             // deadline fired first: admission counts real CPU work, not waiting clients.
             let _permit = permit;
             let _gauge = gauge;
-            engine.localize(&image, &req)
+            let r = engine.localize(&image, &req, &mut window, stateless);
+            (r, window)
         });
         let result = match tokio::time::timeout_at(deadline.at, job).await {
             Err(_) => return Err(ApiError::deadline(deadline.elapsed_ms())),
@@ -252,7 +261,12 @@ impl Core {
                 };
                 return Err(ApiError::internal(format!("{what}: {}", panic_message(join))));
             }
-            Ok(Ok(r)) => r.map_err(ApiError::from)?,
+            Ok(Ok((r, window))) => {
+                if let Some(w) = stream {
+                    *w = window;
+                }
+                r.map_err(ApiError::from)?
+            }
         };
         let mut result = result;
         result.map_generation = generation;

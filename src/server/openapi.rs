@@ -813,6 +813,8 @@ mod tests {
             timing_ms: [("total".to_string(), 1.0)].into_iter().collect(),
             capture_time: Some("2026-12-13T10:00:00Z".into()),
             candidate: None,
+            fused: None,
+            fusion_state: None,
         };
         same_names(&serde_json::to_value(&result).unwrap(), "LocalizeResult", &msgs, &[], "result");
         let meta = RequestMetadata {
@@ -825,6 +827,8 @@ mod tests {
             condition: Some("night".into()),
             matcher: Some("auto".into()),
             query_long_side: Some(1024),
+            odometry: None,
+            fusion_state: None,
         };
         same_names(&serde_json::to_value(&meta).unwrap(), "LocalizeRequest", &msgs, &["image"], "metadata");
         let map = crate::server::MapInfo {

@@ -6,7 +6,7 @@ use std::sync::Arc;
 
 use sensloc::localizer::{LocalizeError, LocalizeResult};
 use sensloc::sensor::ValidatedRequest;
-use sensloc::server::{Engine, MapInfo, MapLoadFailure};
+use sensloc::server::{Engine, MapInfo, MapLoadFailure, Window};
 
 /// Arms the fault hook of an engine made by [`inject_faults`].
 #[derive(Clone, Default)]
@@ -43,11 +43,11 @@ pub fn inject_faults(engine: Arc<dyn Engine>) -> (Arc<dyn Engine>, FaultSwitch) 
 }
 
 impl Engine for FaultyEngine {
-    fn localize(&self, image: &[u8], req: &ValidatedRequest) -> Result<LocalizeResult, LocalizeError> {
+    fn localize(&self, image: &[u8], req: &ValidatedRequest, window: &mut Window, stateless: bool) -> Result<LocalizeResult, LocalizeError> {
         if FaultSwitch::take(&self.switch.panics_left) {
             panic!("injected fault: this request's pipeline panics (tests/common/faults.rs)");
         }
-        self.inner.localize(image, req)
+        self.inner.localize(image, req, window, stateless)
     }
     fn maps(&self) -> Vec<MapInfo> {
         if FaultSwitch::take(&self.switch.listing_panics_left) {

@@ -68,7 +68,7 @@ async fn bench(args: ServerBenchArgs) -> anyhow::Result<()> {
             let (e, img, req) = (engine.clone(), q.image.clone(), crate::sensor::validate(&q.request)?);
             let (wall, r) = tokio::task::spawn_blocking(move || {
                 let t0 = Instant::now();
-                let r = e.localize(&img, &req);
+                let r = e.localize(&img, &req, &mut crate::fusion::Window::new(), true);
                 (t0.elapsed().as_secs_f64() * 1e3, r)
             })
             .await?;
@@ -161,7 +161,7 @@ async fn bench(args: ServerBenchArgs) -> anyhow::Result<()> {
             println!("server-side mean overhead ({protocol}, all passes, from sensloc_server_overhead_seconds): {:.2} ms over {n} requests", sum / n * 1e3);
         }
     }
-    let sample = engine.localize(&queries[0].image, &crate::sensor::validate(&queries[0].request)?).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let sample = engine.localize(&queries[0].image, &crate::sensor::validate(&queries[0].request)?, &mut crate::fusion::Window::new(), true).map_err(|e| anyhow::anyhow!("{e}"))?;
     println!("\n## server CPU work per request, no I/O (median of 200, query {})\n", queries[0].id);
     println!("| step | ms |");
     println!("|---|---|");

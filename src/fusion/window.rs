@@ -1,0 +1,304 @@
+//! The sliding window of one sequence, and the fused estimate of each new frame.
+//!
+//! [`Window::fuse`] reads as the method: check the odometry against the last frame, drop the
+//! frames that are too old or too far back along the path, add this frame's correspondences
+//! (in the odometry frame through its `cam_from_odom`), estimate `map_from_odom` over all of
+//! them with the generalized gravity-aware solver in LO-RANSAC (the previous anchor, grown by
+//! the drift, as its prior), test this frame's own pose against the fused one, and decide.
+
+use std::collections::VecDeque;
+use std::time::Instant;
+
+use nalgebra::{Matrix6, Vector2, Vector3};
+
+use crate::localizer::decision::{self, DecisionConfig};
+use crate::localizer::{Accuracy, FrameMatches, Reason, Status};
+use crate::pose::generalized::{estimate_generalized_pose, GeneralizedPoseOptions, PosePrior, RigFrame, RigObservation};
+use crate::pose::{CamFromWorld, PoseError};
+
+use super::anchor::{inverse, mahalanobis2, pose_difference, Anchor};
+use super::config::FusionConfig;
+use super::odometry::{self, Odometry, OdometryError, TrackingState};
+use super::state::{FrameSummary, FusionState, MAX_FRAMES};
+
+/// One frame of the window: its odometry pose and its correspondences.
+#[derive(Clone)]
+struct WindowFrame {
+    time_s: f64,
+    path_m: f64,
+    cam_from_odom: CamFromWorld,
+    focal: (f64, f64),
+    xn: Vec<Vector2<f64>>,
+    xw: Vec<Vector3<f64>>,
+}
+
+/// This frame, as fusion sees it.
+pub struct FrameInput<'a> {
+    /// Odometry clock, seconds.
+    pub time_s: f64,
+    pub odometry: &'a Odometry,
+    /// The localizer's correspondences for this frame (None: it matched nothing).
+    pub matches: Option<&'a FrameMatches>,
+    /// Inlier threshold for this frame's image size, pixels.
+    pub reproj_threshold_px: f64,
+    /// The GPS fix in map ENU and its gate radius.
+    pub gps: Option<(Vector3<f64>, f64)>,
+}
+
+/// The fused estimate for one frame.
+#[derive(Debug, Clone)]
+pub struct Fused {
+    pub status: Status,
+    pub reason: Option<Reason>,
+    /// This frame's pose from the anchor (also when refused: for evaluation).
+    pub cam_from_map: Option<CamFromWorld>,
+    pub accuracy: Option<Accuracy>,
+    pub anchor: Option<Anchor>,
+    /// Frames with correspondences in the estimate, and the inliers over all of them.
+    pub frames_used: usize,
+    pub num_inliers: usize,
+    /// Whether this frame's own (single-frame) pose agreed with the fused one; None when it
+    /// did not localize alone. A disagreeing frame is left out of the estimate.
+    pub agreed: Option<bool>,
+    pub solve_ms: f64,
+}
+
+impl Fused {
+    fn refused(reason: Reason, anchor: Option<Anchor>) -> Self {
+        Self { status: Status::NotLocalized, reason: Some(reason), cam_from_map: None, accuracy: None, anchor, frames_used: 0, num_inliers: 0, agreed: None, solve_ms: 0.0 }
+    }
+}
+
+/// Why a frame could not be fused at all; the window starts over after it.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum FusionError {
+    #[error("{0}")]
+    Odometry(#[from] OdometryError),
+}
+
+/// One sequence: the frames of the last few seconds and the current anchor.
+#[derive(Clone, Default)]
+pub struct Window {
+    session: Option<String>,
+    frames: VecDeque<WindowFrame>,
+    anchor: Option<Anchor>,
+    /// The last accepted odometry pose, its time and path length.
+    last: Option<(CamFromWorld, f64, f64)>,
+    summaries: VecDeque<FrameSummary>,
+}
+
+impl Window {
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// A window resumed from a client's `fusion_state` (stateless HTTP): the anchor and the last
+    /// odometry pose, no correspondences.
+    pub fn from_state(s: &FusionState) -> Option<Self> {
+        let cam_from_odom = CamFromWorld::from_wxyz(seven_q(&s.last_cam_from_odom), seven_t(&s.last_cam_from_odom))?;
+        let map_from_odom = CamFromWorld::from_wxyz(seven_q(&s.map_from_odom), seven_t(&s.map_from_odom))?;
+        let covariance = Matrix6::from_fn(|i, j| s.covariance[upper_index(i.min(j), i.max(j))]);
+        let num_inliers = s.frames.iter().map(|f| f.num_inliers as usize).max().unwrap_or(0);
+        let anchor = Anchor { map_from_odom, covariance, time_s: s.odom_time_s, path_m: 0.0, num_inliers };
+        Some(Self { session: s.session.clone(), frames: VecDeque::new(), anchor: Some(anchor), last: Some((cam_from_odom, s.odom_time_s, 0.0)), summaries: s.frames.iter().cloned().collect() })
+    }
+
+    /// The state to hand back to an HTTP client after this frame (None before any anchor).
+    pub fn to_state(&self, map_id: &str, map_version: &str, now_unix_s: f64) -> Option<FusionState> {
+        let a = self.anchor.as_ref()?;
+        let (last, time_s, _) = self.last?;
+        let mut covariance = [0.0; 21];
+        for i in 0..6 {
+            for j in i..6 {
+                covariance[upper_index(i, j)] = a.covariance[(i, j)];
+            }
+        }
+        Some(FusionState {
+            map_id: map_id.to_string(),
+            map_version: map_version.to_string(),
+            session: self.session.clone(),
+            issued_unix_s: now_unix_s,
+            odom_time_s: time_s,
+            last_cam_from_odom: seven(&last),
+            map_from_odom: seven(&a.map_from_odom),
+            covariance,
+            frames: self.summaries.iter().cloned().collect(),
+        })
+    }
+
+    /// No frame and no anchor yet: a new sequence.
+    pub fn is_empty(&self) -> bool {
+        self.frames.is_empty() && self.anchor.is_none() && self.last.is_none()
+    }
+
+    pub fn anchor(&self) -> Option<&Anchor> {
+        self.anchor.as_ref()
+    }
+
+    fn reset(&mut self) {
+        self.frames.clear();
+        self.anchor = None;
+        self.last = None;
+        self.summaries.clear();
+    }
+
+    /// Adds a frame and fuses it with the window.
+    pub fn fuse(&mut self, f: &FrameInput, cfg: &FusionConfig, decision: &DecisionConfig) -> Result<Fused, FusionError> {
+        let t0 = Instant::now();
+        let odo = f.odometry;
+        // 1. The same sequence, moving plausibly; anything else starts over.
+        if odo.session != self.session {
+            self.reset();
+            self.session = odo.session.clone();
+        }
+        let mut path_m = 0.0;
+        if let Some((prev, prev_t, prev_path)) = self.last {
+            if let Err(e) = odometry::plausible_motion(&prev, prev_t, &odo.cam_from_odom, f.time_s, odometry::MAX_SPEED_M_S, odometry::MAX_ROTATION_DEG_S) {
+                self.reset();
+                return Err(e.into());
+            }
+            path_m = prev_path + (odo.cam_from_odom.centre() - prev.centre()).norm();
+        }
+        self.last = Some((odo.cam_from_odom, f.time_s, path_m));
+        // Limited tracking: the odometry may re-anchor itself, so nothing before it holds.
+        if odo.tracking == TrackingState::Limited {
+            let last = self.last;
+            self.reset();
+            self.last = last;
+            return Ok(Fused::refused(Reason::TrackingLimited, None));
+        }
+
+        // 2. The window: bounded in frames, age and path.
+        while self.frames.len() >= cfg.max_frames.max(1)
+            || self.frames.front().is_some_and(|w| f.time_s - w.time_s > cfg.max_age_s || path_m - w.path_m > cfg.max_path_m)
+        {
+            self.frames.pop_front();
+        }
+        let current = f.matches.map(|m| window_frame(m, odo, f.time_s, path_m, cfg.max_matches_per_frame));
+
+        // 3. The joint estimate, with the previous anchor as prior.
+        let prior = if cfg.use_prior { self.anchor.as_ref().map(|a| (a.clone(), a.grown(f.time_s, path_m, &cfg.drift))) } else { None };
+        let mut frames: Vec<&WindowFrame> = self.frames.iter().collect();
+        frames.extend(current.as_ref());
+        let mut est = estimate(&frames, prior.as_ref(), f.reproj_threshold_px, cfg, f.time_s, path_m);
+
+        // 4. This frame's own pose against the fused one: a disagreeing frame is an outlier and
+        // is left out, never averaged in.
+        let single = f.matches.and_then(|m| m.single);
+        let mut agreed = None;
+        if let (Some((pose, cov)), Some(a)) = (single, est.as_ref()) {
+            let (fused_pose, fused_cov) = a.camera_pose(&odo.cam_from_odom);
+            let infl = decision.accuracy_inflation * decision.accuracy_inflation;
+            let total = (cov.unwrap_or_else(Matrix6::zeros) + fused_cov) * infl;
+            let ok = mahalanobis2(&pose_difference(&pose, &fused_pose), &total, cfg.agreement_floor_m, cfg.agreement_floor_deg.to_radians())
+                .is_some_and(|d2| d2 <= cfg.agreement_chi2);
+            agreed = Some(ok);
+            if !ok {
+                frames.pop();
+                est = estimate(&frames, prior.as_ref(), f.reproj_threshold_px, cfg, f.time_s, path_m);
+            }
+        }
+        let used_current = agreed != Some(false);
+        if let (Some(c), true) = (current, used_current) {
+            self.frames.push_back(c);
+        }
+        let frames_used = self.frames.iter().filter(|w| !w.xn.is_empty()).count();
+
+        // 5. Dead reckoning when nothing matched: the grown prior carries the anchor.
+        let anchor = match est {
+            Some(a) => Some(a),
+            None => prior.map(|(a, grown)| Anchor { covariance: grown, time_s: f.time_s, path_m, ..a }),
+        };
+        let Some(anchor) = anchor else {
+            self.push_summary(f.time_s, 0, agreed);
+            return Ok(Fused { solve_ms: ms(t0), frames_used, agreed, ..Fused::refused(Reason::TooFewMatches, None) });
+        };
+        self.anchor = Some(anchor.clone());
+        self.push_summary(f.time_s, anchor.num_inliers, agreed);
+
+        // 6. The decision, with the single-frame tests on the fused pose.
+        let (cam_from_map, cov) = anchor.camera_pose(&odo.cam_from_odom);
+        let accuracy = decision::accuracy_from_covariance(&cov, decision.accuracy_inflation);
+        let limits = DecisionConfig { min_inliers: cfg.min_inliers, min_inlier_ratio: 0.0, ..*decision };
+        let reason = decision::judge(&limits, anchor.num_inliers, anchor.num_inliers, accuracy.as_ref(), &cam_from_map.centre(), f.gps);
+        Ok(Fused {
+            status: if reason.is_none() { Status::Localized } else { Status::NotLocalized },
+            reason,
+            cam_from_map: Some(cam_from_map),
+            accuracy,
+            num_inliers: anchor.num_inliers,
+            anchor: Some(anchor),
+            frames_used,
+            agreed,
+            solve_ms: ms(t0),
+        })
+    }
+
+    fn push_summary(&mut self, time_s: f64, num_inliers: usize, agreed: Option<bool>) {
+        self.summaries.push_back(FrameSummary { odom_time_s: time_s, num_inliers: num_inliers.min(u32::MAX as usize) as u32, agreed });
+        while self.summaries.len() > MAX_FRAMES {
+            self.summaries.pop_front();
+        }
+    }
+}
+
+/// The frame's most confident correspondences, as normalized image points and map points.
+fn window_frame(m: &FrameMatches, odo: &Odometry, time_s: f64, path_m: f64, max_matches: usize) -> WindowFrame {
+    let c = &m.correspondences;
+    let mut order: Vec<usize> = (0..c.points2d.len()).collect();
+    order.sort_by(|&a, &b| c.confidence[b].total_cmp(&c.confidence[a]));
+    order.truncate(max_matches);
+    WindowFrame {
+        time_s,
+        path_m,
+        cam_from_odom: odo.cam_from_odom,
+        focal: m.camera.focal(),
+        xn: order.iter().map(|&i| m.camera.pixel_to_normalized(&c.points2d[i])).collect(),
+        xw: order.iter().map(|&i| c.points3d[i]).collect(),
+    }
+}
+
+/// `map_from_odom` over the frames; None when they cannot determine it.
+fn estimate(frames: &[&WindowFrame], prior: Option<&(Anchor, Matrix6<f64>)>, threshold_px: f64, cfg: &FusionConfig, time_s: f64, path_m: f64) -> Option<Anchor> {
+    let rig: Vec<RigFrame> = frames.iter().map(|w| RigFrame { cam_from_rig: w.cam_from_odom.to_rt(), fx: w.focal.0, fy: w.focal.1 }).collect();
+    let obs: Vec<RigObservation> =
+        frames.iter().enumerate().flat_map(|(k, w)| w.xn.iter().zip(&w.xw).map(move |(xn, xw)| RigObservation { frame: k, xn: *xn, xw: *xw })).collect();
+    // The final Cauchy scale at half the threshold, as the single-frame estimator's.
+    let mut opts = GeneralizedPoseOptions { max_reproj_error_px: threshold_px, tilt_sigma_deg: cfg.tilt_sigma_deg, ..Default::default() };
+    opts.refine.loss = crate::pose::refine::RobustLoss::Cauchy(0.5 * threshold_px);
+    // The estimator's unknown is odom_from_map (the rig from the world).
+    opts.prior = prior.map(|(a, grown)| PosePrior { rig_from_world: inverse(&a.map_from_odom).to_rt(), covariance: *grown });
+    match estimate_generalized_pose(&rig, &obs, &opts) {
+        Ok(r) => {
+            let covariance = r.covariance?;
+            Some(Anchor { map_from_odom: inverse(&r.rig_from_world), covariance, time_s, path_m, num_inliers: r.stats.num_inliers })
+        }
+        Err(PoseError::NoPoseFound(_)) | Err(PoseError::DegeneratePoints(_)) | Err(PoseError::TooFewPoints { .. }) => None,
+        Err(e) => {
+            tracing::warn!("fusion estimate failed: {e}");
+            None
+        }
+    }
+}
+
+fn ms(t: Instant) -> f64 {
+    t.elapsed().as_secs_f64() * 1e3
+}
+
+fn seven(p: &CamFromWorld) -> [f64; 7] {
+    let q = p.to_wxyz();
+    [q[0], q[1], q[2], q[3], p.translation.x, p.translation.y, p.translation.z]
+}
+
+fn seven_q(s: &[f64; 7]) -> [f64; 4] {
+    [s[0], s[1], s[2], s[3]]
+}
+
+fn seven_t(s: &[f64; 7]) -> [f64; 3] {
+    [s[4], s[5], s[6]]
+}
+
+/// Index of (i, j), i ≤ j, in the row-major upper triangle of a 6×6 matrix.
+fn upper_index(i: usize, j: usize) -> usize {
+    i * 6 - i * (i + 1) / 2 + j
+}
