@@ -11,7 +11,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::fusion::{FrameInput, FusionConfig, Window};
 use crate::fusion::odometry::{Odometry, TrackingState};
-use crate::localizer::{Localizer, QueryOptions, Status};
+use crate::localizer::{Localizer, Status};
 use crate::pose::CamFromWorld;
 use crate::sensor;
 use crate::stats::percentile;
@@ -120,7 +120,7 @@ pub fn evaluate_sequence(parts: &[(&Localizer, &Path)], o: &SequenceOptions) -> 
             let loc = parts[*k].0;
             let p = prepare(q, d, &o.eval).map_err(|e| anyhow::anyhow!("{}: {e}", q.record.id))?;
             let req = sensor::validate(&p.meta).map_err(|e| anyhow::anyhow!("{}: {e}", q.record.id))?;
-            let frame = loc.localize_frame(&p.image, req, &QueryOptions::default())?;
+            let frame = loc.localize_frame(&p.image, req, &o.eval.ablation.options())?;
             let odometry = Odometry { cam_from_odom: odom[i], session: None, tracking: TrackingState::Normal };
             let input = FrameInput { time_s: times[i], odometry: &odometry, matches: frame.matches.as_ref(), reproj_threshold_px: frame.reproj_threshold_px, gps: frame.gps };
             let fused = window.fuse(&input, &o.fusion, &loc.config().decision)?;

@@ -2,11 +2,11 @@
 //! would report along the same walk.
 //!
 //! The odometry frame is the map turned by a random yaw, shifted, and tilted by `tilt_deg`
-//! (VIO's gravity is good, not perfect). Along the walk it drifts: each step adds translation
-//! drift of `drift_per_m` × the step's length, in a slowly turning random direction (so it
-//! grows about linearly with the distance, as VIO drift does), and yaw drift at
-//! `yaw_drift_deg_per_min` with a random sign. Each frame's reported pose then gets independent
-//! noise (`noise_m`, `noise_deg`).
+//! (VIO's gravity is good, not perfect). Along the walk it drifts as VIO does, step by step: the
+//! heading error grows at `yaw_drift_deg_per_min` (random sign) and turns every later step and
+//! the camera's orientation by it; each step adds translation drift of `drift_per_m` × its
+//! length in a slowly turning random direction (so it grows about linearly with distance).
+//! Each frame's reported pose then gets independent noise (`noise_m`, `noise_deg`).
 
 use nalgebra::{UnitQuaternion, Vector3};
 use rand::{Rng, SeedableRng};
@@ -47,20 +47,24 @@ pub fn simulate(cam_from_map: &[CamFromWorld], times_s: &[f64], n: &VioNoise) ->
 
     let yaw_sign = if g() >= 0.0 { 1.0 } else { -1.0 };
     let mut dir = Vector3::new(g(), g(), 0.3 * g()).normalize();
-    let (mut drift_t, mut drift_yaw) = (Vector3::zeros(), 0.0f64);
-    let mut out = Vec::with_capacity(cam_from_map.len());
-    for (k, pose) in cam_from_map.iter().enumerate() {
+    // The reported path integrates the true steps turned by the yaw error so far, plus
+    // translation drift: a heading error bends what follows, it does not swing the whole
+    // past about the odometry origin.
+    let truth: Vec<CamFromWorld> = cam_from_map.iter().map(|p| compose(p, &map_from_odom0)).collect();
+    let mut yaw_err = 0.0f64;
+    let mut centre = truth.first().map(|p| p.centre()).unwrap_or_default();
+    let mut out = Vec::with_capacity(truth.len());
+    for (k, t) in truth.iter().enumerate() {
         if k > 0 {
-            let step = (pose.centre() - cam_from_map[k - 1].centre()).norm();
+            let step = t.centre() - truth[k - 1].centre();
             let dt = (times_s[k] - times_s[k - 1]).max(0.0);
+            yaw_err += yaw_sign * (n.yaw_drift_deg_per_min * dt / 60.0).to_radians();
             dir = (0.9 * dir + 0.3 * Vector3::new(g(), g(), 0.3 * g())).normalize();
-            drift_t += dir * (n.drift_per_m * step);
-            drift_yaw += yaw_sign * (n.yaw_drift_deg_per_min * dt / 60.0).to_radians();
+            centre += UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw_err) * step + dir * (n.drift_per_m * step.norm());
         }
-        // odomTrue_from_odomReported: the accumulated drift.
-        let drift = CamFromWorld::new(UnitQuaternion::from_axis_angle(&Vector3::z_axis(), drift_yaw), drift_t);
-        let cam_from_odom_true = compose(pose, &map_from_odom0);
-        let reported = compose(&cam_from_odom_true, &drift);
+        let odom_from_cam = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw_err) * t.rotation.inverse();
+        let rotation = odom_from_cam.inverse();
+        let reported = CamFromWorld::new(rotation, -(rotation * centre));
         let noise = CamFromWorld::new(
             UnitQuaternion::from_scaled_axis(Vector3::new(g(), g(), g()) * n.noise_deg.to_radians()),
             Vector3::new(g(), g(), g()) * n.noise_m,

@@ -45,7 +45,8 @@ pub struct FusionConfig {
     /// hundred correlated matches are optimistic.
     pub agreement_floor_m: f64,
     pub agreement_floor_deg: f64,
-    /// The previous anchor, its covariance grown by the drift, as a prior of the next estimate.
+    /// The previous anchor, its covariance grown by the drift, as the prior of an estimate
+    /// whose window holds no earlier correspondences (stateless calls, or a gap).
     pub use_prior: bool,
     /// A `fusion_state` older than this is refused (seconds).
     pub state_max_age_s: f64,

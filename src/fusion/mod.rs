@@ -15,3 +15,6 @@ pub mod window;
 pub use anchor::Anchor;
 pub use config::{DriftModel, FusionConfig};
 pub use window::{FrameInput, Fused, FusionError, Window};
+
+#[cfg(test)]
+mod tests;

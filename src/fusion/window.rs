@@ -177,13 +177,19 @@ impl Window {
         let current = f.matches.map(|m| window_frame(m, odo, f.time_s, path_m, cfg.max_matches_per_frame));
 
         // 3. The joint estimate, with the previous anchor as prior.
-        let prior = if cfg.use_prior { self.anchor.as_ref().map(|a| (a.clone(), a.grown(f.time_s, path_m, &cfg.drift))) } else { None };
+        // The previous anchor already holds the window's frames: as a prior beside them it would
+        // count them twice, so it stands in only for a window with no earlier correspondences
+        // (a stateless call, or after they all left).
+        let alone = self.frames.iter().all(|w| w.xn.is_empty());
+        let prior = if cfg.use_prior && alone { self.anchor.as_ref().map(|a| (a.clone(), a.grown(f.time_s, path_m, &cfg.drift))) } else { None };
         let mut frames: Vec<&WindowFrame> = self.frames.iter().collect();
         frames.extend(current.as_ref());
         let mut est = estimate(&frames, prior.as_ref(), f.reproj_threshold_px, cfg, f.time_s, path_m);
 
         // 4. This frame's own pose against the fused one: a disagreeing frame is an outlier and
-        // is left out, never averaged in.
+        // is left out, never averaged in. (Tested against the earlier frames' prediction alone
+        // instead, a wrong early anchor outvoted correct frames: calibration half, night, one
+        // LOCALIZED pose 21 m off.)
         let single = f.matches.and_then(|m| m.single);
         let mut agreed = None;
         if let (Some((pose, cov)), Some(a)) = (single, est.as_ref()) {
@@ -260,7 +266,16 @@ fn window_frame(m: &FrameMatches, odo: &Odometry, time_s: f64, path_m: f64, max_
 
 /// `map_from_odom` over the frames; None when they cannot determine it.
 fn estimate(frames: &[&WindowFrame], prior: Option<&(Anchor, Matrix6<f64>)>, threshold_px: f64, cfg: &FusionConfig, time_s: f64, path_m: f64) -> Option<Anchor> {
-    let rig: Vec<RigFrame> = frames.iter().map(|w| RigFrame { cam_from_rig: w.cam_from_odom.to_rt(), fx: w.focal.0, fy: w.focal.1 }).collect();
+    // Each frame's errors are scaled by σ₀/σᵢ through its focal length, so that a frame whose
+    // odometry has drifted against the current one's counts less, and its threshold widens.
+    let sigma0 = 0.5 * threshold_px;
+    let rig: Vec<RigFrame> = frames
+        .iter()
+        .map(|w| {
+            let s = sigma0 / drift_sigma_px(w, sigma0, prior.map(|p| &p.0), cfg, time_s, path_m);
+            RigFrame { cam_from_rig: w.cam_from_odom.to_rt(), fx: w.focal.0 * s, fy: w.focal.1 * s }
+        })
+        .collect();
     let obs: Vec<RigObservation> =
         frames.iter().enumerate().flat_map(|(k, w)| w.xn.iter().zip(&w.xw).map(move |(xn, xw)| RigObservation { frame: k, xn: *xn, xw: *xw })).collect();
     // The final Cauchy scale at half the threshold, as the single-frame estimator's.
@@ -279,6 +294,32 @@ fn estimate(frames: &[&WindowFrame], prior: Option<&(Anchor, Matrix6<f64>)>, thr
             None
         }
     }
+}
+
+/// Depth assumed for a frame's points before any anchor places them: a street's width.
+const DEFAULT_DEPTH_M: f64 = 10.0;
+
+/// The pixel error frame `w` carries against the current frame: its own noise σ₀ plus what VIO
+/// drift between the two does at the frame's median depth: translation drift over the path
+/// between them, and the yaw drift over the time between them, which turns the camera and
+/// bends the path.
+fn drift_sigma_px(w: &WindowFrame, sigma0: f64, anchor: Option<&Anchor>, cfg: &FusionConfig, time_s: f64, path_m: f64) -> f64 {
+    let f = 0.5 * (w.focal.0 + w.focal.1);
+    let depth = anchor.and_then(|a| median_depth(w, a)).unwrap_or(DEFAULT_DEPTH_M).max(1.0);
+    let yaw = (cfg.drift.yaw_deg_per_min * (time_s - w.time_s).abs() / 60.0).to_radians();
+    let shift = (cfg.drift.translation_per_m + yaw) * (path_m - w.path_m).abs();
+    (sigma0 * sigma0 + (f * shift / depth).powi(2) + (f * yaw).powi(2)).sqrt()
+}
+
+/// Median depth of the frame's map points in its camera, placed through `a`.
+fn median_depth(w: &WindowFrame, a: &Anchor) -> Option<f64> {
+    let cam_from_map = super::anchor::compose(&w.cam_from_odom, &inverse(&a.map_from_odom));
+    let mut z: Vec<f64> = w.xw.iter().map(|x| cam_from_map.transform(x).z).filter(|z| *z > 0.0).collect();
+    if z.is_empty() {
+        return None;
+    }
+    let mid = z.len() / 2;
+    Some(*z.select_nth_unstable_by(mid, f64::total_cmp).1)
 }
 
 fn ms(t: Instant) -> f64 {

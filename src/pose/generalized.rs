@@ -945,13 +945,35 @@ mod tests {
         }
     }
 
+    /// A point on the back-projection of its ray behind the camera projects onto the
+    /// observation exactly; it must still be an outlier.
+    #[test]
+    fn points_behind_a_camera_are_outliers() {
+        let mut rng = TestRng::seed_from_u64(650);
+        let mut s = scene(&mut rng, &[60; 3], 0.0, 1.0, Vector2::zeros());
+        let n_front = s.obs.len();
+        for f in 0..3 {
+            let fr = s.frames[f];
+            for _ in 0..20 {
+                let z: f64 = rng.random_range(2.0..20.0);
+                let (a, b): (f64, f64) = (rng.random_range(-0.6..0.6), rng.random_range(-0.6..0.6));
+                let x_rig = fr.cam_from_rig.r.tr_mul(&(-Vector3::new(a * z, b * z, z) - fr.cam_from_rig.t));
+                let xw = s.truth.r.tr_mul(&(x_rig - s.truth.t));
+                s.obs.push(RigObservation { frame: f, xn: Vector2::new(a, b), xw });
+            }
+        }
+        let res = estimate_generalized_pose(&s.frames, &s.obs, &opts(2)).unwrap();
+        let (dc, dr) = errors(&res.rig_from_world, &s.truth);
+        assert!(dc < 0.05 && dr < 0.2, "{dc} m, {dr} deg");
+        assert!(res.inliers[n_front..].iter().all(|&b| !b));
+        assert!(res.stats.num_inliers >= n_front - 2, "{}", res.stats.num_inliers);
+    }
+
     #[test]
     fn eight_frames_half_outliers() {
         let mut rng = TestRng::seed_from_u64(700);
         let s = scene(&mut rng, &[150; 8], 0.5, 1.0, Vector2::new(0.002, 0.003));
-        let t0 = std::time::Instant::now();
         let res = estimate_generalized_pose(&s.frames, &s.obs, &opts(0)).unwrap();
-        eprintln!("8 x 150 at 50 %: {:?}, {:?}", t0.elapsed(), res.stats);
         let (dc, dr) = errors(&res.rig_from_world, &s.truth);
         assert!(dc < 0.05 && dr < 0.1, "{dc} m, {dr} deg");
     }

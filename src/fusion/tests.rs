@@ -1,0 +1,166 @@
+//! The window on a synthetic walk: a camera moving north along a street of points, with exact
+//! or drifting odometry, and per-frame correspondences with outliers.
+
+use nalgebra::{Matrix6, UnitQuaternion, Vector2, Vector3};
+use rand::{Rng, SeedableRng};
+
+use super::anchor::{compose, inverse};
+use super::odometry::{Odometry, TrackingState};
+use super::state::StateKey;
+use super::{FrameInput, FusionConfig, Window};
+use crate::localizer::decision::DecisionConfig;
+use crate::localizer::{Correspondences, FrameMatches, Reason, Status};
+use crate::pose::{CamFromWorld, Camera, CameraModel};
+
+fn camera() -> Camera {
+    Camera::new(CameraModel::Pinhole, 1024, 768, vec![800.0, 800.0, 512.0, 384.0]).unwrap()
+}
+
+/// Frame k of the walk: 3 m apart, looking north (map +y), level.
+fn cam_from_map(k: usize) -> CamFromWorld {
+    // COLMAP camera looking north: z_cam = map +y, x_cam = map +x, y_cam = map −z.
+    let r = nalgebra::Rotation3::from_matrix_unchecked(nalgebra::Matrix3::new(1.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 1.0, 0.0));
+    let q = UnitQuaternion::from_rotation_matrix(&r);
+    let centre = Vector3::new(0.0, 3.0 * k as f64, 1.6);
+    CamFromWorld::new(q, -(q * centre))
+}
+
+/// `n` correspondences of frame `pose`, a fraction `outliers` of them wrong, pixel noise σ=1.
+fn matches(rng: &mut rand_pcg::Pcg64, pose: &CamFromWorld, n: usize, outliers: f64, single: bool) -> FrameMatches {
+    let cam = camera();
+    let (mut p2, mut p3, mut conf) = (Vec::new(), Vec::new(), Vec::new());
+    while p2.len() < n {
+        let xw = Vector3::new(rng.random_range(-8.0..8.0), pose.centre().y + rng.random_range(4.0..30.0), rng.random_range(0.0..8.0));
+        let pc = pose.transform(&xw);
+        let px = Vector2::new(800.0 * pc.x / pc.z + 512.0, 800.0 * pc.y / pc.z + 384.0);
+        if !(0.0..1024.0).contains(&px.x) || !(0.0..768.0).contains(&px.y) {
+            continue;
+        }
+        let px = if rng.random_bool(outliers) {
+            Vector2::new(rng.random_range(0.0..1024.0), rng.random_range(0.0..768.0))
+        } else {
+            px + Vector2::new(rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0))
+        };
+        p2.push(px);
+        p3.push(xw);
+        conf.push(rng.random_range(0.2f32..1.0));
+    }
+    let single = single.then_some((*pose, Some(Matrix6::identity() * 1e-4)));
+    FrameMatches { camera: cam, correspondences: Correspondences { points2d: p2, points3d: p3, confidence: conf }, single }
+}
+
+/// The true map_from_odom: odometry turned 40° and offset.
+fn map_from_odom() -> CamFromWorld {
+    CamFromWorld::new(UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 40f64.to_radians()), Vector3::new(5.0, -3.0, 0.5))
+}
+
+fn odometry(k: usize) -> Odometry {
+    Odometry { cam_from_odom: compose(&cam_from_map(k), &map_from_odom()), session: Some("walk".into()), tracking: TrackingState::Normal }
+}
+
+fn fuse_walk(frames: &[(usize, usize, f64)], cfg: &FusionConfig) -> Vec<super::Fused> {
+    let mut rng = rand_pcg::Pcg64::seed_from_u64(5);
+    let mut w = Window::new();
+    let decision = DecisionConfig::default();
+    frames
+        .iter()
+        .map(|&(k, n, outliers)| {
+            let m = (n > 0).then(|| matches(&mut rng, &cam_from_map(k), n, outliers, false));
+            let odo = odometry(k);
+            let f = FrameInput { time_s: 2.0 * k as f64, odometry: &odo, matches: m.as_ref(), reproj_threshold_px: 8.0, gps: None };
+            w.fuse(&f, cfg, &decision).unwrap()
+        })
+        .collect()
+}
+
+fn error(f: &super::Fused, k: usize) -> (f64, f64) {
+    let p = f.cam_from_map.expect("a fused pose");
+    ((p.centre() - cam_from_map(k).centre()).norm(), p.rotation.angle_to(&cam_from_map(k).rotation).to_degrees())
+}
+
+#[test]
+fn frames_too_weak_alone_localize_together() {
+    // 30 matches a frame at 50 % outliers: under the 50-inlier bar alone, over it in a window.
+    let frames: Vec<_> = (0..6).map(|k| (k, 30, 0.5)).collect();
+    let fused = fuse_walk(&frames, &FusionConfig::default());
+    assert_ne!(fused[0].status, Status::Localized, "one weak frame must not localize");
+    let last = fused.last().unwrap();
+    assert_eq!(last.status, Status::Localized, "{:?}", last.reason);
+    assert!(last.frames_used >= 5, "{}", last.frames_used);
+    let (t, r) = error(last, 5);
+    assert!(t < 0.1 && r < 0.5, "{t} m {r}°");
+}
+
+#[test]
+fn a_frame_without_matches_gets_the_anchor() {
+    let frames = [(0, 200, 0.3), (1, 200, 0.3), (2, 0, 0.0)];
+    let fused = fuse_walk(&frames, &FusionConfig::default());
+    assert_eq!(fused[2].status, Status::Localized, "{:?}", fused[2].reason);
+    let (t, r) = error(&fused[2], 2);
+    assert!(t < 0.1 && r < 0.5, "{t} m {r}°");
+}
+
+#[test]
+fn a_disagreeing_frame_is_an_outlier_and_left_out() {
+    let mut rng = rand_pcg::Pcg64::seed_from_u64(9);
+    let mut w = Window::new();
+    let (cfg, decision) = (FusionConfig::default(), DecisionConfig::default());
+    for k in 0..3 {
+        let m = matches(&mut rng, &cam_from_map(k), 200, 0.2, true);
+        let odo = odometry(k);
+        let f = w.fuse(&FrameInput { time_s: k as f64, odometry: &odo, matches: Some(&m), reproj_threshold_px: 8.0, gps: None }, &cfg, &decision).unwrap();
+        assert_eq!(f.agreed, Some(true));
+    }
+    // Frame 3 claims a pose 2 m east of the truth, from matches that fit that wrong pose.
+    let wrong = CamFromWorld::new(cam_from_map(3).rotation, cam_from_map(3).translation - cam_from_map(3).rotation * Vector3::new(2.0, 0.0, 0.0));
+    let m = matches(&mut rng, &wrong, 200, 0.0, true);
+    let odo = odometry(3);
+    let f = w.fuse(&FrameInput { time_s: 3.0, odometry: &odo, matches: Some(&m), reproj_threshold_px: 8.0, gps: None }, &cfg, &decision).unwrap();
+    assert_eq!(f.agreed, Some(false));
+    assert_eq!(f.status, Status::Localized);
+    let (t, _) = error(&f, 3);
+    assert!(t < 0.1, "the outlier was averaged in: {t} m");
+    assert_eq!(f.frames_used, 3, "the outlier frame stays out of the window");
+}
+
+#[test]
+fn limited_tracking_and_jumps_start_over() {
+    let mut rng = rand_pcg::Pcg64::seed_from_u64(3);
+    let mut w = Window::new();
+    let (cfg, decision) = (FusionConfig::default(), DecisionConfig::default());
+    let m = matches(&mut rng, &cam_from_map(0), 200, 0.2, false);
+    let odo = odometry(0);
+    w.fuse(&FrameInput { time_s: 0.0, odometry: &odo, matches: Some(&m), reproj_threshold_px: 8.0, gps: None }, &cfg, &decision).unwrap();
+    assert!(w.anchor().is_some());
+    let limited = Odometry { tracking: TrackingState::Limited, ..odometry(1) };
+    let f = w.fuse(&FrameInput { time_s: 1.0, odometry: &limited, matches: Some(&m), reproj_threshold_px: 8.0, gps: None }, &cfg, &decision).unwrap();
+    assert_eq!(f.reason, Some(Reason::TrackingLimited));
+    assert!(w.anchor().is_none());
+    // 300 m in one second.
+    let far = odometry(100);
+    let e = w.fuse(&FrameInput { time_s: 2.0, odometry: &far, matches: Some(&m), reproj_threshold_px: 8.0, gps: None }, &cfg, &decision);
+    assert!(e.is_err(), "an implausible jump was fused");
+    assert!(w.is_empty(), "the window must start over after a jump");
+}
+
+#[test]
+fn a_state_carries_the_anchor_across_requests() {
+    let mut rng = rand_pcg::Pcg64::seed_from_u64(4);
+    let (cfg, decision) = (FusionConfig::default(), DecisionConfig::default());
+    let key = StateKey::from_secret(b"0123456789abcdef0123").unwrap();
+    let mut w = Window::new();
+    let m = matches(&mut rng, &cam_from_map(0), 300, 0.2, false);
+    let odo = odometry(0);
+    w.fuse(&FrameInput { time_s: 0.0, odometry: &odo, matches: Some(&m), reproj_threshold_px: 8.0, gps: None }, &cfg, &decision).unwrap();
+    let token = w.to_state("lund", "v1", 1000.0).unwrap().seal(&key);
+    // A new request: the window comes back from the token alone, and a frame with no matches
+    // is placed by the anchor.
+    let state = super::state::FusionState::open(&token, &key, "lund", "v1", 1001.0, 600.0).unwrap();
+    let mut resumed = Window::from_state(&state).unwrap();
+    let odo = odometry(1);
+    let f = resumed.fuse(&FrameInput { time_s: 2.0, odometry: &odo, matches: None, reproj_threshold_px: 8.0, gps: None }, &cfg, &decision).unwrap();
+    let (t, r) = error(&f, 1);
+    assert!(t < 0.1 && r < 0.5, "{t} m {r}°");
+    let a = inverse(&f.anchor.unwrap().map_from_odom);
+    assert!((a.centre() - inverse(&map_from_odom()).centre()).norm() < 0.1);
+}
