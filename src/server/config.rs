@@ -74,6 +74,11 @@ pub struct ServeSettings {
     /// keys. Without it the admin API is disabled (403).
     #[arg(long, visible_alias = "admin-keys", env = "SENSLOC_ADMIN_KEYS_FILE")]
     pub admin_keys_file: Option<PathBuf>,
+    /// File holding the secret (at least 16 bytes) that signs `fusion_state`: every replica
+    /// needs the same one, and a restart keeps states valid. Without it a random key is drawn
+    /// at start (states then die with the process).
+    #[arg(long, env = "SENSLOC_FUSION_SECRET_FILE")]
+    pub fusion_secret_file: Option<PathBuf>,
     /// Largest request body in bytes [default: 20 MiB]
     #[arg(long, env = "SENSLOC_MAX_BODY_BYTES")]
     pub max_body_bytes: Option<usize>,
@@ -276,6 +281,7 @@ impl ServeSettings {
             http_addr: self.http_addr.or(lower.http_addr),
             grpc_addr: self.grpc_addr.or(lower.grpc_addr),
             api_keys_file: self.api_keys_file.or(lower.api_keys_file),
+            fusion_secret_file: self.fusion_secret_file.or(lower.fusion_secret_file),
             admin_keys_file: self.admin_keys_file.or(lower.admin_keys_file),
             max_body_bytes: self.max_body_bytes.or(lower.max_body_bytes),
             max_metadata_bytes: self.max_metadata_bytes.or(lower.max_metadata_bytes),
@@ -412,6 +418,14 @@ impl ServeSettings {
             .collect::<Result<Vec<_>, _>>()
             .map_err(ConfigError::Cors)?;
         let mut localizer = crate::localizer::LocalizerConfig::default();
+        if let Some(p) = &self.fusion_secret_file {
+            let text = std::fs::read_to_string(p).map_err(|e| ConfigError::Read { path: p.display().to_string(), source: e })?;
+            let secret = text.trim();
+            if secret.len() < 16 {
+                return Err(ConfigError::Invalid { name: "fusion_secret_file", problem: format!("the secret is {} bytes", secret.len()), allowed: "at least 16 bytes (32 random bytes recommended, e.g. `openssl rand -hex 32`)" });
+            }
+            localizer.fusion_secret = Some(secret.to_string());
+        }
         if let Some(m) = self.matcher {
             localizer.default_matcher = m;
         }
