@@ -67,6 +67,9 @@ fn docs_link_the_samples() {
     for doc in ["README.md", "docs/server.md"] {
         let text = std::fs::read_to_string(common::root().join(doc)).unwrap();
         assert!(text.contains("docs/samples/localize-03.json") || text.contains("samples/localize-03.json"), "{doc} does not link the sample");
-        assert!(!text.contains("\"rotation_wxyz\": ["), "{doc} pastes a pose that can drift; link docs/samples/ instead");
+        // Request examples may show an odometry pose (an input); an answer's pose can drift.
+        for key in ["\"cam_from_world\": {", "\"world_from_cam\": {"] {
+            assert!(!text.contains(key), "{doc} pastes a pose that can drift; link docs/samples/ instead");
+        }
     }
 }

@@ -243,6 +243,12 @@ pub fn validate(meta: &RequestMetadata) -> Result<ValidatedRequest, ValidationEr
     let matcher = meta.matcher.as_deref().map(|m| m.parse::<Matcher>().map_err(|e| ValidationError::new("matcher", e, Matcher::ALLOWED))).transpose()?;
     let query_long_side = meta.query_long_side.map(validate_long_side).transpose()?;
     let odometry = meta.odometry.as_ref().map(validate_odometry).transpose()?;
+    if let Some(t) = &meta.fusion_state {
+        let max = crate::fusion::state::MAX_TOKEN_BYTES;
+        if t.len() > max {
+            return Err(ValidationError::new("fusion_state", format!("{} bytes", t.len()), format!("at most {max} bytes: the fusion_state of the previous answer, unchanged")));
+        }
+    }
     if meta.fusion_state.is_some() && odometry.is_none() {
         return Err(ValidationError::new("fusion_state", "sent without odometry", "fusion_state together with the frame's odometry"));
     }

@@ -320,13 +320,21 @@ fn field_constraints() -> Vec<(&'static str, &'static str, Value)> {
         ("RequestMetadata", "matcher", matcher),
         ("LocalizeRequest", "query_long_side", long_side.clone()),
         ("RequestMetadata", "query_long_side", long_side),
+        ("Odometry", "convention", json!({"enum": ["ARKIT", "ARCORE", "COLMAP"]})),
+        ("Odometry", "rotation_wxyz", json!({"minItems": 4, "maxItems": 4, "description": "unit quaternion w, x, y, z (norm 1 within 1e-3)"})),
+        ("Odometry", "translation", json!({"minItems": 3, "maxItems": 3, "description": "metres"})),
+        ("Odometry", "tracking_state", json!({"enum": ["NORMAL", "LIMITED"]})),
+        ("Odometry", "session_id", json!({"minLength": 1, "maxLength": crate::fusion::odometry::MAX_SESSION_LEN, "pattern": "^[!-~]+$"})),
+        ("LocalizeRequest", "fusion_state", json!({"maxLength": crate::fusion::state::MAX_TOKEN_BYTES, "description": "the fusion_state of the previous answer of this sequence, unchanged; needs odometry"})),
+        ("RequestMetadata", "fusion_state", json!({"maxLength": crate::fusion::state::MAX_TOKEN_BYTES, "description": "the fusion_state of the previous answer of this sequence, unchanged; needs odometry"})),
         ("LocalizeRequest", "image_base64", json!({"description": "the JPEG or PNG file (as for the multipart `image` part), standard or URL-safe base64, padding optional"})),
     ]
 }
 
 /// Required fields of the request messages; these and every other request message refuse
 /// unknown fields.
-const REQUEST_REQUIRED: [(&str, &[&str]); 6] = [
+const REQUEST_REQUIRED: [(&str, &[&str]); 7] = [
+    ("Odometry", &["convention", "rotation_wxyz", "translation"]),
     ("Camera", &["model", "width", "height", "params"]),
     ("Gps", &["latitude", "longitude"]),
     ("Heading", &["degrees"]),
@@ -813,8 +821,21 @@ mod tests {
             timing_ms: [("total".to_string(), 1.0)].into_iter().collect(),
             capture_time: Some("2026-12-13T10:00:00Z".into()),
             candidate: None,
-            fused: None,
-            fusion_state: None,
+            fused: Some(crate::localizer::FusedPose {
+                status: Status::Localized,
+                reason: Some(Reason::TrackingLimited),
+                cam_from_world: Some(rigid),
+                world_from_cam: Some(rigid),
+                geo: Some(GeoPose { latitude: 1.0, longitude: 2.0, altitude: 3.0, heading_deg: 4.0, pitch_deg: 5.0, roll_deg: 6.0 }),
+                accuracy: Some(Accuracy { horizontal_m: 1.0, vertical_m: 2.0, heading_deg: 3.0 }),
+                map_from_odom: Some(rigid),
+                map_from_odom_covariance: vec![0.0; 36],
+                frames_used: 2,
+                num_inliers: 80,
+                agreed: Some(true),
+                solve_ms: 1.0,
+            }),
+            fusion_state: Some("v1.x.y".into()),
         };
         same_names(&serde_json::to_value(&result).unwrap(), "LocalizeResult", &msgs, &[], "result");
         let meta = RequestMetadata {
@@ -827,8 +848,15 @@ mod tests {
             condition: Some("night".into()),
             matcher: Some("auto".into()),
             query_long_side: Some(1024),
-            odometry: None,
-            fusion_state: None,
+            odometry: Some(crate::sensor::request::OdometryMeta {
+                convention: "ARKIT".into(),
+                rotation_wxyz: vec![1.0, 0.0, 0.0, 0.0],
+                translation: vec![0.0; 3],
+                session_id: Some("s".into()),
+                tracking_state: Some("NORMAL".into()),
+                timestamp_s: Some(1.0),
+            }),
+            fusion_state: Some("v1.x.y".into()),
         };
         same_names(&serde_json::to_value(&meta).unwrap(), "LocalizeRequest", &msgs, &["image"], "metadata");
         let map = crate::server::MapInfo {

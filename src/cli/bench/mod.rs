@@ -6,6 +6,7 @@ pub mod features;
 pub mod localize;
 pub mod matching;
 pub mod pnp;
+pub mod pnp_multi;
 pub mod server;
 
 use std::path::PathBuf;
@@ -21,6 +22,9 @@ pub enum BenchCommand {
     Calibrate(calibrate::CalibrateArgs),
     /// Absolute pose (PnP) LO-RANSAC on problems written by gen_pnp.py (single-threaded).
     Pnp(PnpArgs),
+    /// Multi-frame (generalized camera) problems of bench/pnp_multi/gen_multi.py: the generalized
+    /// upright solver vs per-frame up2p + pose averaging (single-threaded).
+    PnpMulti(PnpMultiArgs),
     /// Map load time and resident memory per point (`sensloc map synth` makes a large map).
     MapLoad(crate::cli::map::MapLoadArgs),
     /// Direct 2D-3D matcher: dual-softmax + MNN timing and confidence statistics.
@@ -97,6 +101,25 @@ pub struct PnpArgs {
     pub seed: u64,
 }
 
+#[derive(clap::Args)]
+pub struct PnpMultiArgs {
+    /// Folder with manifest.json and the problems' .json/.bin files.
+    #[arg(long)]
+    pub problems: PathBuf,
+    /// Timed runs per problem and method (the median is reported).
+    #[arg(long, default_value_t = 3)]
+    pub repeats: usize,
+    /// Inlier threshold, pixels.
+    #[arg(long, default_value_t = 4.0)]
+    pub threshold: f64,
+    /// Tilt σ of the generalized solver and gravity σ of per-frame up2p, degrees.
+    #[arg(long, default_value_t = 0.5)]
+    pub sigma_deg: f64,
+    /// RANSAC seed.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
 pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
     match cmd {
         BenchCommand::Localize(a) => localize::bench(a),
@@ -125,6 +148,15 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
                 std::fs::write(&p, serde_json::to_string_pretty(&records)?)?;
                 eprintln!("wrote {} records to {}", records.len(), p.display());
             }
+            Ok(())
+        }
+        BenchCommand::PnpMulti(a) => {
+            if a.repeats == 0 {
+                anyhow::bail!("--repeats must be at least 1");
+            }
+            let s = pnp_multi::MultiSettings { threshold_px: a.threshold, sigma_deg: a.sigma_deg, seed: a.seed };
+            let records = pnp_multi::run_bench(&a.problems, &s, a.repeats)?;
+            print!("{}", pnp_multi::format_table(&records, &s, a.repeats));
             Ok(())
         }
         BenchCommand::MapLoad(a) => crate::cli::map::run_load_bench(a),
