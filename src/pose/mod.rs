@@ -37,6 +37,7 @@ pub mod rotation;
 pub mod generalized;
 pub mod ugp2p;
 pub mod up2p;
+pub(crate) mod upright;
 
 #[cfg(test)]
 pub(crate) mod test_util;
