@@ -5,7 +5,7 @@
 //! of the "to map" rotation (R ← exp([ω]×)·R), C the origin (of the odometry frame, or the camera
 //! centre) in map axes.
 
-use nalgebra::{Matrix3, Matrix6, Vector3, Vector6};
+use nalgebra::{Matrix6, Vector6};
 
 use crate::pose::rotation::skew;
 use crate::pose::CamFromWorld;
@@ -83,18 +83,10 @@ pub fn mahalanobis2(diff: &Vector6<f64>, cov: &Matrix6<f64>, floor_m: f64, floor
     d2.is_finite().then_some(d2)
 }
 
-/// The rotation about the vertical (yaw, degrees) of a "to map" rotation.
-pub fn yaw_deg(r: &Matrix3<f64>) -> f64 {
-    r[(1, 0)].atan2(r[(0, 0)]).to_degrees()
-}
-
-/// Unit "up" of the map in any gravity-aligned frame.
-pub const UP: Vector3<f64> = Vector3::new(0.0, 0.0, 1.0);
-
 #[cfg(test)]
 mod tests {
     use super::*;
-    use nalgebra::UnitQuaternion;
+    use nalgebra::{UnitQuaternion, Vector3};
 
     fn pose(yaw: f64, t: [f64; 3]) -> CamFromWorld {
         CamFromWorld::new(UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw), Vector3::from(t))

@@ -19,7 +19,7 @@ use crate::pose::{CamFromWorld, PoseError};
 use super::anchor::{inverse, mahalanobis2, pose_difference, Anchor};
 use super::config::FusionConfig;
 use super::odometry::{self, Odometry, OdometryError, TrackingState};
-use super::state::{FrameSummary, FusionState, MAX_FRAMES};
+use super::state::{pose_from_array, pose_to_array, FrameSummary, FusionState, MAX_FRAMES};
 
 /// One frame of the window: its odometry pose and its correspondences.
 #[derive(Clone)]
@@ -64,8 +64,8 @@ pub struct Fused {
 }
 
 impl Fused {
-    fn refused(reason: Reason, anchor: Option<Anchor>) -> Self {
-        Self { status: Status::NotLocalized, reason: Some(reason), cam_from_map: None, accuracy: None, anchor, frames_used: 0, num_inliers: 0, agreed: None, solve_ms: 0.0 }
+    fn refused(reason: Reason) -> Self {
+        Self { status: Status::NotLocalized, reason: Some(reason), cam_from_map: None, accuracy: None, anchor: None, frames_used: 0, num_inliers: 0, agreed: None, solve_ms: 0.0 }
     }
 }
 
@@ -95,8 +95,8 @@ impl Window {
     /// A window resumed from a client's `fusion_state` (stateless HTTP): the anchor and the last
     /// odometry pose, no correspondences.
     pub fn from_state(s: &FusionState) -> Option<Self> {
-        let cam_from_odom = CamFromWorld::from_wxyz(seven_q(&s.last_cam_from_odom), seven_t(&s.last_cam_from_odom))?;
-        let map_from_odom = CamFromWorld::from_wxyz(seven_q(&s.map_from_odom), seven_t(&s.map_from_odom))?;
+        let cam_from_odom = pose_from_array(&s.last_cam_from_odom)?;
+        let map_from_odom = pose_from_array(&s.map_from_odom)?;
         let covariance = Matrix6::from_fn(|i, j| s.covariance[upper_index(i.min(j), i.max(j))]);
         let num_inliers = s.frames.iter().map(|f| f.num_inliers as usize).max().unwrap_or(0);
         let anchor = Anchor { map_from_odom, covariance, time_s: s.odom_time_s, path_m: 0.0, num_inliers };
@@ -119,8 +119,8 @@ impl Window {
             session: self.session.clone(),
             issued_unix_s: now_unix_s,
             odom_time_s: time_s,
-            last_cam_from_odom: seven(&last),
-            map_from_odom: seven(&a.map_from_odom),
+            last_cam_from_odom: pose_to_array(&last),
+            map_from_odom: pose_to_array(&a.map_from_odom),
             covariance,
             frames: self.summaries.iter().cloned().collect(),
         })
@@ -165,7 +165,7 @@ impl Window {
             let last = self.last;
             self.reset();
             self.last = last;
-            return Ok(Fused::refused(Reason::TrackingLimited, None));
+            return Ok(Fused::refused(Reason::TrackingLimited));
         }
 
         // 2. The window: bounded in frames, age and path.
@@ -217,7 +217,7 @@ impl Window {
         };
         let Some(anchor) = anchor else {
             self.push_summary(f.time_s, 0, agreed);
-            return Ok(Fused { solve_ms: ms(t0), frames_used, agreed, ..Fused::refused(Reason::TooFewMatches, None) });
+            return Ok(Fused { solve_ms: ms(t0), frames_used, agreed, ..Fused::refused(Reason::TooFewMatches) });
         };
         self.anchor = Some(anchor.clone());
         self.push_summary(f.time_s, anchor.num_inliers, agreed);
@@ -324,19 +324,6 @@ fn median_depth(w: &WindowFrame, a: &Anchor) -> Option<f64> {
 
 fn ms(t: Instant) -> f64 {
     t.elapsed().as_secs_f64() * 1e3
-}
-
-fn seven(p: &CamFromWorld) -> [f64; 7] {
-    let q = p.to_wxyz();
-    [q[0], q[1], q[2], q[3], p.translation.x, p.translation.y, p.translation.z]
-}
-
-fn seven_q(s: &[f64; 7]) -> [f64; 4] {
-    [s[0], s[1], s[2], s[3]]
-}
-
-fn seven_t(s: &[f64; 7]) -> [f64; 3] {
-    [s[4], s[5], s[6]]
 }
 
 /// Index of (i, j), i ≤ j, in the row-major upper triangle of a 6×6 matrix.

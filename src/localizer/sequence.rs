@@ -2,11 +2,9 @@
 //! when the request carries odometry. gRPC streams keep their [`Window`]; stateless calls
 //! (HTTP, unary gRPC) resume it from the client's signed `fusion_state` and get the next one.
 
-use std::time::{SystemTime, UNIX_EPOCH};
-
 use super::result::{FusedPose, LocalizeResult, Rigid};
 use super::{fill_pose, LocalizeError, Localizer, QueryOptions};
-use crate::fusion::state::{FusionState, StateError};
+use crate::fusion::state::{now_unix_s, FusionState, StateError};
 use crate::fusion::{FrameInput, Fused, FusionError, Window};
 use crate::pose::CamFromWorld;
 use crate::sensor::ValidatedRequest;
@@ -24,7 +22,7 @@ impl Localizer {
         let mut result = frame.result;
         // Outside every map there is nothing to anchor to.
         let Some(map) = self.maps.by_id(&result.map) else { return Ok(result) };
-        let now = unix_now();
+        let now = now_unix_s();
         if let Some(t) = token.filter(|_| window.is_empty()) {
             let state = FusionState::open(&t, &self.fusion_key, map.map.id(), &map.version, now, self.cfg.fusion.state_max_age_s).map_err(state_error)?;
             *window = Window::from_state(&state).ok_or_else(|| state_error(StateError::NonFinite { field: "pose" }))?;
@@ -78,8 +76,4 @@ fn rigid(p: &CamFromWorld) -> Rigid {
 
 fn state_error(e: StateError) -> LocalizeError {
     LocalizeError::validation("fusion_state", e.to_string(), "the fusion_state of this sequence's latest answer, unchanged; or none to start a new sequence")
-}
-
-fn unix_now() -> f64 {
-    SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_secs_f64()).unwrap_or(0.0)
 }
