@@ -7,6 +7,8 @@
 #                                  #   (schemathesis, openapi-spec-validator, grpcio-tools)
 #   bash scripts/setup.sh --mapping  # + COLMAP 3.8 (Debian's `colmap` package, CPU) for
 #                                  #   `sensloc map build --triangulate xfeat` and its tests
+#   bash scripts/setup.sh --browser  # + Debian's chromium and the pinned Playwright package for
+#                                  #   scripts/browser_test.sh (no browser is downloaded)
 #   bash scripts/setup.sh --gpu    # + onnxruntime-gpu (CUDA 12 / cuDNN 9) in .venv-gpu, its libraries
 #                                  #   in third_party/onnxruntime-gpu/ (use with `--features cuda` and
 #                                  #   ORT_DYLIB_PATH=third_party/onnxruntime-gpu/libonnxruntime.so)
@@ -38,6 +40,17 @@ if [ "${1:-}" = "--mapping" ]; then
     DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq --no-install-recommends colmap >/dev/null
   fi
   colmap help | head -n 1
+fi
+if [ "${1:-}" = "--browser" ]; then
+  # The browser tests use the system's Chromium; a failed install is reported here and makes
+  # scripts/browser_test.sh skip loudly.
+  if ! command -v chromium >/dev/null 2>&1; then
+    sudo=""; [ "$(id -u)" -ne 0 ] && sudo="sudo"
+    { $sudo apt-get update -qq && DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq --no-install-recommends chromium fonts-dejavu-core >/dev/null; } ||
+      echo "setup.sh --browser: Debian's chromium did not install" >&2
+  fi
+  .venv/bin/pip install -q --disable-pip-version-check -r scripts/browser-requirements.txt
+  command -v chromium >/dev/null 2>&1 && chromium --version 2>/dev/null | head -n 1 || true
 fi
 if [ "${1:-}" = "--dev" ]; then
   dev=("onnx==1.20.1" "pillow==12.0.0")

@@ -247,3 +247,59 @@ async fn cors_is_off_by_default_and_exact_when_configured() {
     assert!(r.headers().get("access-control-allow-origin").is_none());
     srv.shutdown().await;
 }
+
+/// The browser client: its pages are open but carry the CSP and hold no data; the data they
+/// show (`/v1/maps/{id}/scene`) need the key and follow CORS like every API route; operators can
+/// turn the pages off.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn web_client_pages_carry_the_csp_and_their_data_the_api_key_and_cors() {
+    const APP: &str = "https://app.example.com";
+    let dir = tempfile::tempdir().unwrap();
+    let keys = dir.path().join("keys");
+    std::fs::write(&keys, format!("alice {ALICE}\n")).unwrap();
+    let mut cfg = common::server_config(maps_dir());
+    cfg.api_keys = server::auth::ApiKeys::from_file(&keys).unwrap();
+    cfg.cors_allowed_origins = vec![server::cors::parse_origin(APP).unwrap()];
+    let srv = start_with(cfg.clone()).await;
+    let c = Client::connect(srv.http_addr, srv.grpc_addr).await.unwrap();
+    for path in ["/app", "/maps/lund/view", "/maps/anything/view", "/web/app.js", "/web/style.css"] {
+        let r = c.http.get(format!("{}{path}", c.base)).send().await.unwrap();
+        assert_eq!(r.status(), 200, "{path}");
+        let csp = r.headers()["content-security-policy"].to_str().unwrap();
+        assert!(csp.contains("script-src 'self'") && csp.contains("connect-src 'self'") && csp.contains("frame-ancestors 'none'") && !csp.contains("unsafe"), "{path}: {csp}");
+        assert_eq!(r.headers()["x-content-type-options"], "nosniff", "{path}");
+    }
+    let r = c.http.get(format!("{}/web/secrets.txt", c.base)).send().await.unwrap();
+    assert_eq!(r.status(), 404);
+    assert!(r.text().await.unwrap().contains("app.js"), "the 404 lists the files");
+
+    let scene = format!("{}/v1/maps/lund/scene", c.base);
+    assert_eq!(c.http.get(&scene).send().await.unwrap().status(), 401);
+    let r = c.http.get(&scene).header("x-api-key", ALICE).header("origin", APP).send().await.unwrap();
+    assert_eq!(r.status(), 200);
+    assert_eq!(r.headers()["access-control-allow-origin"], APP);
+    let s: serde_json::Value = r.json().await.unwrap();
+    assert_eq!(s["points"].as_array().unwrap().len(), 3 * 1649);
+    assert_eq!(s["colors"].as_array().unwrap().len(), 3 * 1649);
+    assert!(!s["cameras"].as_array().unwrap().is_empty());
+    assert!(s["coverage"]["radius_m"].as_f64().unwrap() > 0.0);
+    let r = c.http.get(format!("{scene}?max_points=100")).header("x-api-key", ALICE).send().await.unwrap();
+    let s: serde_json::Value = r.json().await.unwrap();
+    assert_eq!((s["points"].as_array().unwrap().len(), s["num_points_total"].as_u64()), (300, Some(1649)));
+    for (query, status, says) in [("max_points=abc", 400, "not an integer"), ("max_points=0", 422, "out of range"), ("max_points=1000001", 422, "1000000"), ("points=5", 400, "unknown query parameter")] {
+        let r = c.http.get(format!("{scene}?{query}")).header("x-api-key", ALICE).send().await.unwrap();
+        assert_eq!(r.status(), status, "{query}");
+        let text = r.text().await.unwrap();
+        assert!(text.contains(says), "{query}: {text}");
+    }
+    let r = c.http.get(format!("{}/v1/maps/nowhere/scene", c.base)).header("x-api-key", ALICE).send().await.unwrap();
+    assert_eq!(r.status(), 404);
+    assert!(r.text().await.unwrap().contains("loaded maps: lund"));
+    srv.shutdown().await;
+
+    cfg.web_client = false;
+    let srv = start_with(cfg).await;
+    let c = Client::connect(srv.http_addr, srv.grpc_addr).await.unwrap();
+    assert_eq!(c.http.get(format!("{}/app", c.base)).send().await.unwrap().status(), 404);
+    srv.shutdown().await;
+}

@@ -55,6 +55,10 @@ pub enum MapCommand {
         vlad_k: usize,
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// Record this feature model's sha256 (the served one: models/xfeat/xfeat_dynamic.onnx), so that a server
+        /// running it loads the bundle: for viewer and load tests (its points match nothing)
+        #[arg(long)]
+        feature_model: Option<PathBuf>,
     },
 }
 
@@ -222,12 +226,15 @@ pub fn run(cmd: MapCommand) -> anyhow::Result<()> {
             eprintln!("wrote {} queries to {}", lines.len(), a.out.join("queries.jsonl").display());
             Ok(())
         }
-        MapCommand::Synth { out, points, images, track_len, vlad_k, seed } => {
+        MapCommand::Synth { out, points, images, track_len, vlad_k, seed, feature_model } => {
             if points == 0 || images == 0 || points > u32::MAX as usize {
                 bail!("--points must be in 1..=4294967295 and --images ≥ 1");
             }
             let t = Instant::now();
-            let c = synth::generate(&synth::SynthConfig { num_points: points, num_images: images, track_len, vlad_k, seed });
+            let mut c = synth::generate(&synth::SynthConfig { num_points: points, num_images: images, track_len, vlad_k, seed });
+            if let Some(model) = &feature_model {
+                c.feature_model_sha256 = crate::map::build::file_sha256(model)?;
+            }
             let m = c.write(&out)?;
             eprintln!("wrote synthetic map {} ({} points, {} images, {} observations) in {:.1} s", out.display(), m.num_points, m.num_images, m.num_observations, t.elapsed().as_secs_f64());
             Ok(())

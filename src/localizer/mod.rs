@@ -236,6 +236,11 @@ impl Localizer {
         self.maps.coverage(lat, lon, radius_m)
     }
 
+    /// What a viewer draws of map `id` (at most `max_points` points); `None` for an unknown id.
+    pub fn scene(&self, id: &str, max_points: usize) -> Option<crate::map::scene::MapScene> {
+        self.maps.by_id(id).map(|m| crate::map::scene::scene(&m.map, &m.version, max_points))
+    }
+
     /// One real inference through the queue (readiness checks call this).
     pub fn warm_up(&self) -> Result<(), LocalizeError> {
         let img = features::UprightImage::from_rgb(image::RgbImage::from_pixel(64, 48, image::Rgb([128, 128, 128])));

@@ -12,6 +12,7 @@ pub mod georef;
 pub mod inspect;
 pub mod plot;
 pub mod queries;
+pub mod scene;
 pub mod synth;
 pub mod triangulate;
 pub mod vlad;

@@ -156,6 +156,9 @@ pub struct ServeSettings {
     /// Origins allowed by CORS, comma-separated (`https://app.example.com`) [default: none, CORS off]
     #[arg(long, env = "SENSLOC_CORS_ALLOWED_ORIGINS", value_delimiter = ',')]
     pub cors_allowed_origins: Option<Vec<String>>,
+    /// Serve the browser client (`/app`, `/maps/{id}/view`): true or false [default: true]
+    #[arg(long, env = "SENSLOC_WEB_CLIENT")]
+    pub web_client: Option<bool>,
     /// The matcher of a request that names none: direct, lighterglue or auto [default: the
     /// calibrated default, README "Night"]
     #[arg(long, env = "SENSLOC_MATCHER")]
@@ -239,6 +242,8 @@ pub struct ServerConfig {
     pub tls: Option<TlsFiles>,
     /// CORS origins; empty: CORS off.
     pub cors_allowed_origins: Vec<axum::http::HeaderValue>,
+    /// Whether `/app` and `/maps/{id}/view` are served.
+    pub web_client: bool,
     /// The pipeline's configuration (matcher, query long side; the rest calibrated defaults).
     pub localizer: crate::localizer::LocalizerConfig,
 }
@@ -260,6 +265,7 @@ impl ServerConfig {
             rate_limit: RateLimitConfig::off(),
             tls: None,
             cors_allowed_origins: Vec::new(),
+            web_client: true,
             localizer: crate::localizer::LocalizerConfig::default(),
         }
     }
@@ -306,6 +312,7 @@ impl ServeSettings {
             tls_cert: self.tls_cert.or(lower.tls_cert),
             tls_key: self.tls_key.or(lower.tls_key),
             cors_allowed_origins: self.cors_allowed_origins.or(lower.cors_allowed_origins),
+            web_client: self.web_client.or(lower.web_client),
             matcher: self.matcher.or(lower.matcher),
             query_long_side: self.query_long_side.or(lower.query_long_side),
         }
@@ -461,6 +468,7 @@ impl ServeSettings {
             rate_limit,
             tls,
             cors_allowed_origins,
+            web_client: self.web_client.unwrap_or(true),
             localizer,
         })
     }

@@ -42,6 +42,8 @@ pub trait Engine: Send + Sync + 'static {
     fn maps(&self) -> Vec<MapInfo>;
     /// Ids of the maps whose coverage intersects the circle.
     fn coverage(&self, latitude: f64, longitude: f64, radius_m: f64) -> Vec<String>;
+    /// What a map viewer draws of map `id`, at most `max_points` points; `None` for an unknown id.
+    fn scene(&self, id: &str, max_points: usize) -> Option<crate::map::scene::MapScene>;
     /// One real inference, for start-up and deep health checks. Blocking.
     fn warm_up(&self) -> Result<(), LocalizeError>;
     /// Requests waiting in the localizer's feature queue, when it reports it.
@@ -92,6 +94,9 @@ impl Engine for crate::localizer::Localizer {
     }
     fn coverage(&self, latitude: f64, longitude: f64, radius_m: f64) -> Vec<String> {
         crate::localizer::Localizer::coverage(self, latitude, longitude, radius_m)
+    }
+    fn scene(&self, id: &str, max_points: usize) -> Option<crate::map::scene::MapScene> {
+        crate::localizer::Localizer::scene(self, id, max_points)
     }
     fn warm_up(&self) -> Result<(), LocalizeError> {
         crate::localizer::Localizer::warm_up(self)

@@ -2,6 +2,8 @@
 //! - `POST /v1/localize` and `POST /v1/maps/{id}/localize`: multipart (`image` + optional
 //!   `metadata` JSON) or JSON (the metadata schema + `image_base64`);
 //! - `GET /v1/maps`, `GET /v1/maps/{id}`, `GET /v1/coverage?lat=&lon=&radius_m=`;
+//! - `GET /v1/maps/{id}/scene?max_points=`: what the map viewer draws;
+//! - the browser client ([`super::web`]): `GET /app`, `GET /maps/{id}/view`, `GET /web/{file}`;
 //! - open: `GET /healthz` (`?deep=1` runs one real inference), `GET /readyz`, `GET /metrics`,
 //!   `GET /openapi.json`, `GET /docs`.
 //!
@@ -36,6 +38,7 @@ pub fn router(core: Arc<Core>) -> Router {
         .route("/v1/maps/{id}/localize", post(localize_in_map))
         .route("/v1/maps", get(list_maps))
         .route("/v1/maps/{id}", get(get_map))
+        .route("/v1/maps/{id}/scene", get(map_scene))
         .route("/v1/coverage", get(coverage))
         .route_layer(middleware::from_fn_with_state(core.clone(), refuse_unknown_query))
         .route_layer(middleware::from_fn_with_state(core.clone(), require_key));
@@ -46,6 +49,11 @@ pub fn router(core: Arc<Core>) -> Router {
         .route("/openapi.json", get(openapi_json))
         .route("/docs", get(docs))
         .route_layer(middleware::from_fn_with_state(core.clone(), refuse_unknown_query));
+    let open = if core.web_client {
+        open.merge(super::web::router().route_layer(middleware::from_fn_with_state(core.clone(), refuse_unknown_query)))
+    } else {
+        open
+    };
     let app = api
         .merge(super::reload::admin_router(core.clone()))
         .merge(open)
@@ -80,7 +88,8 @@ async fn require_key(State(core): State<Arc<Core>>, req: Request, next: Next) ->
 }
 
 /// The query parameters of each route that takes any; every other route takes none.
-pub const QUERY_PARAMS: &[(&str, &[&str])] = &[("/v1/coverage", &["lat", "lon", "radius_m"]), ("/healthz", &["deep"])];
+pub const QUERY_PARAMS: &[(&str, &[&str])] =
+    &[("/v1/coverage", &["lat", "lon", "radius_m"]), ("/v1/maps/{id}/scene", &["max_points"]), ("/healthz", &["deep"])];
 
 /// The query parameters `route` (a matched path such as `/v1/maps/{id}`) takes.
 pub fn query_params(route: &str) -> &'static [&'static str] {
@@ -263,12 +272,41 @@ async fn list_maps(State(core): State<Arc<Core>>) -> Result<Json<MapsResponse>, 
     Ok(Json(MapsResponse { maps: core.maps()?, last_reload_failure: core.last_reload_failure() }))
 }
 
+fn unknown_map(id: &str, maps: &[MapInfo]) -> ApiError {
+    let available = maps.iter().map(|m| m.id.as_str()).collect::<Vec<_>>().join(", ");
+    ApiError::new(ErrorKind::UnknownMap, format!("unknown map '{id}' (loaded maps: {available})")).with_field("map", available)
+}
+
 async fn get_map(State(core): State<Arc<Core>>, Path(id): Path<String>) -> Result<Json<MapInfo>, ApiError> {
     let maps = core.maps()?;
-    let available = maps.iter().map(|m| m.id.as_str()).collect::<Vec<_>>().join(", ");
-    maps.iter().find(|m| m.id == id).cloned().map(Json).ok_or_else(|| {
-        ApiError::new(ErrorKind::UnknownMap, format!("unknown map '{id}' (loaded maps: {available})")).with_field("map", available)
-    })
+    maps.iter().find(|m| m.id == id).cloned().map(Json).ok_or_else(|| unknown_map(&id, &maps))
+}
+
+/// `max_points` of `GET /v1/maps/{id}/scene`: absent = the default, else an integer in range.
+fn max_points(q: &HashMap<String, String>) -> Result<usize, ApiError> {
+    use crate::map::scene::{DEFAULT_SCENE_POINTS, MAX_SCENE_POINTS};
+    let Some(s) = q.get("max_points") else { return Ok(DEFAULT_SCENE_POINTS) };
+    let allowed = format!("an integer in [1, {MAX_SCENE_POINTS}]");
+    let n: i64 = s.trim().parse().map_err(|_| ApiError::malformed("max_points", format!("{s:?} is not an integer"), &allowed))?;
+    if !(1..=MAX_SCENE_POINTS as i64).contains(&n) {
+        return Err(ApiError::invalid("max_points", format!("{n} is out of range"), allowed));
+    }
+    Ok(n as usize)
+}
+
+async fn map_scene(State(core): State<Arc<Core>>, Path(id): Path<String>, Query(q): Query<HashMap<String, String>>) -> Result<Response, ApiError> {
+    let max = max_points(&q)?;
+    let engine = core.engine()?;
+    // Subsampling and writing a million-point map is tens of milliseconds of CPU: off the
+    // async workers.
+    let body = tokio::task::spawn_blocking(move || engine.scene(&id, max).map(|s| serde_json::to_vec(&s)).ok_or(id))
+        .await
+        .map_err(|e| ApiError::internal(format!("building the scene: {e}")))?;
+    match body {
+        Ok(Ok(bytes)) => Ok(([(header::CONTENT_TYPE, "application/json")], bytes).into_response()),
+        Ok(Err(e)) => Err(ApiError::internal(format!("writing the scene: {e}"))),
+        Err(id) => Err(unknown_map(&id, &core.maps()?)),
+    }
 }
 
 #[derive(Serialize)]

@@ -13,6 +13,7 @@ pub mod config;
 pub mod conn;
 pub mod convert;
 pub mod cors;
+pub mod web;
 pub mod deadline;
 pub mod engine;
 pub mod error;
@@ -90,6 +91,7 @@ pub struct Core {
     pub panics: prometheus::IntCounter,
     pub rate_limit: rate_limit::RateLimiter,
     pub cors_allowed_origins: Vec<axum::http::HeaderValue>,
+    pub web_client: bool,
     admission: Arc<admission::Admission>,
     /// Bytes of request bodies being received, over all connections.
     pub uploads: Arc<upload::UploadBudget>,
@@ -127,6 +129,7 @@ impl Core {
             panics,
             rate_limit: rate_limit::RateLimiter::new(cfg.rate_limit.clone()),
             cors_allowed_origins: cfg.cors_allowed_origins.clone(),
+            web_client: cfg.web_client,
             admission: admission::Admission::new(admission::AdmissionConfig {
                 workers: cfg.limits.max_in_flight,
                 max_wait: cfg.limits.max_queue_wait,

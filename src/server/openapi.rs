@@ -370,6 +370,51 @@ fn constrain(schemas: &mut Value) {
     detail["allowed"]["description"] = json!("what is accepted there");
 }
 
+/// `GET /v1/maps/{id}/scene`: what the map viewer draws (HTTP only; the proto does not have it).
+fn map_scene_schema() -> Value {
+    let vec = |n: usize, description: &str| json!({"type": "array", "items": {"type": "number"}, "minItems": n, "maxItems": n, "description": description});
+    let camera = json!({
+        "type": "object", "additionalProperties": false,
+        "required": ["name", "rotation_wxyz", "translation", "centre", "width", "height", "pinhole"],
+        "properties": {
+            "name": {"type": "string"},
+            "rotation_wxyz": vec(4, "cam_from_world rotation, w x y z"),
+            "translation": vec(3, "cam_from_world translation, metres"),
+            "centre": vec(3, "camera centre in the map frame (ENU), metres"),
+            "width": {"type": "integer", "minimum": 1},
+            "height": {"type": "integer", "minimum": 1},
+            "pinhole": vec(4, "fx, fy, cx, cy (pixels) of the COLMAP camera"),
+        },
+    });
+    json!({
+        "type": "object", "additionalProperties": false,
+        "required": ["map", "name", "version", "origin", "num_points_total", "subsample_rule", "points", "colors", "cameras", "coverage"],
+        "properties": {
+            "map": {"type": "string"},
+            "name": {"type": "string"},
+            "version": {"type": "string"},
+            "origin": {
+                "type": "object", "additionalProperties": false, "required": ["latitude", "longitude", "altitude"],
+                "description": "the WGS84 origin of the map's East-North-Up frame",
+                "properties": {"latitude": {"type": "number"}, "longitude": {"type": "number"}, "altitude": {"type": "number"}},
+            },
+            "num_points_total": {"type": "integer", "minimum": 0},
+            "subsample_rule": {"type": "string", "const": crate::map::scene::SUBSAMPLE_RULE},
+            "points": {"type": "array", "items": {"type": "number"}, "description": "x, y, z (metres, ENU) of each sent point, flattened"},
+            "colors": {"type": "array", "items": {"type": "integer", "minimum": 0, "maximum": 255}, "description": "r, g, b of each sent point, flattened"},
+            "cameras": {"type": "array", "items": camera, "description": "the reference cameras"},
+            "coverage": {
+                "type": "object", "additionalProperties": false, "required": ["box_xy", "center_xy", "radius_m"],
+                "properties": {
+                    "box_xy": vec(4, "the reference cameras' x-y box: x0, y0, x1, y1 (metres)"),
+                    "center_xy": vec(2, "its centre"),
+                    "radius_m": {"type": "number", "minimum": 0},
+                },
+            },
+        },
+    })
+}
+
 /// Bodies of the operational routes, which the proto does not describe.
 fn operational_schemas() -> Value {
     let map_version = json!({
@@ -397,6 +442,7 @@ fn operational_schemas() -> Value {
                 },
             },
         },
+        "MapScene": map_scene_schema(),
         "Health": {
             "type": "object", "required": ["status"],
             "properties": {
@@ -502,6 +548,38 @@ fn paths() -> Value {
         &[],
     );
     let docs = operation("docs", "operations", "A page rendering this document", json!({"200": text("HTML", "text/html")}), &[]);
+    let mut scene = user(operation(
+        "get_map_scene",
+        "maps",
+        "What the map viewer draws: points (subsampled), reference cameras, coverage, in the map's ENU frame",
+        json!({"200": json_response("the scene", schema_ref("MapScene"))}),
+        &api_errors(&[
+            (400, Some("an unknown or repeated query parameter, or a `max_points` that is not an integer"), &[]),
+            (404, Some("unknown map"), &[]),
+            (422, Some("`max_points` out of range"), &[]),
+        ]),
+    ));
+    scene["parameters"] = json!([map_id(), {
+        "name": "max_points", "in": "query", "required": false,
+        "description": format!("the most points to send (default {}); a larger map sends {}", crate::map::scene::DEFAULT_SCENE_POINTS, crate::map::scene::SUBSAMPLE_RULE),
+        "schema": {"type": "integer", "minimum": 1, "maximum": crate::map::scene::MAX_SCENE_POINTS, "default": crate::map::scene::DEFAULT_SCENE_POINTS},
+    }]);
+    let page = |id: &str, summary: &str| operation(id, "web", summary, json!({"200": text("HTML", "text/html")}), &[]);
+    let app = page("web_app", "The capture page: camera, GPS and orientation → /v1/localize (it calls the API with the key typed into it)");
+    let mut view = page("web_map_view", "The map viewer of a map (the same page for every id; its data come from /v1/maps/{id}/scene)");
+    // Any string: the page itself asks /v1/maps/{id}/scene, which refuses unknown ids.
+    view["parameters"] = json!([{"name": "id", "in": "path", "required": true, "description": "a map id; the page shows what /v1/maps/{id}/scene answers for it", "schema": {"type": "string"}}]);
+    let mut web_file = operation(
+        "web_asset",
+        "web",
+        "A script or style sheet of the pages",
+        json!({"200": {"description": "the file", "content": {"text/javascript": {"schema": {"type": "string"}}, "text/css": {"schema": {"type": "string"}}, "text/html": {"schema": {"type": "string"}}}}}),
+        &[(404, Some("no such file"), &[])],
+    );
+    web_file["parameters"] = json!([{
+        "name": "file", "in": "path", "required": true, "description": "one of the embedded files",
+        "schema": {"type": "string", "enum": super::web::asset_names().collect::<Vec<_>>()},
+    }]);
     json!({
         "/v1/localize": {"post": localize_operation("localize", "Localize one frame")},
         "/v1/maps/{id}/localize": {"post": localize_in_map},
@@ -511,6 +589,7 @@ fn paths() -> Value {
             &api_errors(&[]),
         ))},
         "/v1/maps/{id}": {"get": get_map},
+        "/v1/maps/{id}/scene": {"get": scene},
         "/v1/coverage": {"get": coverage},
         "/v1/admin/maps/reload": {"post": reload},
         "/healthz": {"get": healthz},
@@ -518,6 +597,9 @@ fn paths() -> Value {
         "/metrics": {"get": metrics},
         "/openapi.json": {"get": openapi},
         "/docs": {"get": docs},
+        "/app": {"get": app},
+        "/maps/{id}/view": {"get": view},
+        "/web/{file}": {"get": web_file},
     })
 }
 
@@ -620,7 +702,7 @@ mod tests {
     #[test]
     fn document_builds_and_has_the_routes() {
         let doc: serde_json::Value = serde_json::from_str(&document().unwrap()).unwrap();
-        for p in ["/v1/localize", "/v1/maps/{id}/localize", "/v1/maps", "/v1/coverage", "/v1/admin/maps/reload", "/readyz", "/metrics"] {
+        for p in ["/v1/localize", "/v1/maps/{id}/localize", "/v1/maps", "/v1/maps/{id}/scene", "/v1/coverage", "/v1/admin/maps/reload", "/readyz", "/metrics", "/app", "/maps/{id}/view", "/web/{file}"] {
             assert!(doc["paths"].get(p).is_some(), "missing {p}");
         }
         let result = &doc["components"]["schemas"]["LocalizeResult"]["properties"];

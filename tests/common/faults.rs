@@ -58,6 +58,9 @@ impl Engine for FaultyEngine {
     fn coverage(&self, latitude: f64, longitude: f64, radius_m: f64) -> Vec<String> {
         self.inner.coverage(latitude, longitude, radius_m)
     }
+    fn scene(&self, id: &str, max_points: usize) -> Option<sensloc::map::scene::MapScene> {
+        self.inner.scene(id, max_points)
+    }
     fn warm_up(&self) -> Result<(), LocalizeError> {
         self.inner.warm_up()
     }
