@@ -12,6 +12,16 @@ export function setApiKey(key) {
   else sessionStorage.removeItem(KEY_STORE);
 }
 
+/** Fills the page's key field from the tab's store and keeps the store in step; `onChange`
+ * reloads what the key gates. */
+export function bindKeyField(input, onChange) {
+  input.value = apiKey();
+  input.addEventListener("change", () => {
+    setApiKey(input.value.trim());
+    onChange();
+  });
+}
+
 /** `{ok, status, body}`, where body is the parsed JSON (or null), and `error` the server's
  * `ErrorBody` message when it sent one. Never throws for HTTP errors. */
 export async function call(path, init = {}) {

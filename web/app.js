@@ -1,9 +1,9 @@
 // The capture page: camera (getUserMedia), position (Geolocation API), heading and gravity
 // (DeviceOrientationEvent) → `POST /v1/localize` at a chosen rate, showing each answer.
 
-import { apiKey, call, localize, setApiKey } from "./api.js";
+import { bindKeyField, call, localize } from "./api.js";
 import { absoluteAlpha, cameraFromFov, DEFAULT_LONG_SIDE_FOV_DEG, priorFromOrientation } from "./conventions.js";
-import { byId, fill, setText, table } from "./dom.js";
+import { byId, fill, message, setText, table } from "./dom.js";
 import * as frames from "./frames.js";
 
 /** Frames are sent at most this long on their long side (the server's feature network runs at
@@ -12,12 +12,6 @@ const MAX_SEND_SIDE = 1280;
 
 const sensors = { gps: null, orientation: null, gpsError: "", orientationSource: "" };
 const run = { timer: null, busy: false };
-
-function message(text, isError = false) {
-  const m = byId("message");
-  setText(m, text);
-  m.classList.toggle("error", isError);
-}
 
 function screenAngle() {
   const a = screen.orientation?.angle ?? window.orientation ?? 0;
@@ -207,12 +201,7 @@ function toggleRun() {
 }
 
 function main() {
-  const key = byId("api-key");
-  key.value = apiKey();
-  key.addEventListener("change", () => {
-    setApiKey(key.value.trim());
-    loadMaps();
-  });
+  bindKeyField(byId("api-key"), loadMaps);
   byId("fov").value = String(DEFAULT_LONG_SIDE_FOV_DEG);
   byId("start").addEventListener("click", start);
   byId("once").addEventListener("click", localizeOnce);

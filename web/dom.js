@@ -29,3 +29,10 @@ export function byId(id) {
 export function table(rows) {
   return el("table", {}, ...rows.map(([k, v]) => el("tr", {}, el("th", {}, k), el("td", {}, v))));
 }
+
+/** The page's status line (`#message`): `text`, in the error style when `isError`. */
+export function message(text, isError = false) {
+  const m = byId("message");
+  setText(m, text);
+  m.classList.toggle("error", isError);
+}

@@ -2,8 +2,8 @@
 // `GET /v1/maps/{id}/scene`, and the localized frames (from the capture page, live, or from a
 // file) as frusta coloured by status with their accuracy circles.
 
-import { apiKey, call, setApiKey } from "./api.js";
-import { byId, el, fill, setText, table } from "./dom.js";
+import { bindKeyField, call } from "./api.js";
+import { byId, el, fill, message, setText, table } from "./dom.js";
 import { enuOfGeodetic, frustum, orbitView, splatPoints, topDownView } from "./render.js";
 import * as frames from "./frames.js";
 
@@ -13,12 +13,6 @@ const COVERAGE = "#a78bfa";
 
 const mapId = decodeURIComponent(location.pathname.split("/")[2] || "");
 const state = { scene: null, fileFrames: [], yaw: 0.6, pitch: 0.6, distance: null };
-
-function message(text, isError = false) {
-  const m = byId("message");
-  setText(m, text);
-  m.classList.toggle("error", isError);
-}
 
 /** Frames of this map: the capture page's, then those loaded from a file. */
 function visibleFrames() {
@@ -209,12 +203,7 @@ function orbitControls() {
 }
 
 function main() {
-  const key = byId("api-key");
-  key.value = apiKey();
-  key.addEventListener("change", () => {
-    setApiKey(key.value.trim());
-    loadScene();
-  });
+  bindKeyField(byId("api-key"), loadScene);
   byId("frames-file").addEventListener("change", async (e) => {
     const file = e.target.files[0];
     if (!file) return;

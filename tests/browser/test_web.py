@@ -36,7 +36,7 @@ from playwright.sync_api import sync_playwright
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 KEY = "browser-test-key-0123456789"
-STATUS_RGB = {"LOCALIZED": (34, 197, 94)}
+STATUS_RGB = {"LOCALIZED": (34, 197, 94)}  # web/viewer.js COLOURS
 CANVAS = (640, 560)
 
 
@@ -268,6 +268,13 @@ def main():
                 # And not where it is not: the same colour 60 px away would mean a misplaced frame.
                 far = pixels(page, "top", u + 60 if u < 500 else u - 60, v, 3)
                 check(not any(max(abs(c[i] - want[i]) for i in range(3)) <= 8 for c in far), "top-down: no frame colour 60 px away")
+            # Frames from a file: the demo queries' ground truth, drawn amber where it belongs.
+            page.set_input_files("#frames-file", str(ROOT / "maps/lund/queries/queries.jsonl"))
+            page.wait_for_function("() => document.getElementById('message').textContent.includes('frames from')", timeout=5000)
+            amber = (234, 179, 8)
+            u, v = expected_top_down_pixel(scene, centre_of(query["gt"]["cam_from_world"]))
+            hit = sum(1 for c in pixels(page, "top", u, v, 3) if max(abs(c[i] - amber[i]) for i in range(3)) <= 8)
+            check(hit >= 9, f"top-down: the ground truth from queries.jsonl is drawn at ({u:.1f}, {v:.1f}) px ({hit} of 49 pixels)")
             before = pixels(page, "orbit", 320, 280, 40)
             page.mouse.move(900, 500)
             page.mouse.down()
