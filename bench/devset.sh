@@ -7,6 +7,7 @@
 #        study varies both together: SIDES="640:640 800:800 1024:1024 1280:1280")
 #        MATCHERS="direct lighterglue auto"   TRIANGULATE=colmap (or xfeat)
 #        PIPELINE=file.json  pipeline settings for `sensloc eval --pipeline`, TAG=name for its records
+#        BUILD_ARGS="--pair-matcher lighterglue" extra `map build` flags, MAPTAG=-glue naming those maps
 # - lund, 6-fold: fold f holds out frames f+1, f+7, f+13, ... and localizes each against a map
 #   built without it (and without the other held-out frames; its neighbours along the walk stay
 #   in the map, as in leave-one-out). Folds 0, 2, 4 hold the odd frames: the CALIBRATION half;
@@ -42,19 +43,19 @@ for s in $SIDES; do
     seq $((f + 1)) 6 29 | xargs -I{} printf '%02d.jpg\n' {} > "$d/holdout.txt"
     [ -f "$d/queries/queries.jsonl" ] || "$BIN" map queries --colmap "$LUND/colmap" --images "$LUND/images" --names "$d/holdout.txt" --out "$d/queries" \
       --map-id lund --id-prefix lund/day --condition day --heading-sigma 10 --gravity-sigma 0.5 --default-gps-accuracy 10 --seed 7 2>/dev/null
-    map=$d/map-$TRIANGULATE-$ms
+    map=$d/map-$TRIANGULATE${MAPTAG:-}-$ms
     echo "== $(date +%T) lund fold $f ($(tr '\n' ' ' < "$d/holdout.txt")), map $ms px ($TRIANGULATE), query $qs px" >&2
     [ -f "$map/manifest.json" ] || "$BIN" map build --triangulate "$TRIANGULATE" --colmap "$LUND/colmap" --images "$LUND/images" --origin "$ORIGIN" \
-      --exclude "$d/holdout.txt" --id lund --out "$map" --long-side "$ms" --seed 7 --no-progress > "$map.build.txt"
-    evaluate "$map" "$d/queries/queries.jsonl" "$d/eval-$TRIANGULATE-$ms-$qs${TAG:-}" "$qs"
+      --exclude "$d/holdout.txt" --id lund --out "$map" --long-side "$ms" --seed 7 --no-progress ${BUILD_ARGS:-} > "$map.build.txt"
+    evaluate "$map" "$d/queries/queries.jsonl" "$d/eval-$TRIANGULATE-$ms-$qs${MAPTAG:-}${TAG:-}" "$qs"
   done
   if [ -d "$HJ" ]; then
     o=$(python3 -c "import json; d=json.load(open('$HJ/map/origin.json')); print(f\"{d['latitude']},{d['longitude']},{d['altitude']}\")")
-    map=$W/herzjesus/map-$TRIANGULATE-$ms; mkdir -p "$W/herzjesus"
+    map=$W/herzjesus/map-$TRIANGULATE${MAPTAG:-}-$ms; mkdir -p "$W/herzjesus"
     echo "== $(date +%T) herzjesus-p8, map $ms px, query $qs px" >&2
     [ -f "$map/manifest.json" ] || "$BIN" map build --triangulate "$TRIANGULATE" --colmap "$HJ/map/colmap" --images "$HJ/map/images" --origin "$o" \
-      --id herzjesus --out "$map" --long-side "$ms" --seed 7 --no-progress > "$map.build.txt"
-    evaluate "$map" "$HJ/queries.jsonl" "$W/herzjesus/eval-$TRIANGULATE-$ms-$qs${TAG:-}" "$qs"
+      --id herzjesus --out "$map" --long-side "$ms" --seed 7 --no-progress ${BUILD_ARGS:-} > "$map.build.txt"
+    evaluate "$map" "$HJ/queries.jsonl" "$W/herzjesus/eval-$TRIANGULATE-$ms-$qs${MAPTAG:-}${TAG:-}" "$qs"
   else
     echo "($HJ not present: herzjesus-p8 skipped)" >&2
   fi

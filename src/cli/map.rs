@@ -128,6 +128,19 @@ pub struct BuildArgs {
     /// Largest distance between the centres of a pair, metres (`--triangulate xfeat`).
     #[arg(long, default_value_t = 40.0)]
     pub pair_max_distance: f64,
+    /// How reference pairs are matched (`--triangulate xfeat`): mutual nearest neighbours, or
+    /// LighterGlue on each image's strongest --glue-keypoints
+    #[arg(long, value_enum, default_value_t = PairMatcherArg::Mnn)]
+    pub pair_matcher: PairMatcherArg,
+    /// Keypoints per reference given to LighterGlue (`--pair-matcher lighterglue`)
+    #[arg(long, default_value_t = 2048)]
+    pub glue_keypoints: usize,
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+pub enum PairMatcherArg {
+    Mnn,
+    Lighterglue,
 }
 
 #[derive(Clone, Copy, clap::ValueEnum)]
@@ -271,6 +284,11 @@ fn run_build(a: BuildArgs) -> anyhow::Result<()> {
     cfg.max_reproj_error_px = a.max_reproj_error;
     cfg.pairs.per_image = a.pairs_per_image;
     cfg.pairs.max_distance_m = a.pair_max_distance;
+    cfg.matching.matcher = match a.pair_matcher {
+        PairMatcherArg::Mnn => crate::map::triangulate::PairMatcher::Mnn,
+        PairMatcherArg::Lighterglue => crate::map::triangulate::PairMatcher::LighterGlue,
+    };
+    cfg.matching.glue_keypoints = a.glue_keypoints;
     let s = build_map(&cfg)?;
     println!("built map {:?} in {}", cfg.map_id, cfg.out.display());
     println!("  images        {} ({} excluded)", s.num_images, s.num_excluded);

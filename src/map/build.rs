@@ -582,7 +582,7 @@ pub fn build_map(cfg: &BuildConfig) -> Result<BuildSummary, BuildError> {
         "triangulation": tri_stats.as_ref().map(|s| serde_json::json!({
             "engine": "colmap point_triangulator (poses and cameras fixed)",
             "pairs": {"per_image": cfg.pairs.per_image, "max_distance_m": cfg.pairs.max_distance_m, "max_axis_angle_deg": cfg.pairs.max_axis_angle_deg},
-            "matching": {"method": "mutual nearest neighbours", "min_similarity": cfg.matching.min_similarity, "max_epipolar_px": cfg.matching.max_epipolar_px, "min_inliers": cfg.matching.min_inliers}, "max_reproj_error_px": cfg.max_reproj_error_px,
+            "matching": {"method": cfg.matching.matcher.name(), "glue_keypoints": cfg.matching.glue_keypoints, "glue_min_score": cfg.matching.glue_min_score, "min_similarity": cfg.matching.min_similarity, "max_epipolar_px": cfg.matching.max_epipolar_px, "min_inliers": cfg.matching.min_inliers}, "max_reproj_error_px": cfg.max_reproj_error_px,
             "stats": s,
         })),
         "vlad": {"k": cfg.vlad_k, "kmeans_iterations": cfg.kmeans_iterations, "kmeans_samples": cfg.kmeans_samples, "normalisation": "ssr+intra+l2", "input": "all dense coarse cells"},
@@ -776,6 +776,27 @@ mod tests {
         build_map(&cfg).unwrap();
         let files = |d: &Path| crate::map::bundle::read_manifest(d).unwrap().files;
         assert_eq!(files(a.path()), files(b.path()), "two builds with one seed differ");
+    }
+
+    /// LighterGlue pair matching on a stretch of lund: more matches survive the known epipolar
+    /// geometry than with mutual nearest neighbours, and they triangulate into more points.
+    #[test]
+    fn lund_lighterglue_pairs_verify_more_matches_than_mnn() {
+        let (a, b) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+        let build = |out: &Path, matcher| {
+            let mut cfg = xfeat_cfg(out);
+            keep_only(&mut cfg, &["05.jpg", "06.jpg", "07.jpg", "08.jpg", "10.jpg", "11.jpg"]);
+            cfg.vlad_k = 8;
+            cfg.matching.matcher = matcher;
+            build_map(&cfg).unwrap()
+        };
+        let mnn = build(a.path(), triangulate::PairMatcher::Mnn);
+        let glue = build(b.path(), triangulate::PairMatcher::LighterGlue);
+        let (tm, tg) = (mnn.triangulation.unwrap(), glue.triangulation.unwrap());
+        assert!(tg.verified_matches > tm.verified_matches, "verified matches: lighterglue {} vs mnn {}", tg.verified_matches, tm.verified_matches);
+        assert!(glue.num_points > mnn.num_points, "points: lighterglue {} vs mnn {}", glue.num_points, mnn.num_points);
+        let m = Map::load(b.path(), &LoadOptions::default()).unwrap();
+        assert_eq!(m.manifest().build["triangulation"]["matching"]["method"], "lighterglue");
     }
 
     /// A black reference yields no keypoints: a warning in the summary, not a failure; its

@@ -1,14 +1,38 @@
-//! Reference-pair matching: mutual nearest neighbours on the keypoint descriptors, then a check
-//! against the epipolar geometry of the known poses (Sampson distance), since both poses are
-//! given and a match off its epipolar line can only be wrong.
+//! Reference-pair matching: mutual nearest neighbours on the keypoint descriptors, or
+//! LighterGlue on the keypoints, then a check against the epipolar geometry of the known poses
+//! (Sampson distance), since both poses are given and a match off its epipolar line can only be
+//! wrong.
 
 use nalgebra::{Matrix3, UnitQuaternion, Vector2, Vector3};
 
 use crate::features::{Keypoint, DESC_DIM};
 use crate::pose::Camera;
 
+/// How the keypoints of a reference pair are matched.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PairMatcher {
+    /// Mutual nearest neighbours above `min_similarity`.
+    Mnn,
+    /// LighterGlue (models/lighterglue) on the strongest `glue_keypoints` of each image.
+    LighterGlue,
+}
+
+impl PairMatcher {
+    pub fn name(self) -> &'static str {
+        match self {
+            PairMatcher::Mnn => "mutual nearest neighbours",
+            PairMatcher::LighterGlue => "lighterglue",
+        }
+    }
+}
+
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct MatchConfig {
+    pub matcher: PairMatcher,
+    /// LighterGlue: keypoints per image given to the network (its cost grows with their square).
+    pub glue_keypoints: usize,
+    /// LighterGlue: lowest match score kept (XFeat's default 0.1).
+    pub glue_min_score: f32,
     /// Smallest cosine similarity of a match (XFeat's `match` uses 0.82).
     pub min_similarity: f32,
     /// Largest Sampson distance to the known epipolar geometry, pixels (COLMAP's two-view
@@ -20,7 +44,7 @@ pub struct MatchConfig {
 
 impl Default for MatchConfig {
     fn default() -> Self {
-        Self { min_similarity: 0.82, max_epipolar_px: 4.0, min_inliers: 15 }
+        Self { matcher: PairMatcher::Mnn, glue_keypoints: 2048, glue_min_score: 0.1, min_similarity: 0.82, max_epipolar_px: 4.0, min_inliers: 15 }
     }
 }
 

@@ -20,7 +20,7 @@ use std::time::Instant;
 use indicatif::ProgressBar;
 use serde::Serialize;
 
-pub use self::matches::MatchConfig;
+pub use self::matches::{MatchConfig, PairMatcher};
 pub use self::pairs::PairConfig;
 use super::bundle::MapImage;
 use super::colmap::{ColmapError, Reconstruction};
@@ -39,6 +39,8 @@ pub enum TriangulationError {
     Io { path: PathBuf, source: std::io::Error },
     #[error("reading COLMAP's triangulated model: {0}")]
     Model(#[from] ColmapError),
+    #[error("LighterGlue pair matching: {0}")]
+    Glue(#[from] crate::features::FeatureError),
     #[error("triangulation gave {points} points, fewer than the {min} a usable map needs ({why})")]
     TooFewPoints { points: usize, min: usize, why: String },
 }
@@ -97,6 +99,36 @@ pub struct TriangulationStats {
     pub warnings: Vec<String>,
 }
 
+/// LighterGlue with each reference's network input made once: its strongest keypoints (they
+/// come strongest first), so a match's indices are the reference's own.
+struct Glue {
+    model: crate::matching::lighterglue::LighterGlue,
+    sets: Vec<crate::matching::lighterglue::KeypointSet>,
+}
+
+impl Glue {
+    fn new(refs: &[Reference], cfg: &MatchConfig) -> Result<Option<Self>, TriangulationError> {
+        use crate::matching::lighterglue::{default_model_path, KeypointSet, LighterGlue};
+        if cfg.matcher != PairMatcher::LighterGlue {
+            return Ok(None);
+        }
+        let model = LighterGlue::load(default_model_path()?, &crate::features::RuntimeConfig::default())?;
+        let sets = refs
+            .iter()
+            .map(|r| {
+                let n = r.keypoints.len().min(cfg.glue_keypoints);
+                let xy = r.keypoints[..n].iter().map(|k| [k.xy[0] as f32, k.xy[1] as f32]);
+                KeypointSet::from_pixels(xy, r.match_descriptors[..n].as_flattened().to_vec(), r.camera.width, r.camera.height)
+            })
+            .collect();
+        Ok(Some(Self { model, sets }))
+    }
+
+    fn match_pair(&mut self, a: usize, b: usize, min_score: f32) -> Result<Vec<(u32, u32)>, TriangulationError> {
+        Ok(self.model.match_pair(&self.sets[a], &self.sets[b], min_score)?.into_iter().map(|m| (m.a, m.b)).collect())
+    }
+}
+
 fn view<'a>(r: &Reference<'a>) -> matches::View<'a> {
     matches::View { camera: r.camera, rotation: r.image.rotation, translation: r.image.translation }
 }
@@ -111,11 +143,15 @@ pub fn triangulate(rec: &Reconstruction, refs: &[Reference], cfg: &Triangulation
     stats.pairs = pairs.len();
 
     let t = Instant::now();
+    let mut glue = Glue::new(refs, &cfg.matching)?;
     let pb = crate::map::build::bar(cfg.progress, pairs.len() as u64, "matching");
     let mut verified = Vec::new();
     for &(a, b) in &pairs {
         let (ra, rb) = (&refs[a], &refs[b]);
-        let raw = matches::mutual_nearest(ra.match_descriptors, rb.match_descriptors, cfg.matching.min_similarity);
+        let raw = match &mut glue {
+            Some(g) => g.match_pair(a, b, cfg.matching.glue_min_score)?,
+            None => matches::mutual_nearest(ra.match_descriptors, rb.match_descriptors, cfg.matching.min_similarity),
+        };
         let good = matches::epipolar_inliers(&view(ra), ra.keypoints, &view(rb), rb.keypoints, &raw, cfg.matching.max_epipolar_px);
         stats.raw_matches += raw.len();
         if good.len() >= cfg.matching.min_inliers {
