@@ -283,6 +283,9 @@ async fn web_client_pages_carry_the_csp_and_their_data_the_api_key_and_cors() {
     assert_eq!(s["colors"].as_array().unwrap().len(), 3 * 1649);
     assert!(!s["cameras"].as_array().unwrap().is_empty());
     assert!(s["coverage"]["radius_m"].as_f64().unwrap() > 0.0);
+    // The kept body is keyed by the limit too; a second viewer gets the same bytes.
+    let again = c.http.get(&scene).header("x-api-key", ALICE).send().await.unwrap().json::<serde_json::Value>().await.unwrap();
+    assert_eq!(again, s);
     let r = c.http.get(format!("{scene}?max_points=100")).header("x-api-key", ALICE).send().await.unwrap();
     let s: serde_json::Value = r.json().await.unwrap();
     assert_eq!((s["points"].as_array().unwrap().len(), s["num_points_total"].as_u64()), (300, Some(1649)));

@@ -296,16 +296,11 @@ fn max_points(q: &HashMap<String, String>) -> Result<usize, ApiError> {
 
 async fn map_scene(State(core): State<Arc<Core>>, Path(id): Path<String>, Query(q): Query<HashMap<String, String>>) -> Result<Response, ApiError> {
     let max = max_points(&q)?;
-    let engine = core.engine()?;
-    // Subsampling and writing a million-point map is tens of milliseconds of CPU: off the
-    // async workers.
-    let body = tokio::task::spawn_blocking(move || engine.scene(&id, max).map(|s| serde_json::to_vec(&s)).ok_or(id))
-        .await
-        .map_err(|e| ApiError::internal(format!("building the scene: {e}")))?;
-    match body {
-        Ok(Ok(bytes)) => Ok(([(header::CONTENT_TYPE, "application/json")], bytes).into_response()),
-        Ok(Err(e)) => Err(ApiError::internal(format!("writing the scene: {e}"))),
-        Err(id) => Err(unknown_map(&id, &core.maps()?)),
+    let maps = core.maps()?;
+    let Some(version) = maps.iter().find(|m| m.id == id).map(|m| m.version.clone()) else { return Err(unknown_map(&id, &maps)) };
+    match core.scenes.get(core.engine()?, id.clone(), version, max).await.map_err(ApiError::internal)? {
+        Some(body) => Ok(([(header::CONTENT_TYPE, "application/json")], body).into_response()),
+        None => Err(unknown_map(&id, &maps)),
     }
 }
 

@@ -13,6 +13,7 @@ pub mod config;
 pub mod conn;
 pub mod convert;
 pub mod cors;
+pub mod scene;
 pub mod web;
 pub mod deadline;
 pub mod engine;
@@ -95,6 +96,7 @@ pub struct Core {
     admission: Arc<admission::Admission>,
     /// Bytes of request bodies being received, over all connections.
     pub uploads: Arc<upload::UploadBudget>,
+    pub scenes: scene::SceneCache,
     health: HealthReporter,
     shutdown: watch::Receiver<bool>,
 }
@@ -136,6 +138,7 @@ impl Core {
                 max_queued: cfg.limits.max_queued,
             }),
             uploads: upload::UploadBudget::new(cfg.limits.max_upload_bytes),
+            scenes: Default::default(),
             health,
             shutdown,
         })
