@@ -17,7 +17,7 @@ export function frameOf(result, gps, source) {
     cam_from_world: result.cam_from_world || null,
     horizontal_m: result.accuracy?.horizontal_m ?? null,
     num_inliers: result.inliers?.num_inliers ?? 0,
-    gps: gps ? { latitude: gps.latitude, longitude: gps.longitude, altitude: gps.altitude ?? 0, horizontal_accuracy_m: gps.horizontal_accuracy_m ?? null } : null,
+    gps: gps ? { latitude: gps.latitude, longitude: gps.longitude, altitude: gps.altitude ?? null, horizontal_accuracy_m: gps.horizontal_accuracy_m ?? null } : null,
   };
 }
 

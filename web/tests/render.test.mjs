@@ -1,7 +1,7 @@
 import test from "node:test";
 import assert from "node:assert/strict";
 import { enuOfGeodetic, frustum, orbitView, splatPoints, topDownView } from "../render.js";
-import { framesOfText } from "../frames.js";
+import { frameOf, framesOfText } from "../frames.js";
 
 const close = (a, b, tol, what) => assert.ok(Math.abs(a - b) <= tol, `${what}: ${a} vs ${b}`);
 
@@ -62,4 +62,6 @@ test("frames from a file: answers, arrays and queries.jsonl", () => {
   assert.equal(got.length, 2);
   assert.equal(got[0].status, "GROUND_TRUTH");
   assert.throws(() => framesOfText('{"x": 1}', "bad"), /neither/);
+  // A fix without altitude stays without one (the viewer then puts it at the map origin's).
+  assert.equal(frameOf({ status: "NOT_LOCALIZED" }, { latitude: 1, longitude: 2 }, "app").gps.altitude, null);
 });
