@@ -48,3 +48,56 @@ impl SceneCache {
         Ok(Some(bytes))
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use std::sync::atomic::{AtomicUsize, Ordering};
+
+    use super::*;
+    use crate::fusion::Window;
+    use crate::localizer::{LocalizeError, LocalizeResult};
+    use crate::map::scene::{scene, MapScene};
+    use crate::map::Map;
+    use crate::sensor::ValidatedRequest;
+    use crate::server::engine::MapInfo;
+
+    /// The demo map's scenes, counting how often one is built; it serves nothing else.
+    struct Counting {
+        map: Map,
+        built: AtomicUsize,
+    }
+
+    impl Engine for Counting {
+        fn localize(&self, _: &[u8], _: &ValidatedRequest, _: &mut Window, _: bool) -> Result<LocalizeResult, LocalizeError> {
+            unreachable!("scenes only")
+        }
+        fn maps(&self) -> Vec<MapInfo> {
+            Vec::new()
+        }
+        fn coverage(&self, _: f64, _: f64, _: f64) -> Vec<String> {
+            Vec::new()
+        }
+        fn scene(&self, id: &str, max_points: usize) -> Option<MapScene> {
+            self.built.fetch_add(1, Ordering::SeqCst);
+            (id == "lund").then(|| scene(&self.map, "v", max_points))
+        }
+        fn warm_up(&self) -> Result<(), LocalizeError> {
+            Ok(())
+        }
+    }
+
+    #[tokio::test]
+    async fn a_kept_body_is_reused_only_for_the_same_map_version_and_limit() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("maps/lund");
+        let engine = Arc::new(Counting { map: Map::load(&dir, &Default::default()).unwrap(), built: AtomicUsize::new(0) });
+        let cache = SceneCache::default();
+        let get = |version: &str, max: usize| cache.get(engine.clone(), "lund".into(), version.into(), max);
+        let first = get("a", 100).await.unwrap().unwrap();
+        assert_eq!(get("a", 100).await.unwrap().unwrap(), first);
+        assert_eq!(engine.built.load(Ordering::SeqCst), 1, "the same key was built twice");
+        get("a", 50).await.unwrap().unwrap();
+        get("b", 50).await.unwrap().unwrap();
+        assert_eq!(engine.built.load(Ordering::SeqCst), 3, "another limit or version must be rebuilt");
+        assert!(cache.get(engine.clone(), "nowhere".into(), "a".into(), 50).await.unwrap().is_none());
+    }
+}
