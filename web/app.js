@@ -21,13 +21,15 @@ function screenAngle() {
 function showSensors() {
   const g = sensors.gps;
   const o = sensors.orientation;
-  const prior = o && o.alpha != null ? priorFromOrientation(o.alpha, o.beta, o.gamma, screenAngle()) : null;
-  const gravity = o ? priorFromOrientation(0, o.beta, o.gamma, screenAngle()).gravity : null;
+  // Gravity does not depend on alpha; the heading means something only with an absolute one.
+  const prior = o ? priorFromOrientation(o.alpha ?? 0, o.beta, o.gamma, screenAngle()) : null;
+  const gravity = prior?.gravity;
+  const heading = o?.alpha != null ? prior.heading : null;
   fill(
     byId("sensors"),
     table([
       ["GPS", g ? `${g.latitude.toFixed(7)}, ${g.longitude.toFixed(7)} ±${g.horizontal_accuracy_m?.toFixed(1) ?? "?"} m` : sensors.gpsError || "waiting"],
-      ["heading", prior?.heading != null ? `${prior.heading.toFixed(1)}° (${sensors.orientationSource})` : o ? "no absolute heading from this browser" : "waiting"],
+      ["heading", heading != null ? `${heading.toFixed(1)}° (${sensors.orientationSource})` : o ? "no absolute heading from this browser" : "waiting"],
       ["gravity (camera)", gravity ? gravity.map((v) => v.toFixed(3)).join(", ") : "waiting"],
     ]),
   );

@@ -3,6 +3,7 @@
 // file) as frusta coloured by status with their accuracy circles.
 
 import { bindKeyField, call } from "./api.js";
+import { poseCentre } from "./conventions.js";
 import { byId, el, fill, message, setText, table } from "./dom.js";
 import { enuOfGeodetic, frustum, orbitView, splatPoints, topDownView } from "./render.js";
 import * as frames from "./frames.js";
@@ -21,7 +22,7 @@ function visibleFrames() {
 
 /** A frame's map-frame centre: its pose, else (not localized) its GPS fix. */
 function frameCentre(f) {
-  if (f.cam_from_world) return frustumOf(f, 1).centre;
+  if (f.cam_from_world) return poseCentre(f.cam_from_world).centre;
   if (f.gps) return enuOfGeodetic(state.scene.origin, f.gps.latitude, f.gps.longitude, f.gps.altitude ?? state.scene.origin.altitude);
   return null;
 }
@@ -124,21 +125,27 @@ function drawNorth(canvas) {
   ctx.stroke();
 }
 
-function render() {
+/** The orbiting view alone: what a drag or a wheel turn changes. */
+function renderOrbit() {
   const s = state.scene;
   if (!s) return;
-  const top = byId("top");
-  const tv = topDownView(s.coverage.box_xy, top.width, top.height);
-  draw(top, tv, 0);
-  drawNorth(top);
-  setText(byId("scale"), `Grid ${niceStep(2 * (s.coverage.radius_m + 10))} m.`);
-
   const orbit = byId("orbit");
   const zs = s.cameras.map((c) => c.centre[2]).sort((a, b) => a - b);
   const ground = zs.length ? zs[0] - 1.5 : 0;
   const target = [s.coverage.center_xy[0], s.coverage.center_xy[1], ground];
   state.distance ??= 2.2 * (s.coverage.radius_m + 10);
   draw(orbit, orbitView(target, state.distance, state.yaw, state.pitch, orbit.width, orbit.height), ground);
+}
+
+/** Both views and the frame list: what a new scene or new frames change. */
+function render() {
+  const s = state.scene;
+  if (!s) return;
+  const top = byId("top");
+  draw(top, topDownView(s.coverage.box_xy, top.width, top.height), 0);
+  drawNorth(top);
+  setText(byId("scale"), `Grid ${niceStep(2 * (s.coverage.radius_m + 10))} m.`);
+  renderOrbit();
 
   const list = visibleFrames().slice(-10).reverse();
   fill(
@@ -192,13 +199,13 @@ function orbitControls() {
     state.yaw += (e.clientX - last[0]) * 0.01;
     state.pitch = Math.min(1.5, Math.max(0.05, state.pitch + (e.clientY - last[1]) * 0.01));
     last = [e.clientX, e.clientY];
-    render();
+    renderOrbit();
   });
   canvas.addEventListener("pointerup", () => (last = null));
   canvas.addEventListener("wheel", (e) => {
     e.preventDefault();
     state.distance *= Math.exp(e.deltaY * 0.001);
-    render();
+    renderOrbit();
   });
 }
 

@@ -46,10 +46,10 @@ struct ManifestEntry {
 }
 
 #[derive(Deserialize)]
-struct Header {
-    format: String,
+pub(super) struct Header {
+    pub format: String,
     bin_file: String,
-    camera_model: String,
+    pub camera_model: String,
     arrays: Vec<ArrayLayout>,
 }
 
@@ -62,7 +62,7 @@ struct ArrayLayout {
     nbytes: usize,
 }
 
-fn f64_array(bin: &[u8], h: &Header, name: &str, expect_len: Option<usize>) -> Result<Vec<f64>> {
+pub(super) fn f64_array(bin: &[u8], h: &Header, name: &str, expect_len: Option<usize>) -> Result<Vec<f64>> {
     let a = h.arrays.iter().find(|a| a.name == name).ok_or_else(|| anyhow!("array '{name}' missing from header"))?;
     if a.dtype != "<f8" {
         bail!("array '{name}' has dtype {}; expected <f8", a.dtype);
@@ -82,17 +82,23 @@ fn f64_array(bin: &[u8], h: &Header, name: &str, expect_len: Option<usize>) -> R
         .collect())
 }
 
-/// Reads one problem (`<name>.json` + its `.bin`).
-pub fn load_problem(dir: &Path, name: &str, n: usize, outlier_ratio: f64) -> Result<PnpProblem> {
+/// One problem's header (`<name>.json`, of `format`) and the bytes of its `.bin`.
+pub(super) fn read_problem_files(dir: &Path, name: &str, format: &str) -> Result<(Header, Vec<u8>)> {
     let hp = dir.join(format!("{name}.json"));
     let h: Header = serde_json::from_slice(&std::fs::read(&hp).with_context(|| format!("reading {}", hp.display()))?)
         .with_context(|| format!("parsing {}", hp.display()))?;
-    if h.format != "pnp_v1" {
-        bail!("{}: format {} is not pnp_v1", hp.display(), h.format);
+    if h.format != format {
+        bail!("{}: format {} is not {format}", hp.display(), h.format);
     }
+    let bin = std::fs::read(dir.join(&h.bin_file)).with_context(|| format!("reading {}", h.bin_file))?;
+    Ok((h, bin))
+}
+
+/// Reads one problem (`<name>.json` + its `.bin`).
+pub fn load_problem(dir: &Path, name: &str, n: usize, outlier_ratio: f64) -> Result<PnpProblem> {
+    let (h, bin) = read_problem_files(dir, name, "pnp_v1")?;
     let model = CameraModel::from_name(&h.camera_model)
         .ok_or_else(|| anyhow!("camera model {}; supported: {}", h.camera_model, CameraModel::supported_names()))?;
-    let bin = std::fs::read(dir.join(&h.bin_file)).with_context(|| format!("reading {}", h.bin_file))?;
     let size = f64_array(&bin, &h, "image_size", Some(2))?;
     let params = f64_array(&bin, &h, "camera_params", None)?;
     let r = f64_array(&bin, &h, "R_gt", Some(9))?;

@@ -7,9 +7,11 @@ use std::collections::BTreeMap;
 use std::path::Path;
 use std::time::Instant;
 
-use anyhow::{anyhow, bail, Context, Result};
+use anyhow::{bail, Context, Result};
 use nalgebra::{Matrix3, Vector2, Vector3};
 use serde::Deserialize;
+
+use super::pnp::{f64_array, read_problem_files};
 
 use super::pnp::{SUCCESS_POS_M, SUCCESS_ROT_DEG};
 use crate::pose::rotation::{orthonormalize, rotation_angle_deg, WORLD_DOWN};
@@ -63,55 +65,21 @@ struct ManifestEntry {
     outlier_ratio: f64,
 }
 
-#[derive(Deserialize)]
-struct Header {
-    format: String,
-    bin_file: String,
-    camera_model: String,
-    arrays: Vec<ArrayLayout>,
-}
-
-#[derive(Deserialize)]
-struct ArrayLayout {
-    name: String,
-    dtype: String,
-    shape: Vec<usize>,
-    offset: usize,
-    nbytes: usize,
-}
-
-fn f64_array(bin: &[u8], h: &Header, name: &str, expect_len: usize) -> Result<Vec<f64>> {
-    let a = h.arrays.iter().find(|a| a.name == name).ok_or_else(|| anyhow!("array '{name}' missing from header"))?;
-    if a.dtype != "<f8" {
-        bail!("array '{name}' has dtype {}; expected <f8", a.dtype);
-    }
-    let len: usize = a.shape.iter().product();
-    if len != expect_len || a.nbytes != len * 8 || a.offset + a.nbytes > bin.len() {
-        bail!("array '{name}': {len} values at offset {} in a {}-byte .bin; expected {expect_len}", a.offset, bin.len());
-    }
-    Ok(bin[a.offset..a.offset + a.nbytes]
-        .chunks_exact(8)
-        .map(|c| f64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]))
-        .collect())
-}
-
 fn load_problem(dir: &Path, e: &ManifestEntry) -> Result<MultiProblem> {
-    let hp = dir.join(format!("{}.json", e.name));
-    let h: Header = serde_json::from_slice(&std::fs::read(&hp).with_context(|| format!("reading {}", hp.display()))?)
-        .with_context(|| format!("parsing {}", hp.display()))?;
-    if h.format != "pnp_multi_v1" || h.camera_model != "PINHOLE" {
-        bail!("{}: format {} / camera {}; expected pnp_multi_v1 / PINHOLE", hp.display(), h.format, h.camera_model);
+    let (h, bin) = read_problem_files(dir, &e.name, "pnp_multi_v1")?;
+    if h.camera_model != "PINHOLE" {
+        bail!("{}: camera {}; expected PINHOLE", e.name, h.camera_model);
     }
-    let bin = std::fs::read(dir.join(&h.bin_file)).with_context(|| format!("reading {}", h.bin_file))?;
+    let array = |name: &str, len: usize| f64_array(&bin, &h, name, Some(len));
     let (nf, np) = (e.frames, e.points);
-    let size = f64_array(&bin, &h, "image_size", 2)?;
-    let k = f64_array(&bin, &h, "camera_params", 4)?;
-    let rcr = f64_array(&bin, &h, "cam_from_rig_R", 9 * nf)?;
-    let tcr = f64_array(&bin, &h, "cam_from_rig_t", 3 * nf)?;
-    let r = f64_array(&bin, &h, "R_rig_from_world_gt", 9)?;
-    let c = f64_array(&bin, &h, "C_rig_gt", 3)?;
-    let p2 = f64_array(&bin, &h, "points2d", 2 * nf * np)?;
-    let p3 = f64_array(&bin, &h, "points3d", 3 * nf * np)?;
+    let size = array("image_size", 2)?;
+    let k = array("camera_params", 4)?;
+    let rcr = array("cam_from_rig_R", 9 * nf)?;
+    let tcr = array("cam_from_rig_t", 3 * nf)?;
+    let r = array("R_rig_from_world_gt", 9)?;
+    let c = array("C_rig_gt", 3)?;
+    let p2 = array("points2d", 2 * nf * np)?;
+    let p3 = array("points3d", 3 * nf * np)?;
     if !(size[0] >= 1.0 && size[1] >= 1.0 && size[0] < 1e6 && size[1] < 1e6) || nf == 0 {
         bail!("{}: image size {}x{} or {nf} frames is invalid", e.name, size[0], size[1]);
     }
