@@ -98,9 +98,19 @@ def main(path: str, name: str) -> int:
             delay = float(toml.get("shutdown_delay_s", 0.0))
             if grace <= pre_s + delay + drain:
                 err(dep, f"terminationGracePeriodSeconds {grace} <= preStop {pre_s} + shutdown_delay_s {delay} + drain_timeout_s {drain}: SIGKILL would cut the drain")
-            keys = toml.get("api_keys_file")
-            if keys and not any(keys.startswith(m["mountPath"].rstrip("/") + "/") for m in c.get("volumeMounts", [])):
-                err(dep, f"api_keys_file {keys} is not under any volumeMount")
+            # Both secrets come from a Secret volume. The fusion key must be shared: with a key
+            # per replica (the server's default) an HTTP sequence fails whenever the Service
+            # sends its next frame to another pod.
+            secret_vols = {v["name"] for v in pod.get("volumes", []) if "secret" in v}
+            for key in ("api_keys_file", "fusion_secret_file"):
+                path = toml.get(key)
+                mount = next((m for m in c.get("volumeMounts", []) if path and path.startswith(m["mountPath"].rstrip("/") + "/")), None)
+                if not path:
+                    err(dep, f"config sets no {key}")
+                elif mount is None:
+                    err(dep, f"{key} {path} is not under any volumeMount")
+                elif mount["name"] not in secret_vols:
+                    err(dep, f"{key} {path} is mounted from volume {mount['name']}, which is not a Secret")
 
     def pods_selected(selector: dict) -> list[str]:
         out = []

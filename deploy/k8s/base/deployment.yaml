@@ -106,6 +106,9 @@ spec:
             - name: api-keys
               mountPath: /etc/sensloc-keys
               readOnly: true
+            - name: fusion-secret
+              mountPath: /etc/sensloc-fusion
+              readOnly: true
             - name: tmp
               mountPath: /tmp
       volumes:
@@ -115,6 +118,10 @@ spec:
         - name: api-keys
           secret:
             secretName: sensloc-api-keys
+            defaultMode: 0440
+        - name: fusion-secret
+          secret:
+            secretName: sensloc-fusion-secret
             defaultMode: 0440
         - name: tmp
           emptyDir:

@@ -13,6 +13,7 @@ resources:
   - hpa.yaml
   - pdb.yaml
   - secret-api-keys.yaml
+  - secret-fusion.yaml
 configMapGenerator:
   # The content hash in the generated name rolls the Deployment on every config change.
   - name: sensloc-config
