@@ -204,7 +204,8 @@ pub struct DualSoftmaxParams {
     /// τ; C = <f2d, f3d>/τ. Allowed [0.01, 10]; exp(C - 1/τ) is clamped at e^-87 (the smallest
     /// normal f32), which only matters for entries that are negligible anyway.
     pub temperature: f32,
-    /// Query rows per tile (tile = rows × P f32; 128 × 8000 = 4 MiB, L2-to-L3 sized).
+    /// Query rows per tile at most (tile = rows × P f32). Fewer are used when the tile would
+    /// exceed 256 KiB, so that it stays in L2 (e.g. 8 rows against 8000 points).
     pub row_block: usize,
     /// Worker threads; 0 = all available cores.
     pub threads: usize,
@@ -279,7 +280,7 @@ pub fn match_descriptors(query: &[f32], points: &PointDescriptors, params: &Dual
     }
     let shift = 1.0 / tau;
     // Cap a tile at 2^22 floats (16 MiB) whatever the sub-map size.
-    let block = params.row_block.clamp(1, 4096).min((1usize << 22) / p.max(1)).max(bf16::QUAD);
+    let block = tile_rows(params.row_block, p);
     let threads = effective_threads(params.threads, m, block);
     let corr = Correlator::of(points);
     let corr = &corr;
@@ -400,6 +401,19 @@ fn exact_c(q: &[f32], p: &[f32], i: usize, j: usize) -> f32 {
         }
     }
     acc.iter().sum()
+}
+
+/// Bytes of one correlation tile at most: the product writes it and the two sweeps read it back,
+/// so it should stay in a core's L2 (512 KiB on AMD Zen 2/3, 1 MiB and more on newer cores).
+/// Measured on 4800 real query cells (AVX2 int8): against 32k points, tiles of 4 rows (512 KiB)
+/// took 238 ms where 128 rows (16 MiB) took 583 ms; from 2k to 16k points every tile from 125 KiB
+/// to 1 MiB was within the noise of the best.
+const TILE_BYTES: usize = 256 << 10;
+
+/// Query rows per tile: `row_block` at most, fewer when the sub-map is large, never under a
+/// micro-kernel's 4.
+fn tile_rows(row_block: usize, p: usize) -> usize {
+    row_block.clamp(1, 4096).min(TILE_BYTES / (4 * p.max(1))).max(bf16::QUAD)
 }
 
 fn effective_threads(requested: usize, m: usize, block: usize) -> usize {
@@ -549,7 +563,7 @@ pub fn correlation_only(query: &[f32], points: &PointDescriptors, params: &DualS
     if m == 0 || p == 0 {
         return Ok(0.0);
     }
-    let block = params.row_block.clamp(1, 4096).min((1usize << 22) / p.max(1)).max(bf16::QUAD);
+    let block = tile_rows(params.row_block, p);
     let threads = effective_threads(params.threads, m, block);
     let corr = Correlator::of(points);
     let corr = &corr;
@@ -572,4 +586,24 @@ pub fn correlation_only(query: &[f32], points: &PointDescriptors, params: &DualS
         handles.into_iter().map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e))).collect()
     });
     Ok(sums.iter().sum())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Tiles stay within the L2 budget whatever the sub-map, and never under the micro-kernel's
+    /// rows nor over the configured height.
+    #[test]
+    fn tiles_fit_the_l2_budget() {
+        assert_eq!(tile_rows(128, 8000), 8);
+        assert_eq!(tile_rows(128, 2000), 32);
+        assert_eq!(tile_rows(128, 500), 128);
+        assert_eq!(tile_rows(16, 500), 16);
+        assert_eq!(tile_rows(128, 1_000_000), bf16::QUAD);
+        for p in [1usize, 64, 1000, 8000, 16_384, 65_536] {
+            let rows = tile_rows(128, p);
+            assert!(rows * p * 4 <= TILE_BYTES || rows == bf16::QUAD, "{p} points: {rows} rows");
+        }
+    }
 }

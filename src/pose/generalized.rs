@@ -15,8 +15,8 @@ use nalgebra::{Matrix3, Matrix6, Rotation3, Vector2, Vector3, Vector6};
 
 use super::absolute::{AbsolutePoseStats, PoseError};
 use super::ransac::{lo_ransac, RansacOptions, RansacProblem};
-use super::refine::{RefineOptions, RobustLoss};
-use super::rotation::{exp_so3, skew};
+use super::refine::{covariance_from_information, levenberg_marquardt, RefineOptions, RobustLoss};
+use super::rotation::skew;
 use super::ugp2p::ugp2p;
 use super::{CamFromWorld, RtPose};
 
@@ -96,8 +96,6 @@ pub struct GeneralizedPoseResult {
 const BEHIND_S: f64 = 1e6;
 /// Depth below which a point counts as behind the camera.
 const MIN_DEPTH: f64 = 1e-9;
-/// Relative cost decrease below which LM stops.
-const REL_COST_TOL: f64 = 1e-9;
 /// Inlier-threshold factors of the LO rounds (LO+, as in the single-frame estimator).
 const LO_THRESHOLD_FACTORS: [f64; 5] = [3.0, 2.0, 1.0, 1.0, 1.0];
 const SAMPLE_SIZE: usize = 2;
@@ -310,58 +308,21 @@ fn normal_equations(
 
 /// LM on `idx` with the loss, the tilt residual and the prior (as `refine::refine_pose`).
 fn refine(data: &Data, pri: &Priors, idx: &[usize], init: &RtPose, opts: &RefineOptions) -> (RtPose, usize) {
-    let mut r = init.r;
-    let mut c = -(r.transpose() * init.t);
-    let mut cur = lm_cost(data, pri, idx, &r, &c, opts.loss);
-    let mut lambda = 1e-3;
-    let mut iterations = 0;
-    if !cur.is_finite() {
-        return (*init, 0);
+    let c0 = -(init.r.transpose() * init.t);
+    let (r, c, cost, iterations) = levenberg_marquardt(
+        (init.r, c0),
+        opts,
+        |r, c| lm_cost(data, pri, idx, r, c, opts.loss),
+        |r, c| {
+            let (h, g, _, _) = normal_equations(data, Some(pri), idx, r, c, Some(opts.loss));
+            (h, g)
+        },
+    );
+    if cost.is_finite() {
+        (RtPose { r, t: -(r * c) }, iterations)
+    } else {
+        (*init, 0)
     }
-    let (mut h, mut g, _, _) = normal_equations(data, Some(pri), idx, &r, &c, Some(opts.loss));
-    while iterations < opts.max_iterations {
-        iterations += 1;
-        if g.amax() < opts.gradient_tol {
-            break;
-        }
-        let mut hd = h;
-        for k in 0..6 {
-            hd[(k, k)] += lambda * h[(k, k)].max(1e-12);
-        }
-        let step = match hd.cholesky() {
-            Some(ch) => -ch.solve(&g),
-            None => Vector6::repeat(f64::NAN),
-        };
-        if !step.iter().all(|v| v.is_finite()) {
-            lambda *= 10.0;
-            if lambda > 1e12 {
-                break;
-            }
-            continue;
-        }
-        if step.norm() < opts.step_tol {
-            break;
-        }
-        // R_wr ← exp(ω)·R_wr  ⇔  R ← R·exp(−ω)
-        let r2 = r * exp_so3(&-step.fixed_rows::<3>(0).into_owned());
-        let c2 = c + step.fixed_rows::<3>(3);
-        let new = lm_cost(data, pri, idx, &r2, &c2, opts.loss);
-        if new < cur {
-            let rel = (cur - new) / cur.max(1e-300);
-            (r, c, cur) = (r2, c2, new);
-            lambda = (lambda * 0.1).max(1e-12);
-            if rel < REL_COST_TOL {
-                break;
-            }
-            (h, g, _, _) = normal_equations(data, Some(pri), idx, &r, &c, Some(opts.loss));
-        } else {
-            lambda *= 10.0;
-            if lambda > 1e12 {
-                break;
-            }
-        }
-    }
-    (RtPose { r, t: -(r * c) }, iterations)
 }
 
 /// (JᵀJ/σ̂² + J_tiltᵀJ_tilt + J_priorᵀJ_prior)⁻¹ at `pose`, σ̂² = Σ|r|²/(2n − 6) per coordinate
@@ -373,10 +334,7 @@ fn covariance(data: &Data, pri: &Priors, idx: &[usize], pose: &RtPose) -> Option
         return None;
     }
     let sigma2 = (sum_s / ((2 * used) as f64 - 6.0)).max(1e-12);
-    let info = h / sigma2 + pri.terms(&pose.r, &c).1;
-    let cov = info.try_inverse()?;
-    let sym = (cov + cov.transpose()) * 0.5;
-    (sym.iter().all(|v| v.is_finite()) && (0..6).all(|k| sym[(k, k)] > 0.0)).then_some(sym)
+    covariance_from_information(&(h / sigma2 + pri.terms(&pose.r, &c).1))
 }
 
 /// The estimation problem seen by the generic loop.
@@ -656,7 +614,7 @@ pub fn estimate_generalized_pose(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::pose::rotation::rotation_angle_deg;
+    use crate::pose::rotation::{exp_so3, rotation_angle_deg};
     use rand::{Rng, SeedableRng};
     use std::f64::consts::PI;
 

@@ -235,24 +235,24 @@ fn apply_step(r: &Matrix3<f64>, c: &Vector3<f64>, step: &Vector6<f64>) -> (Matri
     (r * exp_so3(&(-w)), c + Vector3::new(step[3], step[4], step[5]))
 }
 
-/// Refines `init` on the correspondences `idx` by LM with the robust loss (and gravity prior).
-pub fn refine_pose(
-    data: &PoseData,
-    idx: &[usize],
-    init: &RtPose,
-    gravity: Option<&GravityPrior>,
+/// Levenberg–Marquardt over the orientation and centre (R, C) in the parametrisation of the
+/// module docs: `cost` gives the robust cost at a state and `normal` its Gauss–Newton system
+/// (H, g). Returns the final state, its cost and the iterations taken; the state is unchanged
+/// when the initial cost is not finite. Shared by the single- and the multi-camera refinement.
+pub(crate) fn levenberg_marquardt(
+    (r0, c0): (Matrix3<f64>, Vector3<f64>),
     opts: &RefineOptions,
-) -> RefineResult {
-    let mut r = init.r;
-    let mut c = -(r.transpose() * init.t);
-    let mut cur = cost(data, idx, &r, &c, gravity, opts.loss);
-    let initial_cost = cur;
+    cost: impl Fn(&Matrix3<f64>, &Vector3<f64>) -> f64,
+    normal: impl Fn(&Matrix3<f64>, &Vector3<f64>) -> (Matrix6<f64>, Vector6<f64>),
+) -> (Matrix3<f64>, Vector3<f64>, f64, usize) {
+    let (mut r, mut c) = (r0, c0);
+    let mut cur = cost(&r, &c);
     let mut lambda = 1e-3;
     let mut iterations = 0;
     if !cur.is_finite() {
-        return RefineResult { pose: *init, iterations, initial_cost, final_cost: cur };
+        return (r, c, cur, iterations);
     }
-    let (mut h, mut g, _, _) = normal_equations(data, idx, &r, &c, gravity, Some(opts.loss));
+    let (mut h, mut g) = normal(&r, &c);
     while iterations < opts.max_iterations {
         iterations += 1;
         if g.amax() < opts.gradient_tol {
@@ -277,18 +277,16 @@ pub fn refine_pose(
             break;
         }
         let (r2, c2) = apply_step(&r, &c, &step);
-        let new = cost(data, idx, &r2, &c2, gravity, opts.loss);
+        let new = cost(&r2, &c2);
         if new < cur {
             let rel = (cur - new) / cur.max(1e-300);
-            r = r2;
-            c = c2;
-            cur = new;
+            (r, c, cur) = (r2, c2, new);
             lambda = (lambda * 0.1).max(1e-12);
             // Converged: the remaining decrease is negligible (the cost falls quadratically).
             if rel < REL_COST_TOL {
                 break;
             }
-            (h, g, _, _) = normal_equations(data, idx, &r, &c, gravity, Some(opts.loss));
+            (h, g) = normal(&r, &c);
         } else {
             lambda *= 10.0;
             if lambda > 1e12 {
@@ -296,8 +294,39 @@ pub fn refine_pose(
             }
         }
     }
-    let t = -(r * c);
-    RefineResult { pose: RtPose { r, t }, iterations, initial_cost, final_cost: cur }
+    (r, c, cur, iterations)
+}
+
+/// Refines `init` on the correspondences `idx` by LM with the robust loss (and gravity prior).
+pub fn refine_pose(
+    data: &PoseData,
+    idx: &[usize],
+    init: &RtPose,
+    gravity: Option<&GravityPrior>,
+    opts: &RefineOptions,
+) -> RefineResult {
+    let r0 = init.r;
+    let c0 = -(r0.transpose() * init.t);
+    let initial_cost = cost(data, idx, &r0, &c0, gravity, opts.loss);
+    let (r, c, final_cost, iterations) = levenberg_marquardt(
+        (r0, c0),
+        opts,
+        |r, c| cost(data, idx, r, c, gravity, opts.loss),
+        |r, c| {
+            let (h, g, _, _) = normal_equations(data, idx, r, c, gravity, Some(opts.loss));
+            (h, g)
+        },
+    );
+    let pose = if initial_cost.is_finite() { RtPose { r, t: -(r * c) } } else { *init };
+    RefineResult { pose, iterations, initial_cost, final_cost }
+}
+
+/// The inverse of an information matrix, symmetrised; `None` unless finite with a positive
+/// diagonal (not identifiable).
+pub(crate) fn covariance_from_information(info: &Matrix6<f64>) -> Option<Matrix6<f64>> {
+    let cov = info.try_inverse()?;
+    let sym = (cov + cov.transpose()) * 0.5;
+    (sym.iter().all(|v| v.is_finite()) && (0..6).all(|k| sym[(k, k)] > 0.0)).then_some(sym)
 }
 
 /// Covariance of (ω, C) (see the module docs) at `pose`: (JᵀJ/σ̂² + J_gᵀJ_g)⁻¹, with σ̂² the
@@ -325,11 +354,5 @@ pub fn pose_covariance(
             }
         }
     }
-    let cov = info.try_inverse()?;
-    let sym = (cov + cov.transpose()) * 0.5;
-    if sym.iter().all(|v| v.is_finite()) && (0..6).all(|k| sym[(k, k)] > 0.0) {
-        Some(sym)
-    } else {
-        None
-    }
+    covariance_from_information(&info)
 }
