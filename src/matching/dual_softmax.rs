@@ -280,7 +280,7 @@ pub fn match_descriptors(query: &[f32], points: &PointDescriptors, params: &Dual
     }
     let shift = 1.0 / tau;
     // Cap a tile at 2^22 floats (16 MiB) whatever the sub-map size.
-    let block = tile_rows(params.row_block, p);
+    let block = tile_rows(params.row_block, p, min_tile_rows(points.product()));
     let threads = effective_threads(params.threads, m, block);
     let corr = Correlator::of(points);
     let corr = &corr;
@@ -405,15 +405,25 @@ fn exact_c(q: &[f32], p: &[f32], i: usize, j: usize) -> f32 {
 
 /// Bytes of one correlation tile at most: the product writes it and the two sweeps read it back,
 /// so it should stay in a core's L2 (512 KiB on AMD Zen 2/3, 1 MiB and more on newer cores).
-/// Measured on 4800 real query cells (AVX2 int8): against 32k points, tiles of 4 rows (512 KiB)
-/// took 238 ms where 128 rows (16 MiB) took 583 ms; from 2k to 16k points every tile from 125 KiB
-/// to 1 MiB was within the noise of the best.
+/// Each tile also re-reads all packed points, which bounds how short it may get (`min_rows`).
+/// Measured in one run on 4800 real query cells, 2 threads, AVX2 (docs/results.md): int8 against
+/// 32k points 155 ms p50 with this budget (4 rows) against 177 ms with 128 rows.
 const TILE_BYTES: usize = 256 << 10;
 
-/// Query rows per tile: `row_block` at most, fewer when the sub-map is large, never under a
-/// micro-kernel's 4.
-fn tile_rows(row_block: usize, p: usize) -> usize {
-    row_block.clamp(1, 4096).min(TILE_BYTES / (4 * p.max(1))).max(bf16::QUAD)
+/// Fewest rows per tile: 4 (a micro-kernel) for the int8 and bf16 products, 16 for f32, whose
+/// packed points are four times larger (f32 against 32k points, AVX2: 315 ms at 16 rows, 368 ms
+/// at 4, 336 ms at 128).
+fn min_tile_rows(product: Product) -> usize {
+    match product {
+        Product::F32 => 16,
+        Product::Int8 | Product::Bf16 => bf16::QUAD,
+    }
+}
+
+/// Query rows per tile: `row_block` at most, fewer when the sub-map is large, never under
+/// `min_rows`.
+fn tile_rows(row_block: usize, p: usize, min_rows: usize) -> usize {
+    row_block.clamp(1, 4096).min(TILE_BYTES / (4 * p.max(1))).max(min_rows).max(bf16::QUAD)
 }
 
 fn effective_threads(requested: usize, m: usize, block: usize) -> usize {
@@ -563,7 +573,7 @@ pub fn correlation_only(query: &[f32], points: &PointDescriptors, params: &DualS
     if m == 0 || p == 0 {
         return Ok(0.0);
     }
-    let block = tile_rows(params.row_block, p);
+    let block = tile_rows(params.row_block, p, min_tile_rows(points.product()));
     let threads = effective_threads(params.threads, m, block);
     let corr = Correlator::of(points);
     let corr = &corr;
@@ -596,14 +606,17 @@ mod tests {
     /// rows nor over the configured height.
     #[test]
     fn tiles_fit_the_l2_budget() {
-        assert_eq!(tile_rows(128, 8000), 8);
-        assert_eq!(tile_rows(128, 2000), 32);
-        assert_eq!(tile_rows(128, 500), 128);
-        assert_eq!(tile_rows(16, 500), 16);
-        assert_eq!(tile_rows(128, 1_000_000), bf16::QUAD);
+        let q = min_tile_rows(Product::Int8);
+        assert_eq!(tile_rows(128, 8000, q), 8);
+        assert_eq!(tile_rows(128, 2000, q), 32);
+        assert_eq!(tile_rows(128, 500, q), 128);
+        assert_eq!(tile_rows(16, 500, q), 16);
+        assert_eq!(tile_rows(128, 1_000_000, q), bf16::QUAD);
+        assert_eq!(tile_rows(128, 32_000, min_tile_rows(Product::F32)), 16);
+        assert_eq!(tile_rows(1, 32_000, 1), bf16::QUAD);
         for p in [1usize, 64, 1000, 8000, 16_384, 65_536] {
-            let rows = tile_rows(128, p);
-            assert!(rows * p * 4 <= TILE_BYTES || rows == bf16::QUAD, "{p} points: {rows} rows");
+            let rows = tile_rows(128, p, q);
+            assert!(rows * p * 4 <= TILE_BYTES || rows == q, "{p} points: {rows} rows");
         }
     }
 }
