@@ -205,7 +205,8 @@ pub struct DualSoftmaxParams {
     /// normal f32), which only matters for entries that are negligible anyway.
     pub temperature: f32,
     /// Query rows per tile at most (tile = rows × P f32). Fewer are used when the tile would
-    /// exceed 256 KiB, so that it stays in L2 (e.g. 8 rows against 8000 points).
+    /// exceed 256 KiB, so that it stays in L2 (e.g. 8 rows against 8000 points), down to 4 rows
+    /// (16 for the f32 product).
     pub row_block: usize,
     /// Worker threads; 0 = all available cores.
     pub threads: usize,
@@ -279,7 +280,6 @@ pub fn match_descriptors(query: &[f32], points: &PointDescriptors, params: &Dual
         return Err(MatchError::Shape(format!("{m} cells × {p} points exceeds the u32 index range")));
     }
     let shift = 1.0 / tau;
-    // Cap a tile at 2^22 floats (16 MiB) whatever the sub-map size.
     let block = tile_rows(params.row_block, p, min_tile_rows(points.product()));
     let threads = effective_threads(params.threads, m, block);
     let corr = Correlator::of(points);

@@ -308,9 +308,8 @@ fn normal_equations(
 
 /// LM on `idx` with the loss, the tilt residual and the prior (as `refine::refine_pose`).
 fn refine(data: &Data, pri: &Priors, idx: &[usize], init: &RtPose, opts: &RefineOptions) -> (RtPose, usize) {
-    let c0 = -(init.r.transpose() * init.t);
-    let (r, c, cost, iterations) = levenberg_marquardt(
-        (init.r, c0),
+    let out = levenberg_marquardt(
+        init,
         opts,
         |r, c| lm_cost(data, pri, idx, r, c, opts.loss),
         |r, c| {
@@ -318,11 +317,7 @@ fn refine(data: &Data, pri: &Priors, idx: &[usize], init: &RtPose, opts: &Refine
             (h, g)
         },
     );
-    if cost.is_finite() {
-        (RtPose { r, t: -(r * c) }, iterations)
-    } else {
-        (*init, 0)
-    }
+    (out.pose, out.iterations)
 }
 
 /// (JᵀJ/σ̂² + J_tiltᵀJ_tilt + J_priorᵀJ_prior)⁻¹ at `pose`, σ̂² = Σ|r|²/(2n − 6) per coordinate

@@ -235,22 +235,24 @@ fn apply_step(r: &Matrix3<f64>, c: &Vector3<f64>, step: &Vector6<f64>) -> (Matri
     (r * exp_so3(&(-w)), c + Vector3::new(step[3], step[4], step[5]))
 }
 
-/// Levenberg–Marquardt over the orientation and centre (R, C) in the parametrisation of the
-/// module docs: `cost` gives the robust cost at a state and `normal` its Gauss–Newton system
-/// (H, g). Returns the final state, its cost and the iterations taken; the state is unchanged
-/// when the initial cost is not finite. Shared by the single- and the multi-camera refinement.
+/// Levenberg–Marquardt from `init` over the orientation and centre (R, C) in the parametrisation
+/// of the module docs: `cost` gives the robust cost at a state and `normal` its Gauss–Newton
+/// system (H, g). `init` comes back unchanged when its cost is not finite. Shared by the single-
+/// and the multi-camera refinement.
 pub(crate) fn levenberg_marquardt(
-    (r0, c0): (Matrix3<f64>, Vector3<f64>),
+    init: &RtPose,
     opts: &RefineOptions,
     cost: impl Fn(&Matrix3<f64>, &Vector3<f64>) -> f64,
     normal: impl Fn(&Matrix3<f64>, &Vector3<f64>) -> (Matrix6<f64>, Vector6<f64>),
-) -> (Matrix3<f64>, Vector3<f64>, f64, usize) {
-    let (mut r, mut c) = (r0, c0);
+) -> RefineResult {
+    let mut r = init.r;
+    let mut c = -(r.transpose() * init.t);
     let mut cur = cost(&r, &c);
+    let initial_cost = cur;
     let mut lambda = 1e-3;
     let mut iterations = 0;
     if !cur.is_finite() {
-        return (r, c, cur, iterations);
+        return RefineResult { pose: *init, iterations, initial_cost, final_cost: cur };
     }
     let (mut h, mut g) = normal(&r, &c);
     while iterations < opts.max_iterations {
@@ -294,7 +296,7 @@ pub(crate) fn levenberg_marquardt(
             }
         }
     }
-    (r, c, cur, iterations)
+    RefineResult { pose: RtPose { r, t: -(r * c) }, iterations, initial_cost, final_cost: cur }
 }
 
 /// Refines `init` on the correspondences `idx` by LM with the robust loss (and gravity prior).
@@ -305,20 +307,15 @@ pub fn refine_pose(
     gravity: Option<&GravityPrior>,
     opts: &RefineOptions,
 ) -> RefineResult {
-    let r0 = init.r;
-    let c0 = -(r0.transpose() * init.t);
-    let initial_cost = cost(data, idx, &r0, &c0, gravity, opts.loss);
-    let (r, c, final_cost, iterations) = levenberg_marquardt(
-        (r0, c0),
+    levenberg_marquardt(
+        init,
         opts,
         |r, c| cost(data, idx, r, c, gravity, opts.loss),
         |r, c| {
             let (h, g, _, _) = normal_equations(data, idx, r, c, gravity, Some(opts.loss));
             (h, g)
         },
-    );
-    let pose = if initial_cost.is_finite() { RtPose { r, t: -(r * c) } } else { *init };
-    RefineResult { pose, iterations, initial_cost, final_cost }
+    )
 }
 
 /// The inverse of an information matrix, symmetrised; `None` unless finite with a positive
