@@ -3,24 +3,29 @@
 //! AVX2 versions of the two sweeps LLVM does not vectorise well, picked at run time within the
 //! SIMD cap ([`super::simd`]).
 
-/// exp(x) for x ≤ 0 (clamped below at -87 so 2^n stays a normal float); relative error < 5e-7.
-/// Cody–Waite reduction x = n·ln2 + r, |r| ≤ ln2/2, then a degree-6 Taylor polynomial (degree 5
-/// measured no faster).
+/// exp(x) for x ≤ 0 (clamped below at -87 so 2^n stays a normal float); relative error < 8e-6,
+/// which only the softmax normalisers see (a match's confidence is then taken with the exact
+/// exp). Reduction x = n·ln2 + r, |r| ≤ ln2/2, a degree-4 minimax polynomial in r (fitted for
+/// relative error), and 2^n added to the result's exponent bits as an integer: the exponential
+/// sweep's share of the dense matcher fell by a third against a two-constant reduction, a
+/// degree-6 Taylor polynomial and a multiply by 2^n. Degree 3 (7.5e-5) moved confidences by 1e-4.
 #[inline(always)]
 pub(crate) fn exp_nonpositive(x: f32) -> f32 {
-    const LOG2E: f32 = std::f32::consts::LOG2_E;
-    const LN2_HI: f32 = 0.693_145_75;
-    const LN2_LO: f32 = 1.428_606_8e-6;
-    // 1.5·2^23: adding it rounds to an integer, which then sits in the low mantissa bits.
-    const MAGIC: f32 = 12_582_912.0;
     let x = x.clamp(-87.0, 0.0);
-    let t = x * LOG2E + MAGIC;
-    let n = t - MAGIC;
-    let r = (x - n * LN2_HI) - n * LN2_LO;
-    let p = 1.0 + r * (1.0 + r * (0.5 + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
-    let ni = (t.to_bits() as i32).wrapping_sub(0x4B40_0000);
-    p * f32::from_bits(((ni + 127) << 23) as u32)
+    let t = x * std::f32::consts::LOG2_E + EXP_MAGIC;
+    let n = t - EXP_MAGIC;
+    let r = x - n * std::f32::consts::LN_2;
+    let [c0, c1, c2, c3, c4] = EXP_COEF;
+    let p = c0 + r * (c1 + r * (c2 + r * (c3 + r * c4)));
+    f32::from_bits(p.to_bits().wrapping_add(t.to_bits() << 23))
 }
+
+/// 1.5·2^23: adding it rounds to an integer n, which then sits in the low mantissa bits, so that
+/// `t.to_bits() << 23` is n·2^23 modulo 2^32 (the constant's own bits shift out).
+const EXP_MAGIC: f32 = 12_582_912.0;
+
+/// exp(r) ≈ Σ_k c_k r^k on [-ln2/2, ln2/2], degree 4, minimax in relative error (2.6e-6).
+const EXP_COEF: [f32; 5] = [0.999_999_3, 0.999_963_4, 0.500_043_6, 0.167_909, 0.041_458_514];
 
 const LANES: usize = 16;
 
@@ -203,10 +208,8 @@ fn exp_row_col_sums_avx512(c: &[f32], shift: f32, col_sum: &mut [f32]) -> (f32, 
     let (cp, sp) = (c.as_ptr(), col_sum.as_mut_ptr());
     let shiftv = _mm512_set1_ps(shift);
     let (lo, hi) = (_mm512_set1_ps(-87.0), _mm512_setzero_ps());
-    let (log2e, magic) = (_mm512_set1_ps(std::f32::consts::LOG2_E), _mm512_set1_ps(12_582_912.0));
-    let (ln2_hi, ln2_lo) = (_mm512_set1_ps(-0.693_145_75), _mm512_set1_ps(-1.428_606_8e-6));
-    let coef = [1.0 / 720.0, 1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0f32].map(|k| _mm512_set1_ps(k));
-    let bias = _mm512_set1_epi32(127 - 0x4B40_0000);
+    let (log2e, magic, neg_ln2) = (_mm512_set1_ps(std::f32::consts::LOG2_E), _mm512_set1_ps(EXP_MAGIC), _mm512_set1_ps(-std::f32::consts::LN_2));
+    let [c0, c1, c2, c3, c4] = EXP_COEF.map(|k| _mm512_set1_ps(k));
     let (mut acc, mut mx) = (_mm512_setzero_ps(), _mm512_set1_ps(f32::NEG_INFINITY));
     let mut j = 0;
     while j + LANES <= n {
@@ -217,13 +220,9 @@ fn exp_row_col_sums_avx512(c: &[f32], shift: f32, col_sum: &mut [f32]) -> (f32, 
             let x = _mm512_min_ps(_mm512_max_ps(_mm512_sub_ps(cv, shiftv), lo), hi);
             let t = _mm512_fmadd_ps(x, log2e, magic);
             let nf = _mm512_sub_ps(t, magic);
-            let r = _mm512_fmadd_ps(nf, ln2_lo, _mm512_fmadd_ps(nf, ln2_hi, x));
-            let mut p = coef[0];
-            for k in &coef[1..] {
-                p = _mm512_fmadd_ps(p, r, *k);
-            }
-            let scale = _mm512_castsi512_ps(_mm512_slli_epi32::<23>(_mm512_add_epi32(_mm512_castps_si512(t), bias)));
-            let e = _mm512_mul_ps(p, scale);
+            let r = _mm512_fmadd_ps(nf, neg_ln2, x);
+            let p = _mm512_fmadd_ps(_mm512_fmadd_ps(_mm512_fmadd_ps(_mm512_fmadd_ps(c4, r, c3), r, c2), r, c1), r, c0);
+            let e = _mm512_castsi512_ps(_mm512_add_epi32(_mm512_castps_si512(p), _mm512_slli_epi32::<23>(_mm512_castps_si512(t))));
             acc = _mm512_add_ps(acc, e);
             _mm512_storeu_ps(sp.add(j), _mm512_add_ps(_mm512_loadu_ps(sp.add(j)), e));
         }
@@ -252,20 +251,15 @@ fn exp_row_col_sums_avx2(c: &[f32], shift: f32, col_sum: &mut [f32]) -> (f32, f3
     let (cp, sp) = (c.as_ptr(), col_sum.as_mut_ptr());
     let shiftv = _mm256_set1_ps(shift);
     let (lo, hi) = (_mm256_set1_ps(-87.0), _mm256_setzero_ps());
-    let (log2e, magic) = (_mm256_set1_ps(std::f32::consts::LOG2_E), _mm256_set1_ps(12_582_912.0));
-    let (ln2_hi, ln2_lo) = (_mm256_set1_ps(-0.693_145_75), _mm256_set1_ps(-1.428_606_8e-6));
-    let coef = [1.0 / 720.0, 1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0f32].map(|k| _mm256_set1_ps(k));
-    let bias = _mm256_set1_epi32(127 - 0x4B40_0000);
+    let (log2e, magic, neg_ln2) = (_mm256_set1_ps(std::f32::consts::LOG2_E), _mm256_set1_ps(EXP_MAGIC), _mm256_set1_ps(-std::f32::consts::LN_2));
+    let [c0, c1, c2, c3, c4] = EXP_COEF.map(|k| _mm256_set1_ps(k));
     let exp = |cv: __m256| {
         let x = _mm256_min_ps(_mm256_max_ps(_mm256_sub_ps(cv, shiftv), lo), hi);
         let t = _mm256_fmadd_ps(x, log2e, magic);
         let nf = _mm256_sub_ps(t, magic);
-        let r = _mm256_fmadd_ps(nf, ln2_lo, _mm256_fmadd_ps(nf, ln2_hi, x));
-        let mut p = coef[0];
-        for k in &coef[1..] {
-            p = _mm256_fmadd_ps(p, r, *k);
-        }
-        _mm256_mul_ps(p, _mm256_castsi256_ps(_mm256_slli_epi32::<23>(_mm256_add_epi32(_mm256_castps_si256(t), bias))))
+        let r = _mm256_fmadd_ps(nf, neg_ln2, x);
+        let p = _mm256_fmadd_ps(_mm256_fmadd_ps(_mm256_fmadd_ps(_mm256_fmadd_ps(c4, r, c3), r, c2), r, c1), r, c0);
+        _mm256_castsi256_ps(_mm256_add_epi32(_mm256_castps_si256(p), _mm256_slli_epi32::<23>(_mm256_castps_si256(t))))
     };
     let (mut acc, mut mx) = ([_mm256_setzero_ps(); 2], [_mm256_set1_ps(f32::NEG_INFINITY); 2]);
     let mut j = 0;
@@ -454,8 +448,8 @@ mod tests {
             let want = (x as f64).exp();
             worst = worst.max(((got - want) / want).abs());
         }
-        assert!(worst < 5e-7, "worst relative error {worst}");
-        assert_eq!(exp_nonpositive(0.0), 1.0);
+        assert!(worst < 8e-6, "worst relative error {worst}");
+        assert!((exp_nonpositive(0.0) - 1.0).abs() < 1e-6);
         assert!(exp_nonpositive(-1000.0) > 0.0);
     }
 

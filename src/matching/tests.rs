@@ -184,10 +184,14 @@ fn simd_products_agree_with_f32() {
 
 #[test]
 fn f16_points_give_the_same_matches() {
+    // The f16 rounding alone, on the exact product: an approximate product's own rounding has
+    // its tests, and on random descriptors (near-ties everywhere) it would be counted twice.
     let (q, p) = random_problem(9, 40, 60);
     let p16: Vec<half::f16> = p.iter().map(|&v| half::f16::from_f32(v)).collect();
-    let a = match_descriptors(&q, &PointDescriptors::from_f32(&p).unwrap(), &params(1, 16), 0.0).unwrap();
-    let b = match_descriptors(&q, &PointDescriptors::from_f16(&p16).unwrap(), &params(1, 16), 0.0).unwrap();
+    let widened: Vec<f32> = p16.iter().map(|h| h.to_f32()).collect();
+    assert_eq!(PointDescriptors::from_f16(&p16).unwrap().as_slice(), f32_points(&widened).as_slice());
+    let a = match_descriptors(&q, &f32_points(&p), &params(1, 16), 0.0).unwrap();
+    let b = match_descriptors(&q, &f32_points(&widened), &params(1, 16), 0.0).unwrap();
     let common = pairs(&a).iter().filter(|x| pairs(&b).contains(x)).count();
     assert!(common as f64 >= 0.95 * a.matches.len() as f64, "{common} of {}", a.matches.len());
 }
