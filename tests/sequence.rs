@@ -148,12 +148,12 @@ async fn a_stream_keeps_its_window() {
         assert!(res.fusion_state.is_none(), "a stream keeps its state inside");
         used.push(fused.frames_used);
         if fused.status == pb::Status::Localized as i32 {
-            let c = fused.world_from_cam.as_ref().unwrap();
-            let err = (Vector3::new(c.translation[0], c.translation[1], c.translation[2]) - frames[i].2.centre()).norm();
+            let off = |w: &pb::Rigid| (Vector3::new(w.translation[0], w.translation[1], w.translation[2]) - frames[i].2.centre()).norm();
+            let err = off(fused.world_from_cam.as_ref().unwrap());
             // Against the frame's own pose rather than a fixed radius: two of these frames are
             // 0.4 m off alone, and which inliers the window solve gets depends on the product
             // (int8 or f32) within those 0.4 m.
-            let own = res.world_from_cam.as_ref().map(|w| (Vector3::new(w.translation[0], w.translation[1], w.translation[2]) - frames[i].2.centre()).norm());
+            let own = res.world_from_cam.as_ref().map(off);
             let bound = own.map_or(0.5, |o| (o + 0.2).max(0.5));
             assert!(err < bound, "frame {i}: fused {err:.2} m from the truth, its own pose {own:?} m");
             assert_eq!(fused.map_from_odom_covariance.len(), 36);
