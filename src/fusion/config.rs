@@ -23,7 +23,8 @@ impl Default for DriftModel {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct FusionConfig {
-    /// Frames in the window, the current one included.
+    /// Frames in the window, the current one included; those that leave it live on in the
+    /// marginal, the window's prior.
     pub max_frames: usize,
     /// Frames older than this (odometry clock, seconds) leave the window.
     pub max_age_s: f64,
@@ -32,12 +33,13 @@ pub struct FusionConfig {
     pub max_path_m: f64,
     /// The most confident correspondences each frame contributes.
     pub max_matches_per_frame: usize,
-    /// Fewest inliers, over the whole window, of a LOCALIZED fused pose.
+    /// Fewest inliers, over the window and the frame last folded into the marginal, of a
+    /// LOCALIZED fused pose.
     pub min_inliers: usize,
     /// σ of the odometry's tilt against true gravity (degrees).
     pub tilt_sigma_deg: f64,
     pub drift: DriftModel,
-    /// A frame's own pose agrees with the fused one when the Mahalanobis distance of their
+    /// A frame's own pose agrees with the earlier frames' prediction when the Mahalanobis distance of their
     /// difference (both covariances, inflated as the reported accuracy is) is under this:
     /// χ²₆ at 99.9 %.
     pub agreement_chi2: f64,
@@ -45,9 +47,12 @@ pub struct FusionConfig {
     /// hundred correlated matches are optimistic.
     pub agreement_floor_m: f64,
     pub agreement_floor_deg: f64,
-    /// The previous anchor, its covariance grown by the drift, as the prior of an estimate
-    /// whose window holds no earlier correspondences (stateless calls, or a gap).
+    /// The marginal of the frames that left the window (or a client's `fusion_state`), its
+    /// covariance grown by the drift, as the window's prior.
     pub use_prior: bool,
+    /// Odometry drift is one error shared by all of an earlier frame's points, so that frame
+    /// weighs as one pose with that error, not as its points with independent noise.
+    pub shared_drift: bool,
     /// A `fusion_state` older than this is refused (seconds).
     pub state_max_age_s: f64,
 }
@@ -55,7 +60,7 @@ pub struct FusionConfig {
 impl Default for FusionConfig {
     fn default() -> Self {
         Self {
-            max_frames: 8,
+            max_frames: 2,
             max_age_s: 120.0,
             max_path_m: 60.0,
             max_matches_per_frame: 400,
@@ -66,6 +71,7 @@ impl Default for FusionConfig {
             agreement_floor_m: 0.1,
             agreement_floor_deg: 0.5,
             use_prior: true,
+            shared_drift: true,
             state_max_age_s: 600.0,
         }
     }

@@ -80,13 +80,14 @@ fn error(f: &super::Fused, k: usize) -> (f64, f64) {
 
 #[test]
 fn frames_too_weak_alone_localize_together() {
-    // 30 matches a frame at 50 % outliers: under the 50-inlier bar alone, over it in a window.
-    let frames: Vec<_> = (0..6).map(|k| (k, 30, 0.5)).collect();
+    // 40 matches a frame at 50 % outliers: under the 50-inlier bar alone, over it with the
+    // window's other frame and the marginal of those that left it.
+    let frames: Vec<_> = (0..6).map(|k| (k, 40, 0.5)).collect();
     let fused = fuse_walk(&frames, &FusionConfig::default());
     assert_ne!(fused[0].status, Status::Localized, "one weak frame must not localize");
     let last = fused.last().unwrap();
     assert_eq!(last.status, Status::Localized, "{:?}", last.reason);
-    assert!(last.frames_used >= 5, "{}", last.frames_used);
+    assert_eq!(last.frames_used, FusionConfig::default().max_frames);
     let (t, r) = error(last, 5);
     assert!(t < 0.1 && r < 0.5, "{t} m {r}°");
 }
@@ -120,7 +121,56 @@ fn a_disagreeing_frame_is_an_outlier_and_left_out() {
     assert_eq!(f.status, Status::Localized);
     let (t, _) = error(&f, 3);
     assert!(t < 0.1, "the outlier was averaged in: {t} m");
-    assert_eq!(f.frames_used, 3, "the outlier frame stays out of the window");
+    // The window of two holds frame 2 alone: frame 3 stays out.
+    assert_eq!(f.frames_used, 1, "the outlier frame stays out of the window");
+}
+
+/// Frame k's correspondences placed `bias_m` east of the truth (all points shifted alike, as
+/// VIO drift shifts a frame), noise σ = 1 px.
+fn biased(rng: &mut rand_pcg::Pcg64, k: usize, n: usize, bias_m: f64) -> FrameMatches {
+    let p = cam_from_map(k);
+    let shifted = CamFromWorld::new(p.rotation, p.translation - p.rotation * Vector3::new(bias_m, 0.0, 0.0));
+    FrameMatches { single: None, ..matches(rng, &shifted, n, 0.0, false) }
+}
+
+#[test]
+fn frames_that_leave_the_window_still_hold_the_anchor() {
+    // Three strong frames, then weak ones: a window of two weak frames alone is loose, the
+    // marginal of the strong frames that left keeps it.
+    let frames: Vec<_> = (0..3).map(|k| (k, 300, 0.1)).chain((3..7).map(|k| (k, 20, 0.0))).collect();
+    let with = fuse_walk(&frames, &FusionConfig::default());
+    let without = fuse_walk(&frames, &FusionConfig { use_prior: false, ..FusionConfig::default() });
+    let last = with.last().unwrap();
+    assert_eq!(last.status, Status::Localized, "{:?}", last.reason);
+    let (t, r) = error(last, 6);
+    assert!(t < 0.1 && r < 0.5, "{t} m {r}°");
+    assert_ne!(without.last().unwrap().status, Status::Localized, "40 inliers alone localized");
+    let cov = |f: &super::Fused| f.anchor.as_ref().map_or(f64::INFINITY, |a| a.covariance.fixed_view::<3, 3>(3, 3).trace());
+    assert!(cov(last) < cov(without.last().unwrap()), "the marginal added no information");
+}
+
+#[test]
+fn an_earlier_frames_drift_is_not_averaged_down_by_its_points() {
+    // Frame 0, 40 m back along the path, with 400 points all shifted 0.5 m by drift; frame 1
+    // (the current one) with 40 exact points. The drift is one error of the whole frame, so
+    // its many points must not outvote the current frame.
+    let mut rng = rand_pcg::Pcg64::seed_from_u64(11);
+    let decision = DecisionConfig::default();
+    let run = |shared_drift: bool, rng: &mut rand_pcg::Pcg64| {
+        let cfg = FusionConfig { shared_drift, use_prior: false, ..FusionConfig::default() };
+        let mut w = Window::new();
+        let m0 = biased(rng, 0, 400, 0.5);
+        let m1 = biased(rng, 13, 40, 0.0);
+        let (o0, o1) = (odometry(0), odometry(13));
+        w.fuse(&FrameInput { time_s: 0.0, odometry: &o0, matches: Some(&m0), reproj_threshold_px: 8.0, gps: None }, &cfg, &decision).unwrap();
+        let f = w.fuse(&FrameInput { time_s: 8.0, odometry: &o1, matches: Some(&m1), reproj_threshold_px: 8.0, gps: None }, &cfg, &decision).unwrap();
+        assert_eq!(f.frames_used, 2);
+        error(&f, 13).0
+    };
+    let (shared, independent) = (run(true, &mut rng), run(false, &mut rng));
+    eprintln!("shared {shared} m, independent {independent} m");
+    assert!(shared < 0.2, "the current frame was outvoted: {shared} m");
+    assert!(independent > 2.0 * shared, "the weighting made no difference: {independent} against {shared} m");
 }
 
 #[test]

@@ -1,10 +1,12 @@
 //! The sliding window of one sequence, and the fused estimate of each new frame.
 //!
-//! [`Window::fuse`] reads as the method: check the odometry against the last frame, drop the
-//! frames that are too old or too far back along the path, add this frame's correspondences
-//! (in the odometry frame through its `cam_from_odom`), estimate `map_from_odom` over all of
-//! them with the generalized gravity-aware solver in LO-RANSAC (the previous anchor, grown by
-//! the drift, as its prior), test this frame's own pose against the fused one, and decide.
+//! [`Window::fuse`] reads as the method: check the odometry against the last frame, fold the
+//! frames that leave the window (too many, too old or too far back along the path) into the
+//! marginal, add this frame's correspondences (in the odometry frame through its
+//! `cam_from_odom`), estimate `map_from_odom` over the window with the generalized
+//! gravity-aware solver in LO-RANSAC (the marginal, grown by the drift, as its prior), test this
+//! frame's own pose against the earlier frames' prediction, and decide. It is a sliding-window
+//! filter: no frame is counted twice.
 
 use std::collections::VecDeque;
 use std::time::Instant;
@@ -30,6 +32,8 @@ struct WindowFrame {
     focal: (f64, f64),
     xn: Vec<Vector2<f64>>,
     xw: Vec<Vector3<f64>>,
+    /// Its inliers in the latest estimate (all its correspondences before the first).
+    num_inliers: usize,
 }
 
 /// This frame, as fusion sees it.
@@ -57,7 +61,8 @@ pub struct Fused {
     /// Frames with correspondences in the estimate, and the inliers over all of them.
     pub frames_used: usize,
     pub num_inliers: usize,
-    /// Whether this frame's own (single-frame) pose agreed with the fused one; None when it
+    /// Whether this frame's own (single-frame) pose agreed with the earlier frames' prediction
+    /// (or started the sequence over, after two that did not); None when it
     /// did not localize alone. A disagreeing frame is left out of the estimate.
     pub agreed: Option<bool>,
     pub solve_ms: f64,
@@ -82,6 +87,12 @@ pub struct Window {
     session: Option<String>,
     frames: VecDeque<WindowFrame>,
     anchor: Option<Anchor>,
+    /// The anchor from the frames that have left the window (each folded in as it leaves,
+    /// with the marginal before it as prior): the window's prior, which counts none of the
+    /// window's own frames.
+    marginal: Option<Anchor>,
+    /// Frames in a row whose own pose disagreed with the prediction.
+    disagreements: usize,
     /// The last accepted odometry pose, its time and path length.
     last: Option<(CamFromWorld, f64, f64)>,
     summaries: VecDeque<FrameSummary>,
@@ -100,7 +111,15 @@ impl Window {
         let covariance = Matrix6::from_fn(|i, j| s.covariance[upper_index(i.min(j), i.max(j))]);
         let num_inliers = s.frames.iter().map(|f| f.num_inliers as usize).max().unwrap_or(0);
         let anchor = Anchor { map_from_odom, covariance, time_s: s.odom_time_s, path_m: 0.0, num_inliers };
-        Some(Self { session: s.session.clone(), frames: VecDeque::new(), anchor: Some(anchor), last: Some((cam_from_odom, s.odom_time_s, 0.0)), summaries: s.frames.iter().cloned().collect() })
+        Some(Self {
+            session: s.session.clone(),
+            frames: VecDeque::new(),
+            anchor: Some(anchor.clone()),
+            marginal: Some(anchor),
+            disagreements: 0,
+            last: Some((cam_from_odom, s.odom_time_s, 0.0)),
+            summaries: s.frames.iter().cloned().collect(),
+        })
     }
 
     /// The state to hand back to an HTTP client after this frame (None before any anchor).
@@ -138,6 +157,8 @@ impl Window {
     fn reset(&mut self) {
         self.frames.clear();
         self.anchor = None;
+        self.marginal = None;
+        self.disagreements = 0;
         self.last = None;
         self.summaries.clear();
     }
@@ -168,51 +189,85 @@ impl Window {
             return Ok(Fused::refused(Reason::TrackingLimited));
         }
 
-        // 2. The window: bounded in frames, age and path.
+        // 2. The window: bounded in frames, age and path. A frame that leaves is folded into
+        // the marginal.
         while self.frames.len() >= cfg.max_frames.max(1)
             || self.frames.front().is_some_and(|w| f.time_s - w.time_s > cfg.max_age_s || path_m - w.path_m > cfg.max_path_m)
         {
-            self.frames.pop_front();
+            let Some(old) = self.frames.pop_front() else { break };
+            if cfg.use_prior && !old.xn.is_empty() {
+                let prior = self.marginal.as_ref().map(|m| (m.clone(), m.grown(old.time_s, old.path_m, &cfg.drift)));
+                if let Some((a, _)) = estimate(&[&old], prior.as_ref(), f.reproj_threshold_px, cfg, old.time_s, old.path_m) {
+                    self.marginal = Some(a);
+                }
+            }
         }
         let current = f.matches.map(|m| window_frame(m, odo, f.time_s, path_m, cfg.max_matches_per_frame));
 
-        // 3. The joint estimate, with the previous anchor as prior.
-        // The previous anchor already holds the window's frames: as a prior beside them it would
-        // count them twice, so it stands in only for a window with no earlier correspondences
-        // (a stateless call, or after they all left).
-        let alone = self.frames.iter().all(|w| w.xn.is_empty());
-        let prior = if cfg.use_prior && alone { self.anchor.as_ref().map(|a| (a.clone(), a.grown(f.time_s, path_m, &cfg.drift))) } else { None };
+        // 3. The joint estimate, with the marginal, grown by the drift since, as prior (the
+        // latest anchor would count the window's frames twice).
+        let prior = if cfg.use_prior { self.marginal.as_ref().map(|a| (a.clone(), a.grown(f.time_s, path_m, &cfg.drift))) } else { None };
         let mut frames: Vec<&WindowFrame> = self.frames.iter().collect();
         frames.extend(current.as_ref());
         let mut est = estimate(&frames, prior.as_ref(), f.reproj_threshold_px, cfg, f.time_s, path_m);
 
-        // 4. This frame's own pose against the fused one: a disagreeing frame is an outlier and
-        // is left out, never averaged in. (Tested against the earlier frames' prediction alone
-        // instead, a wrong early anchor outvoted correct frames: calibration half, night, one
-        // LOCALIZED pose 21 m off.)
+        // 4. This frame's own pose against the prediction of the frames before it (the window's
+        // earlier frames and the marginal): a disagreeing frame is an outlier and is left out,
+        // never averaged in. (Against the fused pose, a frame whose many matches fit one wrong
+        // pose pulls the fused pose to itself and agrees.) Two disagreeing frames in a row mean
+        // that the anchor, not the frames, is wrong: the sequence starts over from this one.
         let single = f.matches.and_then(|m| m.single);
+        let earlier = &frames[..frames.len() - usize::from(current.is_some())];
+        let prediction = match single {
+            None => None,
+            Some(_) if earlier.iter().any(|w| !w.xn.is_empty()) => estimate(earlier, prior.as_ref(), f.reproj_threshold_px, cfg, f.time_s, path_m),
+            Some(_) => prior.as_ref().map(|(a, grown)| (Anchor { covariance: *grown, time_s: f.time_s, path_m, num_inliers: 0, ..a.clone() }, Vec::new())),
+        };
         let mut agreed = None;
-        if let (Some((pose, cov)), Some(a)) = (single, est.as_ref()) {
+        let mut restart = false;
+        if let (Some((pose, cov)), Some((a, _))) = (single, prediction.as_ref().or(est.as_ref())) {
             let (fused_pose, fused_cov) = a.camera_pose(&odo.cam_from_odom);
             let infl = decision.accuracy_inflation * decision.accuracy_inflation;
             let total = (cov.unwrap_or_else(Matrix6::zeros) + fused_cov) * infl;
             let ok = mahalanobis2(&pose_difference(&pose, &fused_pose), &total, cfg.agreement_floor_m, cfg.agreement_floor_deg.to_radians())
                 .is_some_and(|d2| d2 <= cfg.agreement_chi2);
-            agreed = Some(ok);
-            if !ok {
-                frames.pop();
-                est = estimate(&frames, prior.as_ref(), f.reproj_threshold_px, cfg, f.time_s, path_m);
+            self.disagreements = if ok { 0 } else { self.disagreements + 1 };
+            restart = self.disagreements >= 2;
+            agreed = Some(ok || restart);
+            if !ok && !restart {
+                est = prediction;
             }
         }
+        drop(frames);
+        let prior = if restart {
+            self.frames.clear();
+            self.marginal = None;
+            self.disagreements = 0;
+            est = current.as_ref().and_then(|c| estimate(&[c], None, f.reproj_threshold_px, cfg, f.time_s, path_m));
+            None
+        } else {
+            prior
+        };
         let used_current = agreed != Some(false);
         if let (Some(c), true) = (current, used_current) {
             self.frames.push_back(c);
         }
         let frames_used = self.frames.iter().filter(|w| !w.xn.is_empty()).count();
+        if let Some((_, per_frame)) = est.as_ref().filter(|(_, p)| p.len() == self.frames.len()) {
+            for (w, &n) in self.frames.iter_mut().zip(per_frame) {
+                w.num_inliers = n;
+            }
+        }
 
+        // The support of the decision: the inliers of the window and those of the marginal
+        // behind its prior.
+        let prior_support = match (&est, &prior) {
+            (Some(_), Some((m, _))) => m.num_inliers,
+            _ => 0,
+        };
         // 5. Dead reckoning when nothing matched: the grown prior carries the anchor.
         let anchor = match est {
-            Some(a) => Some(a),
+            Some((a, _)) => Some(a),
             None => prior.map(|(a, grown)| Anchor { covariance: grown, time_s: f.time_s, path_m, ..a }),
         };
         let Some(anchor) = anchor else {
@@ -226,7 +281,8 @@ impl Window {
         let (cam_from_map, cov) = anchor.camera_pose(&odo.cam_from_odom);
         let accuracy = decision::accuracy_from_covariance(&cov, decision.accuracy_inflation);
         let limits = DecisionConfig { min_inliers: cfg.min_inliers, min_inlier_ratio: 0.0, ..*decision };
-        let reason = decision::judge(&limits, anchor.num_inliers, anchor.num_inliers, accuracy.as_ref(), &cam_from_map.centre(), f.gps);
+        let support = anchor.num_inliers + prior_support;
+        let reason = decision::judge(&limits, support, support, accuracy.as_ref(), &cam_from_map.centre(), f.gps);
         Ok(Fused {
             status: if reason.is_none() { Status::Localized } else { Status::NotLocalized },
             reason,
@@ -261,19 +317,26 @@ fn window_frame(m: &FrameMatches, odo: &Odometry, time_s: f64, path_m: f64, max_
         focal: m.camera.focal(),
         xn: order.iter().map(|&i| m.camera.pixel_to_normalized(&c.points2d[i])).collect(),
         xw: order.iter().map(|&i| c.points3d[i]).collect(),
+        num_inliers: order.len(),
     }
 }
 
-/// `map_from_odom` over the frames; None when they cannot determine it.
-fn estimate(frames: &[&WindowFrame], prior: Option<&(Anchor, Matrix6<f64>)>, threshold_px: f64, cfg: &FusionConfig, time_s: f64, path_m: f64) -> Option<Anchor> {
+/// `map_from_odom` over the frames, with each frame's inliers; None when they cannot determine it.
+fn estimate(frames: &[&WindowFrame], prior: Option<&(Anchor, Matrix6<f64>)>, threshold_px: f64, cfg: &FusionConfig, time_s: f64, path_m: f64) -> Option<(Anchor, Vec<usize>)> {
     // Each frame's errors are scaled by σ₀/σᵢ through its focal length, so that a frame whose
     // odometry has drifted against the current one's counts less, and its threshold widens.
+    // The drift is one error shared by all of a frame's points, so it does not average down
+    // over them: the frame's n inliers tell the anchor no more than σ₀²/n + σ_d² allows, which
+    // weighting its squared errors by (σ₀² + σ_d²)/(σ₀² + n·σ_d²) gives.
     let sigma0 = 0.5 * threshold_px;
     let rig: Vec<RigFrame> = frames
         .iter()
         .map(|w| {
-            let s = sigma0 / drift_sigma_px(w, sigma0, prior.map(|p| &p.0), cfg, time_s, path_m);
-            RigFrame { cam_from_rig: w.cam_from_odom.to_rt(), fx: w.focal.0 * s, fy: w.focal.1 * s }
+            let sd = drift_px(w, prior.map(|p| &p.0), cfg, time_s, path_m);
+            let (s0, d2) = (sigma0 * sigma0, sd * sd);
+            let s = sigma0 / (s0 + d2).sqrt();
+            let n = if cfg.shared_drift { w.num_inliers.max(1) as f64 } else { 1.0 };
+            RigFrame { weight: (s0 + d2) / (s0 + n * d2), ..RigFrame::new(w.cam_from_odom.to_rt(), w.focal.0 * s, w.focal.1 * s) }
         })
         .collect();
     let obs: Vec<RigObservation> =
@@ -286,7 +349,8 @@ fn estimate(frames: &[&WindowFrame], prior: Option<&(Anchor, Matrix6<f64>)>, thr
     match estimate_generalized_pose(&rig, &obs, &opts) {
         Ok(r) => {
             let covariance = r.covariance?;
-            Some(Anchor { map_from_odom: inverse(&r.rig_from_world), covariance, time_s, path_m, num_inliers: r.stats.num_inliers })
+            let anchor = Anchor { map_from_odom: inverse(&r.rig_from_world), covariance, time_s, path_m, num_inliers: r.stats.num_inliers };
+            Some((anchor, r.inliers_per_frame))
         }
         Err(PoseError::NoPoseFound(_)) | Err(PoseError::DegeneratePoints(_)) | Err(PoseError::TooFewPoints { .. }) => None,
         Err(e) => {
@@ -299,16 +363,15 @@ fn estimate(frames: &[&WindowFrame], prior: Option<&(Anchor, Matrix6<f64>)>, thr
 /// Depth assumed for a frame's points before any anchor places them: a street's width.
 const DEFAULT_DEPTH_M: f64 = 10.0;
 
-/// The pixel error frame `w` carries against the current frame: its own noise σ₀ plus what VIO
-/// drift between the two does at the frame's median depth: translation drift over the path
-/// between them, and the yaw drift over the time between them, which turns the camera and
-/// bends the path.
-fn drift_sigma_px(w: &WindowFrame, sigma0: f64, anchor: Option<&Anchor>, cfg: &FusionConfig, time_s: f64, path_m: f64) -> f64 {
+/// The pixel error VIO drift between frame `w` and the current frame brings, at the frame's
+/// median depth: translation drift over the path between them, and the yaw drift over the
+/// time between them, which turns the camera and bends the path.
+fn drift_px(w: &WindowFrame, anchor: Option<&Anchor>, cfg: &FusionConfig, time_s: f64, path_m: f64) -> f64 {
     let f = 0.5 * (w.focal.0 + w.focal.1);
     let depth = anchor.and_then(|a| median_depth(w, a)).unwrap_or(DEFAULT_DEPTH_M).max(1.0);
     let yaw = (cfg.drift.yaw_deg_per_min * (time_s - w.time_s).abs() / 60.0).to_radians();
     let shift = (cfg.drift.translation_per_m + yaw) * (path_m - w.path_m).abs();
-    (sigma0 * sigma0 + (f * shift / depth).powi(2) + (f * yaw).powi(2)).sqrt()
+    ((f * shift / depth).powi(2) + (f * yaw).powi(2)).sqrt()
 }
 
 /// Median depth of the frame's map points in its camera, placed through `a`.

@@ -26,6 +26,17 @@ pub struct RigFrame {
     pub cam_from_rig: RtPose,
     pub fx: f64,
     pub fy: f64,
+    /// Weight of this frame's squared errors in the least squares (1: independent pixel noise
+    /// only). Below 1 where an error the frame's points share, such as odometry drift, caps
+    /// what its many points can tell; inlier tests ignore it.
+    pub weight: f64,
+}
+
+impl RigFrame {
+    /// A frame whose points carry independent pixel noise only.
+    pub fn new(cam_from_rig: RtPose, fx: f64, fy: f64) -> Self {
+        Self { cam_from_rig, fx, fy, weight: 1.0 }
+    }
 }
 
 /// A 2D–3D correspondence seen by one frame.
@@ -107,6 +118,7 @@ struct Frame {
     tc: Vector3<f64>,
     fx: f64,
     fy: f64,
+    weight: f64,
     /// The frame's observations in the sorted arrays.
     range: std::ops::Range<usize>,
 }
@@ -141,7 +153,7 @@ impl Data {
         ex * ex + ey * ey
     }
 
-    /// Σ min(e², τ²), or `None` as soon as the partial sum exceeds `bound`.
+    /// Σ weight·min(e², τ²), or `None` as soon as the partial sum exceeds `bound`.
     fn score(&self, m: &RtPose, bound: f64) -> Option<f64> {
         let mut total = 0.0;
         for (f, fr) in self.frames.iter().enumerate() {
@@ -149,9 +161,11 @@ impl Data {
             let mut start = fr.range.start;
             while start < fr.range.end {
                 let end = (start + SCORE_BLOCK).min(fr.range.end);
+                let mut block = 0.0;
                 for i in start..end {
-                    total += self.err2(i, fr, &r, &t).min(self.thr2);
+                    block += self.err2(i, fr, &r, &t).min(self.thr2);
                 }
+                total += fr.weight * block;
                 if total > bound {
                     return None;
                 }
@@ -245,8 +259,9 @@ fn lm_cost(data: &Data, pri: &Priors, idx: &[usize], r: &Matrix3<f64>, c: &Vecto
     let mut total = 0.0;
     for &i in idx {
         let f = data.frame_of[i];
-        let e2 = data.err2(i, &data.frames[f], &cams[f].0, &cams[f].1);
-        total += loss.cost(if e2.is_finite() { e2 } else { BEHIND_S });
+        let fr = &data.frames[f];
+        let e2 = data.err2(i, fr, &cams[f].0, &cams[f].1);
+        total += fr.weight * loss.cost(if e2.is_finite() { e2 } else { BEHIND_S });
     }
     total + pri.terms(r, c).0
 }
@@ -279,7 +294,7 @@ fn normal_equations(
         let rx = fr.fx * (u - data.xn[i].x);
         let ry = fr.fy * (v - data.xn[i].y);
         let s = rx * rx + ry * ry;
-        let w = loss.map_or(1.0, |l| l.weight(s));
+        let w = fr.weight * loss.map_or(1.0, |l| l.weight(s));
         sum_s += s;
         used += 1;
         if w == 0.0 {
@@ -442,6 +457,8 @@ fn validate(frames: &[RigFrame], obs: &[RigObservation], opts: &GeneralizedPoseO
             "cam_from_rig translation is not finite"
         } else if !(f.fx.is_finite() && f.fx > 0.0 && f.fy.is_finite() && f.fy > 0.0) {
             "focal lengths must be finite and positive"
+        } else if !(f.weight.is_finite() && f.weight > 0.0) {
+            "weight must be finite and positive"
         } else {
             continue;
         };
@@ -520,6 +537,7 @@ pub fn estimate_generalized_pose(
             tc: fr.cam_from_rig.t,
             fx: fr.fx,
             fy: fr.fy,
+            weight: fr.weight,
             range: start..end,
         });
         start = end;
@@ -659,7 +677,7 @@ mod tests {
                 let o = Vector3::new(0.6 * f as f64, 0.4 * (f as f64).sin(), 0.05 * f as f64);
                 let cam = cam_from_rig(o, rng.random_range(-PI..PI), rng.random_range(-0.2..0.2));
                 let focal = 500.0 + 100.0 * f as f64;
-                RigFrame { cam_from_rig: cam, fx: focal, fy: focal * 1.01 }
+                RigFrame::new(cam, focal, focal * 1.01)
             })
             .collect();
         let mut obs = Vec::new();
@@ -795,10 +813,37 @@ mod tests {
     /// One frame, three far points in a narrow cone: the distance along the view axis is weakly
     /// determined (2 m moves the points ~1 px), so a tight prior 2 m behind the truth wins.
     #[test]
+    fn a_frame_weight_scales_its_pull() {
+        // Frame 1's observations all come from a pose 1 m off; at weight 1 they pull the rig
+        // towards it, at a small weight frame 0 decides.
+        let mut rng = TestRng::seed_from_u64(21);
+        let s = scene(&mut rng, &[100, 100], 0.0, 0.5, Vector2::zeros());
+        let shift = Vector3::new(1.0, 0.0, 0.0);
+        let obs: Vec<RigObservation> = s
+            .obs
+            .iter()
+            .map(|o| if o.frame == 1 { RigObservation { xw: o.xw + shift, ..*o } } else { *o })
+            .collect();
+        // Every observation an inlier, least squares without a robust loss.
+        let mut opts = opts(5);
+        opts.max_reproj_error_px = 1e4;
+        opts.refine.loss = RobustLoss::Cauchy(1e4);
+        let err = |w: f64| {
+            let mut frames = s.frames.clone();
+            frames[1].weight = w;
+            let r = estimate_generalized_pose(&frames, &obs, &opts).unwrap();
+            (centre(&r.rig_from_world.to_rt()) - centre(&s.truth)).norm()
+        };
+        let (heavy, light) = (err(1.0), err(1e-3));
+        assert!(light < 0.05, "{light} m");
+        assert!(heavy > 0.3, "{heavy} m");
+    }
+
+    #[test]
     fn prior_pulls_a_weak_case_toward_it() {
         let r = exp_so3(&Vector3::new(0.0, 0.0, 0.7));
         let truth = RtPose { r, t: -(r * Vector3::new(10.0, -20.0, 1.5)) };
-        let frame = RigFrame { cam_from_rig: cam_from_rig(Vector3::zeros(), 0.3, 0.0), fx: 500.0, fy: 500.0 };
+        let frame = RigFrame::new(cam_from_rig(Vector3::zeros(), 0.3, 0.0), 500.0, 500.0);
         let pts = [(0.04, -0.03, 45.0), (-0.05, 0.02, 55.0), (0.01, 0.05, 50.0)];
         let obs: Vec<RigObservation> = pts
             .iter()
@@ -878,7 +923,7 @@ mod tests {
                 data.xw.push(ob.xw);
             }
             let range = start..data.xw.len();
-            data.frames.push(Frame { rc: fr.cam_from_rig.r, tc: fr.cam_from_rig.t, fx: fr.fx, fy: fr.fy, range });
+            data.frames.push(Frame { rc: fr.cam_from_rig.r, tc: fr.cam_from_rig.t, fx: fr.fx, fy: fr.fy, weight: fr.weight, range });
         }
         let idx: Vec<usize> = (0..data.xw.len()).collect();
         let r = s.truth.r;

@@ -119,7 +119,7 @@ type RigEstimate = (Matrix3<f64>, Vector3<f64>);
 /// The generalized upright solver on all frames at once.
 pub fn solve_generalized(p: &MultiProblem, s: &MultiSettings) -> Option<RigEstimate> {
     let [fx, fy, cx, cy] = p.params;
-    let frames: Vec<RigFrame> = p.cam_from_rig.iter().map(|&cam_from_rig| RigFrame { cam_from_rig, fx, fy }).collect();
+    let frames: Vec<RigFrame> = p.cam_from_rig.iter().map(|&cam_from_rig| RigFrame::new(cam_from_rig, fx, fy)).collect();
     let obs: Vec<RigObservation> = p
         .points2d
         .iter()
