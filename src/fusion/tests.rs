@@ -168,7 +168,6 @@ fn an_earlier_frames_drift_is_not_averaged_down_by_its_points() {
         error(&f, 13).0
     };
     let (shared, independent) = (run(true, &mut rng), run(false, &mut rng));
-    eprintln!("shared {shared} m, independent {independent} m");
     assert!(shared < 0.2, "the current frame was outvoted: {shared} m");
     assert!(independent > 2.0 * shared, "the weighting made no difference: {independent} against {shared} m");
 }

@@ -221,7 +221,7 @@ impl Window {
         let prediction = match single {
             None => None,
             Some(_) if earlier.iter().any(|w| !w.xn.is_empty()) => estimate(earlier, prior.as_ref(), f.reproj_threshold_px, cfg, f.time_s, path_m),
-            Some(_) => prior.as_ref().map(|(a, grown)| (Anchor { covariance: *grown, time_s: f.time_s, path_m, num_inliers: 0, ..a.clone() }, Vec::new())),
+            Some(_) => prior.as_ref().map(|p| (Anchor { num_inliers: 0, ..dead_reckoning(p, f.time_s, path_m) }, Vec::new())),
         };
         let mut agreed = None;
         let mut restart = false;
@@ -268,7 +268,7 @@ impl Window {
         // 5. Dead reckoning when nothing matched: the grown prior carries the anchor.
         let anchor = match est {
             Some((a, _)) => Some(a),
-            None => prior.map(|(a, grown)| Anchor { covariance: grown, time_s: f.time_s, path_m, ..a }),
+            None => prior.as_ref().map(|p| dead_reckoning(p, f.time_s, path_m)),
         };
         let Some(anchor) = anchor else {
             self.push_summary(f.time_s, 0, agreed);
@@ -319,6 +319,12 @@ fn window_frame(m: &FrameMatches, odo: &Odometry, time_s: f64, path_m: f64, max_
         xw: order.iter().map(|&i| c.points3d[i]).collect(),
         num_inliers: order.len(),
     }
+}
+
+/// The prior's anchor carried to this frame by the odometry alone: its covariance grown by the
+/// drift since.
+fn dead_reckoning((a, grown): &(Anchor, Matrix6<f64>), time_s: f64, path_m: f64) -> Anchor {
+    Anchor { covariance: *grown, time_s, path_m, ..a.clone() }
 }
 
 /// `map_from_odom` over the frames, with each frame's inliers; None when they cannot determine it.

@@ -810,8 +810,6 @@ mod tests {
         assert!(mean > 2.5 && mean < 12.0, "mean χ² {mean}");
     }
 
-    /// One frame, three far points in a narrow cone: the distance along the view axis is weakly
-    /// determined (2 m moves the points ~1 px), so a tight prior 2 m behind the truth wins.
     #[test]
     fn a_frame_weight_scales_its_pull() {
         // Frame 1's observations all come from a pose 1 m off; at weight 1 they pull the rig
@@ -839,6 +837,8 @@ mod tests {
         assert!(heavy > 0.3, "{heavy} m");
     }
 
+    /// One frame, three far points in a narrow cone: the distance along the view axis is weakly
+    /// determined (2 m moves the points ~1 px), so a tight prior 2 m behind the truth wins.
     #[test]
     fn prior_pulls_a_weak_case_toward_it() {
         let r = exp_so3(&Vector3::new(0.0, 0.0, 0.7));
