@@ -39,6 +39,7 @@ const OVERLOAD_S: f64 = 30.0;
 /// as half of them are fast. 95 % is left to `SENSLOC_OVERLOAD_STRICT=1`.
 const FAST_429_FLOOR: f64 = 0.65;
 const RECOVERY_S: f64 = 5.0;
+const CAPACITY_S: u64 = 12;
 /// Scheduling slack on the accepted-p99 rule (a shared 2-core runner stalls now and then).
 const ACCEPTED_P99_SLACK_MS: f64 = 50.0;
 
@@ -128,9 +129,11 @@ async fn twice_capacity_is_shed_with_fast_429s_and_recovers() {
     let baseline = gen.closed(1, Duration::from_secs(3), &opts, &stop).await.unwrap();
     assert_eq!(baseline.counts.ok, baseline.counts.total(), "baseline: {:?}", baseline.counts);
     let base_p50 = baseline.latency_ms.p50.expect("baseline answers");
-    // Capacity: a closed loop with as many requests outstanding as the server admits.
+    // Capacity: a closed loop with as many requests outstanding as the server admits, long
+    // enough that its p99 is not one stall (5 s gave 23 answers on a loaded 2-core runner, and
+    // an at-capacity p99 of one sample made the accepted-p99 rule fail now and then).
     let admitted = srv.core.limits.max_in_flight;
-    let cap = gen.closed(admitted, Duration::from_secs(5), &opts, &stop).await.unwrap();
+    let cap = gen.closed(admitted, Duration::from_secs(CAPACITY_S), &opts, &stop).await.unwrap();
     assert_eq!(failures(&cap), 0, "capacity run: {:?}", cap.counts);
     let capacity = cap.goodput;
     eprintln!("baseline p50 {base_p50:.1} ms; capacity {capacity:.2} q/s ({})", cap.summary_line());

@@ -53,6 +53,10 @@ pub struct FusionConfig {
     /// Odometry drift is one error shared by all of an earlier frame's points, so that frame
     /// weighs as one pose with that error, not as its points with independent noise.
     pub shared_drift: bool,
+    /// Error shared by all of a frame's points whatever the odometry (pixels): the map's own
+    /// error where the frame looks, a bias of its matches. It keeps a frame of many inliers from
+    /// outvoting the others, the current one included.
+    pub frame_sigma_px: f64,
     /// A `fusion_state` older than this is refused (seconds).
     pub state_max_age_s: f64,
 }
@@ -72,6 +76,7 @@ impl Default for FusionConfig {
             agreement_floor_deg: 0.5,
             use_prior: true,
             shared_drift: true,
+            frame_sigma_px: 0.0,
             state_max_age_s: 600.0,
         }
     }

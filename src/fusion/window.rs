@@ -32,7 +32,8 @@ struct WindowFrame {
     focal: (f64, f64),
     xn: Vec<Vector2<f64>>,
     xw: Vec<Vector3<f64>>,
-    /// Its inliers in the latest estimate (all its correspondences before the first).
+    /// Its inliers in the latest estimate (before the first: those of its own pose, or all its
+    /// correspondences).
     num_inliers: usize,
 }
 
@@ -202,7 +203,7 @@ impl Window {
                 }
             }
         }
-        let current = f.matches.map(|m| window_frame(m, odo, f.time_s, path_m, cfg.max_matches_per_frame));
+        let current = f.matches.map(|m| window_frame(m, odo, f.time_s, path_m, cfg.max_matches_per_frame, f.reproj_threshold_px));
 
         // 3. The joint estimate, with the marginal, grown by the drift since, as prior (the
         // latest anchor would count the window's frames twice).
@@ -305,20 +306,24 @@ impl Window {
 }
 
 /// The frame's most confident correspondences, as normalized image points and map points.
-fn window_frame(m: &FrameMatches, odo: &Odometry, time_s: f64, path_m: f64, max_matches: usize) -> WindowFrame {
+fn window_frame(m: &FrameMatches, odo: &Odometry, time_s: f64, path_m: f64, max_matches: usize, threshold_px: f64) -> WindowFrame {
     let c = &m.correspondences;
     let mut order: Vec<usize> = (0..c.points2d.len()).collect();
     order.sort_by(|&a, &b| c.confidence[b].total_cmp(&c.confidence[a]));
     order.truncate(max_matches);
-    WindowFrame {
-        time_s,
-        path_m,
-        cam_from_odom: odo.cam_from_odom,
-        focal: m.camera.focal(),
-        xn: order.iter().map(|&i| m.camera.pixel_to_normalized(&c.points2d[i])).collect(),
-        xw: order.iter().map(|&i| c.points3d[i]).collect(),
-        num_inliers: order.len(),
-    }
+    let focal = m.camera.focal();
+    let xn: Vec<Vector2<f64>> = order.iter().map(|&i| m.camera.pixel_to_normalized(&c.points2d[i])).collect();
+    let xw: Vec<Vector3<f64>> = order.iter().map(|&i| c.points3d[i]).collect();
+    let num_inliers = match &m.single {
+        Some((pose, _)) => xn.iter().zip(&xw).filter(|(x, p)| reprojects_within(pose, x, p, focal, threshold_px)).count(),
+        None => xn.len(),
+    };
+    WindowFrame { time_s, path_m, cam_from_odom: odo.cam_from_odom, focal, xn, xw, num_inliers }
+}
+
+fn reprojects_within(pose: &CamFromWorld, xn: &Vector2<f64>, xw: &Vector3<f64>, (fx, fy): (f64, f64), threshold_px: f64) -> bool {
+    let p = pose.transform(xw);
+    p.z > 0.0 && (fx * (p.x / p.z - xn.x)).hypot(fy * (p.y / p.z - xn.y)) <= threshold_px
 }
 
 /// The prior's anchor carried to this frame by the odometry alone: its covariance grown by the
@@ -333,7 +338,8 @@ fn estimate(frames: &[&WindowFrame], prior: Option<&(Anchor, Matrix6<f64>)>, thr
     // odometry has drifted against the current one's counts less, and its threshold widens.
     // The drift is one error shared by all of a frame's points, so it does not average down
     // over them: the frame's n inliers tell the anchor no more than σ₀²/n + σ_d² allows, which
-    // weighting its squared errors by (σ₀² + σ_d²)/(σ₀² + n·σ_d²) gives.
+    // weighting its squared errors by (σ₀² + σ_d²)/(σ₀² + n·σ_d²) gives. A frame's own shared
+    // error σ_f (map, match bias) adds to σ_d² in the denominator, for the current frame too.
     let sigma0 = 0.5 * threshold_px;
     let rig: Vec<RigFrame> = frames
         .iter()
@@ -342,7 +348,8 @@ fn estimate(frames: &[&WindowFrame], prior: Option<&(Anchor, Matrix6<f64>)>, thr
             let (s0, d2) = (sigma0 * sigma0, sd * sd);
             let s = sigma0 / (s0 + d2).sqrt();
             let n = if cfg.shared_drift { w.num_inliers.max(1) as f64 } else { 1.0 };
-            RigFrame { weight: (s0 + d2) / (s0 + n * d2), ..RigFrame::new(w.cam_from_odom.to_rt(), w.focal.0 * s, w.focal.1 * s) }
+            let shared = if cfg.shared_drift { d2 + cfg.frame_sigma_px * cfg.frame_sigma_px } else { d2 };
+            RigFrame { weight: (s0 + d2) / (s0 + n * shared), ..RigFrame::new(w.cam_from_odom.to_rt(), w.focal.0 * s, w.focal.1 * s) }
         })
         .collect();
     let obs: Vec<RigObservation> =
