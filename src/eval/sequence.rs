@@ -59,6 +59,8 @@ pub struct SequenceFrame {
     pub fused_inliers: usize,
     pub frames_used: usize,
     pub agreed: Option<bool>,
+    /// The agreement test's squared distance (threshold `fusion.agreement_chi2`).
+    pub agreement_d2: Option<f64>,
     pub solve_ms: f64,
     /// Fused position and rotation change since the previous fused LOCALIZED frame, minus the
     /// true change (m, degrees).
@@ -156,6 +158,7 @@ pub fn evaluate_sequence(parts: &[(&Localizer, &Path)], o: &SequenceOptions) -> 
                 fused_inliers: fused.num_inliers,
                 frames_used: fused.frames_used,
                 agreed: fused.agreed,
+                agreement_d2: fused.agreement_d2,
                 solve_ms: fused.solve_ms,
                 jump_m,
                 jump_deg,

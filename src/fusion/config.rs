@@ -40,9 +40,14 @@ pub struct FusionConfig {
     pub tilt_sigma_deg: f64,
     pub drift: DriftModel,
     /// A frame's own pose agrees with the earlier frames' prediction when the Mahalanobis distance of their
-    /// difference (both covariances, inflated as the reported accuracy is) is under this:
+    /// difference (both covariances, inflated by `agreement_inflation`) is under this:
     /// χ²₆ at 99.9 %.
     pub agreement_chi2: f64,
+    /// Scale on the standard deviations of that test, chosen on the calibration walk so that
+    /// the median distance of its frames is χ²₆'s median (docs/eval.md, "Sequences"). The
+    /// single-frame accuracy's inflation is larger: it covers a pose's error alone, while the
+    /// prediction's covariance here already holds the drift.
+    pub agreement_inflation: f64,
     /// Floors on the agreement test's standard deviations (m, degrees): covariances from a few
     /// hundred correlated matches are optimistic.
     pub agreement_floor_m: f64,
@@ -53,10 +58,6 @@ pub struct FusionConfig {
     /// Odometry drift is one error shared by all of an earlier frame's points, so that frame
     /// weighs as one pose with that error, not as its points with independent noise.
     pub shared_drift: bool,
-    /// Error shared by all of a frame's points whatever the odometry (pixels): the map's own
-    /// error where the frame looks, a bias of its matches. It keeps a frame of many inliers from
-    /// outvoting the others, the current one included.
-    pub frame_sigma_px: f64,
     /// A `fusion_state` older than this is refused (seconds).
     pub state_max_age_s: f64,
 }
@@ -72,11 +73,11 @@ impl Default for FusionConfig {
             tilt_sigma_deg: 0.5,
             drift: DriftModel::default(),
             agreement_chi2: 22.46,
+            agreement_inflation: 1.0,
             agreement_floor_m: 0.1,
             agreement_floor_deg: 0.5,
             use_prior: true,
             shared_drift: true,
-            frame_sigma_px: 0.0,
             state_max_age_s: 600.0,
         }
     }

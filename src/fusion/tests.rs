@@ -1,7 +1,7 @@
 //! The window on a synthetic walk: a camera moving north along a street of points, with exact
 //! or drifting odometry, and per-frame correspondences with outliers.
 
-use nalgebra::{Matrix6, UnitQuaternion, Vector2, Vector3};
+use nalgebra::{Matrix6, UnitQuaternion, Vector2, Vector3, Vector6};
 use rand::{Rng, SeedableRng};
 
 use super::anchor::{compose, inverse};
@@ -212,4 +212,34 @@ fn a_state_carries_the_anchor_across_requests() {
     assert!(t < 0.1 && r < 0.5, "{t} m {r}°");
     let a = inverse(&f.anchor.unwrap().map_from_odom);
     assert!((a.centre() - inverse(&map_from_odom()).centre()).norm() < 0.1);
+}
+
+/// The agreement test at its calibrated scale (the covariances as estimated, with the floors)
+/// catches a frame whose matches all fit a pose 1 m off, with a single-frame σ of 0.15 m, which
+/// the single-frame accuracy's 3× inflation let through.
+#[test]
+fn the_agreement_test_catches_a_frame_a_metre_off() {
+    let run = |cfg: &FusionConfig| {
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(9);
+        let mut w = Window::new();
+        let decision = DecisionConfig::default();
+        for k in 0..3 {
+            let m = matches(&mut rng, &cam_from_map(k), 200, 0.2, true);
+            w.fuse(&FrameInput { time_s: k as f64, odometry: &odometry(k), matches: Some(&m), reproj_threshold_px: 8.0, gps: None }, cfg, &decision).unwrap();
+        }
+        let truth = cam_from_map(3);
+        let wrong = CamFromWorld::new(truth.rotation, truth.translation - truth.rotation * Vector3::new(1.0, 0.0, 0.0));
+        // [ω, C]: 0.3° and 0.15 m, as a night frame of a hundred inliers claims.
+        let sigma = Vector6::new(0.005, 0.005, 0.005, 0.15, 0.15, 0.15);
+        let m = FrameMatches { single: Some((wrong, Some(Matrix6::from_diagonal(&sigma.component_mul(&sigma))))), ..matches(&mut rng, &wrong, 200, 0.0, true) };
+        w.fuse(&FrameInput { time_s: 3.0, odometry: &odometry(3), matches: Some(&m), reproj_threshold_px: 8.0, gps: None }, cfg, &decision).unwrap()
+    };
+    let calibrated = run(&FusionConfig::default());
+    let loose = run(&FusionConfig { agreement_inflation: 3.0, ..FusionConfig::default() });
+    assert_eq!(calibrated.agreed, Some(false), "d² {:?}", calibrated.agreement_d2);
+    assert_eq!(loose.agreed, Some(true), "d² {:?}", loose.agreement_d2);
+    let d2 = calibrated.agreement_d2.unwrap();
+    assert!(d2 > FusionConfig::default().agreement_chi2);
+    let (t, _) = error(&calibrated, 3);
+    assert!(t < 0.1, "the outlier was averaged in: {t} m");
 }

@@ -66,12 +66,14 @@ pub struct Fused {
     /// (or started the sequence over, after two that did not); None when it
     /// did not localize alone. A disagreeing frame is left out of the estimate.
     pub agreed: Option<bool>,
+    /// The squared Mahalanobis distance behind `agreed` (as tested: inflated, with the floors).
+    pub agreement_d2: Option<f64>,
     pub solve_ms: f64,
 }
 
 impl Fused {
     fn refused(reason: Reason) -> Self {
-        Self { status: Status::NotLocalized, reason: Some(reason), cam_from_map: None, accuracy: None, anchor: None, frames_used: 0, num_inliers: 0, agreed: None, solve_ms: 0.0 }
+        Self { status: Status::NotLocalized, reason: Some(reason), cam_from_map: None, accuracy: None, anchor: None, frames_used: 0, num_inliers: 0, agreed: None, agreement_d2: None, solve_ms: 0.0 }
     }
 }
 
@@ -225,13 +227,14 @@ impl Window {
             Some(_) => prior.as_ref().map(|p| (Anchor { num_inliers: 0, ..dead_reckoning(p, f.time_s, path_m) }, Vec::new())),
         };
         let mut agreed = None;
+        let mut agreement_d2 = None;
         let mut restart = false;
         if let (Some((pose, cov)), Some((a, _))) = (single, prediction.as_ref().or(est.as_ref())) {
             let (fused_pose, fused_cov) = a.camera_pose(&odo.cam_from_odom);
-            let infl = decision.accuracy_inflation * decision.accuracy_inflation;
+            let infl = cfg.agreement_inflation * cfg.agreement_inflation;
             let total = (cov.unwrap_or_else(Matrix6::zeros) + fused_cov) * infl;
-            let ok = mahalanobis2(&pose_difference(&pose, &fused_pose), &total, cfg.agreement_floor_m, cfg.agreement_floor_deg.to_radians())
-                .is_some_and(|d2| d2 <= cfg.agreement_chi2);
+            agreement_d2 = mahalanobis2(&pose_difference(&pose, &fused_pose), &total, cfg.agreement_floor_m, cfg.agreement_floor_deg.to_radians());
+            let ok = agreement_d2.is_some_and(|d2| d2 <= cfg.agreement_chi2);
             self.disagreements = if ok { 0 } else { self.disagreements + 1 };
             restart = self.disagreements >= 2;
             agreed = Some(ok || restart);
@@ -273,7 +276,7 @@ impl Window {
         };
         let Some(anchor) = anchor else {
             self.push_summary(f.time_s, 0, agreed);
-            return Ok(Fused { solve_ms: ms(t0), frames_used, agreed, ..Fused::refused(Reason::TooFewMatches) });
+            return Ok(Fused { solve_ms: ms(t0), frames_used, agreed, agreement_d2, ..Fused::refused(Reason::TooFewMatches) });
         };
         self.anchor = Some(anchor.clone());
         self.push_summary(f.time_s, anchor.num_inliers, agreed);
@@ -293,6 +296,7 @@ impl Window {
             anchor: Some(anchor),
             frames_used,
             agreed,
+            agreement_d2,
             solve_ms: ms(t0),
         })
     }
@@ -338,8 +342,7 @@ fn estimate(frames: &[&WindowFrame], prior: Option<&(Anchor, Matrix6<f64>)>, thr
     // odometry has drifted against the current one's counts less, and its threshold widens.
     // The drift is one error shared by all of a frame's points, so it does not average down
     // over them: the frame's n inliers tell the anchor no more than σ₀²/n + σ_d² allows, which
-    // weighting its squared errors by (σ₀² + σ_d²)/(σ₀² + n·σ_d²) gives. A frame's own shared
-    // error σ_f (map, match bias) adds to σ_d² in the denominator, for the current frame too.
+    // weighting its squared errors by (σ₀² + σ_d²)/(σ₀² + n·σ_d²) gives.
     let sigma0 = 0.5 * threshold_px;
     let rig: Vec<RigFrame> = frames
         .iter()
@@ -348,8 +351,7 @@ fn estimate(frames: &[&WindowFrame], prior: Option<&(Anchor, Matrix6<f64>)>, thr
             let (s0, d2) = (sigma0 * sigma0, sd * sd);
             let s = sigma0 / (s0 + d2).sqrt();
             let n = if cfg.shared_drift { w.num_inliers.max(1) as f64 } else { 1.0 };
-            let shared = if cfg.shared_drift { d2 + cfg.frame_sigma_px * cfg.frame_sigma_px } else { d2 };
-            RigFrame { weight: (s0 + d2) / (s0 + n * shared), ..RigFrame::new(w.cam_from_odom.to_rt(), w.focal.0 * s, w.focal.1 * s) }
+            RigFrame { weight: (s0 + d2) / (s0 + n * d2), ..RigFrame::new(w.cam_from_odom.to_rt(), w.focal.0 * s, w.focal.1 * s) }
         })
         .collect();
     let obs: Vec<RigObservation> =
