@@ -43,8 +43,8 @@ pub struct FusionConfig {
     /// difference (both covariances, inflated by `agreement_inflation`) is under this:
     /// χ²₆ at 99.9 %.
     pub agreement_chi2: f64,
-    /// Scale on the standard deviations of that test, chosen on the calibration walk so that
-    /// the median distance of its frames is χ²₆'s median (docs/eval.md, "Sequences"). The
+    /// Scale on the standard deviations of that test, chosen on the calibration walk as the one
+    /// whose distances come closest to χ²₆'s (docs/eval.md, "Sequences"), not below 1. The
     /// single-frame accuracy's inflation is larger: it covers a pose's error alone, while the
     /// prediction's covariance here already holds the drift.
     pub agreement_inflation: f64,
