@@ -39,6 +39,7 @@ const OVERLOAD_S: f64 = 30.0;
 /// as half of them are fast. 95 % is left to `SENSLOC_OVERLOAD_STRICT=1`.
 const FAST_429_FLOOR: f64 = 0.65;
 const RECOVERY_S: f64 = 5.0;
+/// Length of the at-capacity closed loop whose p99 bounds the accepted p99 at 2× capacity.
 const CAPACITY_S: u64 = 12;
 /// Scheduling slack on the accepted-p99 rule (a shared 2-core runner stalls now and then).
 const ACCEPTED_P99_SLACK_MS: f64 = 50.0;

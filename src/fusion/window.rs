@@ -325,6 +325,8 @@ fn window_frame(m: &FrameMatches, odo: &Odometry, time_s: f64, path_m: f64, max_
     WindowFrame { time_s, path_m, cam_from_odom: odo.cam_from_odom, focal, xn, xw, num_inliers }
 }
 
+/// Whether the map point reprojects within the threshold of its observation (pixels, through
+/// the frame's focal lengths, as the joint estimate measures errors).
 fn reprojects_within(pose: &CamFromWorld, xn: &Vector2<f64>, xw: &Vector3<f64>, (fx, fy): (f64, f64), threshold_px: f64) -> bool {
     let p = pose.transform(xw);
     p.z > 0.0 && (fx * (p.x / p.z - xn.x)).hypot(fy * (p.y / p.z - xn.y)) <= threshold_px
