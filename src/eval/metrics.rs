@@ -49,6 +49,11 @@ pub struct QueryOutcome {
     pub accuracy: Option<crate::localizer::Accuracy>,
     #[serde(default)]
     pub num_matches: usize,
+    /// The sub-map's points, and the points the prior frustum left out of it.
+    #[serde(default)]
+    pub num_submap_points: usize,
+    #[serde(default)]
+    pub num_pruned_points: usize,
 }
 
 fn yes() -> bool {

@@ -80,6 +80,8 @@ mod tests {
             candidate_h_err_m: err.map(|e| e.0),
             accuracy: None,
             num_matches: 0,
+            num_submap_points: 0,
+            num_pruned_points: 0,
         }
     }
 

@@ -86,6 +86,8 @@ pub fn score(p: &Prepared, res: &LocalizeResult) -> QueryOutcome {
         candidate_h_err_m: cand.map(|(e, g)| (e.centre() - g.centre()).xy().norm()),
         accuracy: res.accuracy,
         num_matches: res.inliers.num_matches,
+        num_submap_points: res.retrieval.num_submap_points,
+        num_pruned_points: res.retrieval.num_pruned_points,
     }
 }
 

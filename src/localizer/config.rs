@@ -31,6 +31,9 @@ pub struct LocalizerConfig {
     /// Retrieval: references kept after ranking, and the sub-map's point cap.
     pub top_k: usize,
     pub max_points: usize,
+    /// The sub-map keeps only points that a camera within this many σ of the GPS and compass
+    /// (and within the gravity tolerance) could see (0: no pruning).
+    pub frustum_sigmas: f64,
     pub matcher: MatcherConfig,
     /// The matcher a request without `matcher` gets. `auto`, chosen on the development
     /// benchmark's calibration half (README, "Night"): direct alone by day, and the night
@@ -76,6 +79,7 @@ impl Default for LocalizerConfig {
             prior: PriorConfig::default(),
             top_k: 10,
             max_points: 8000,
+            frustum_sigmas: 3.0,
             matcher: MatcherConfig::default(),
             default_matcher: Matcher::Auto,
             fallback: super::Correspond::Both,

@@ -484,7 +484,14 @@ impl Localizer {
             let name = gated.outcome.name().to_string();
             (chosen, Some(gated), name)
         };
-        let submap = retrieval::sub_map(&chosen, |i| map.image_points(i), self.cfg.max_points);
+        // The prior frustum prunes only when the prior held: a widened or failed gate, or
+        // references given by evaluation, say nothing about where the camera is.
+        let frustum = match gated.as_ref().map(|g| g.outcome) {
+            Some(GateOutcome::Gated) if self.cfg.frustum_sigmas > 0.0 => retrieval::PriorFrustum::new(&obs.prior, &obs.camera, self.cfg.frustum_sigmas),
+            _ => None,
+        };
+        let keep = |id: u32| frustum.as_ref().is_none_or(|f| f.may_see(&map.point_position(id as usize)));
+        let (submap, pruned) = retrieval::sub_map(&chosen, |i| map.image_points(i), keep, self.cfg.max_points);
         let info = RetrievalInfo {
             num_in_radius: gated.as_ref().map_or(map.num_images(), |g| g.num_in_radius),
             num_gated: gated.as_ref().map_or(chosen.len(), |g| g.candidates.len()),
@@ -492,6 +499,7 @@ impl Localizer {
             fell_back: gated.is_some_and(|g| g.outcome == GateOutcome::FellBack),
             reference_ids: chosen.iter().map(|&i| map.images()[i].name.clone()).collect(),
             num_submap_points: submap.len(),
+            num_pruned_points: pruned,
         };
         Retrieved { points: submap, references: chosen, info }
     }

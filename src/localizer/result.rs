@@ -80,6 +80,9 @@ pub struct RetrievalInfo {
     /// Names of the chosen references, best first.
     pub reference_ids: Vec<String>,
     pub num_submap_points: usize,
+    /// Points of the chosen references outside the prior frustum, left out of the sub-map.
+    #[serde(default)]
+    pub num_pruned_points: usize,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

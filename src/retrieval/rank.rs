@@ -21,10 +21,16 @@ pub fn rank_top_k<'a>(
     scored
 }
 
-/// The union of the points seen by `chosen` references, capped at `max_points`. When capped,
-/// points seen by more of the chosen references win: they are the best-supported, and the
-/// likeliest to be visible from the query too. Returned ids are sorted.
-pub fn sub_map<'a>(chosen: &[usize], points_of: impl Fn(usize) -> &'a [u32], max_points: usize) -> Vec<u32> {
+/// The union of the points seen by `chosen` references that pass `keep`, capped at
+/// `max_points`, and how many `keep` refused. When capped, points seen by more of the chosen
+/// references win: they are the best-supported, and the likeliest to be visible from the query
+/// too. Returned ids are sorted.
+pub fn sub_map<'a>(
+    chosen: &[usize],
+    points_of: impl Fn(usize) -> &'a [u32],
+    keep: impl Fn(u32) -> bool,
+    max_points: usize,
+) -> (Vec<u32>, usize) {
     let mut ids: Vec<u32> = chosen.iter().flat_map(|&i| points_of(i).iter().copied()).collect();
     ids.sort_unstable();
     // Run-length encode: (point id, how many chosen references observe it).
@@ -35,12 +41,15 @@ pub fn sub_map<'a>(chosen: &[usize], points_of: impl Fn(usize) -> &'a [u32], max
             _ => counted.push((id, 1)),
         }
     }
+    let before = counted.len();
+    counted.retain(|&(id, _)| keep(id));
+    let refused = before - counted.len();
     if counted.len() > max_points {
         counted.sort_by(|a, b| b.1.cmp(&a.1).then(a.0.cmp(&b.0)));
         counted.truncate(max_points);
         counted.sort_unstable();
     }
-    counted.into_iter().map(|(id, _)| id).collect()
+    (counted.into_iter().map(|(id, _)| id).collect(), refused)
 }
 
 #[cfg(test)]
@@ -58,9 +67,12 @@ mod tests {
     #[test]
     fn sub_map_union_and_cap() {
         let obs: [Vec<u32>; 3] = [vec![1, 2, 3], vec![3, 4], vec![3, 4, 5]];
-        assert_eq!(sub_map(&[0, 1, 2], |i| obs[i].as_slice(), 100), vec![1, 2, 3, 4, 5]);
+        let all = |_| true;
+        assert_eq!(sub_map(&[0, 1, 2], |i| obs[i].as_slice(), all, 100), (vec![1, 2, 3, 4, 5], 0));
         // Capped at 2: point 3 (seen 3 times) and point 4 (twice) survive.
-        assert_eq!(sub_map(&[0, 1, 2], |i| obs[i].as_slice(), 2), vec![3, 4]);
-        assert!(sub_map(&[], |i| obs[i].as_slice(), 2).is_empty());
+        assert_eq!(sub_map(&[0, 1, 2], |i| obs[i].as_slice(), all, 2).0, vec![3, 4]);
+        assert!(sub_map(&[], |i| obs[i].as_slice(), all, 2).0.is_empty());
+        // Refused points are counted once and leave room under the cap for the others.
+        assert_eq!(sub_map(&[0, 1, 2], |i| obs[i].as_slice(), |id| id != 3, 2), (vec![1, 4], 1));
     }
 }

@@ -117,9 +117,13 @@ pub struct SensorPrior {
     pub altitude_known: bool,
     /// Retrieval radius max(τ_t, 3σ_h); present with the position.
     pub radius_m: Option<f64>,
+    /// The GPS's own horizontal σ, when it reported one.
+    pub horizontal_sigma_m: Option<f64>,
     pub vertical_sigma_m: Option<f64>,
     /// Heading in [0, 360) and the principal-axis gate max(τ_o, 3σ_heading).
     pub heading_deg: Option<f64>,
+    /// The compass's own σ, when it reported one.
+    pub heading_sigma_deg: Option<f64>,
     pub axis_gate_deg: Option<f64>,
     /// Measured down direction in the camera frame and the tolerance max(τ_ε, 3σ_gravity).
     pub gravity: Option<Unit<Vector3<f64>>>,
@@ -145,7 +149,9 @@ impl SensorPrior {
                 (Some(p), g.altitude_known, Some(cfg.radius_m(g.horizontal_accuracy_m)), g.vertical_accuracy_m)
             }
         };
+        let horizontal_sigma_m = req.gps.as_ref().and_then(|g| g.horizontal_accuracy_m);
         let heading_deg = req.heading.map(|h| h.degrees);
+        let heading_sigma_deg = req.heading.and_then(|h| h.accuracy_deg);
         let axis_gate_deg = req.heading.map(|h| cfg.axis_gate_deg(h.accuracy_deg));
         let gravity = req.gravity.map(|g| g.down);
         let gravity_gate_deg = req.gravity.map(|g| cfg.gravity_gate_deg(g.accuracy_deg));
@@ -153,7 +159,19 @@ impl SensorPrior {
             (Some(h), Some(g)) => rotation_from_heading_gravity(h, g),
             _ => None,
         };
-        Self { position_enu, altitude_known, radius_m, vertical_sigma_m, heading_deg, axis_gate_deg, gravity, gravity_gate_deg, rotation }
+        Self {
+            position_enu,
+            altitude_known,
+            radius_m,
+            horizontal_sigma_m,
+            vertical_sigma_m,
+            heading_deg,
+            heading_sigma_deg,
+            axis_gate_deg,
+            gravity,
+            gravity_gate_deg,
+            rotation,
+        }
     }
 
     /// The query's optical axis in the world when the full rotation prior exists.

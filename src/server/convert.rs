@@ -256,6 +256,7 @@ pub fn proto_result(r: &LocalizeResult) -> pb::LocalizeResult {
             fell_back: r.retrieval.fell_back,
             reference_ids: r.retrieval.reference_ids.clone(),
             num_submap_points: u32_sat(r.retrieval.num_submap_points),
+            num_pruned_points: u32_sat(r.retrieval.num_pruned_points),
         }),
         timing_ms: r.timing_ms.iter().map(|(k, v)| (k.clone(), *v)).collect(),
         fused: r.fused.as_ref().map(fused),

@@ -2,7 +2,7 @@
 
 use crate::cli::localize::AblationArgs;
 use crate::eval::read_queries;
-use crate::localizer::{Localizer, LocalizerConfig};
+use crate::localizer::Localizer;
 use crate::pose::CamFromWorld;
 use crate::sensor::RequestMetadata;
 
@@ -15,11 +15,15 @@ pub struct BenchLocalizeArgs {
     pub repeats: usize,
     #[command(flatten)]
     pub ablation: AblationArgs,
+    /// JSON file of pipeline settings (the `LocalizerConfig` keys, e.g. `{"frustum_sigmas": 0}`);
+    /// keys left out keep their defaults.
+    #[arg(long)]
+    pub pipeline: Option<std::path::PathBuf>,
 }
 
 /// Per-stage p50/p90/p99 of warm end-to-end localization, sequential requests.
 pub fn bench(a: BenchLocalizeArgs) -> anyhow::Result<()> {
-    let loc = Localizer::from_maps_dir(&a.input.map, LocalizerConfig::default())?;
+    let loc = Localizer::from_maps_dir(&a.input.map, crate::cli::eval::pipeline_config(a.pipeline.as_deref())?)?;
     let path = a.input.queries_path();
     let (queries, _) = read_queries(&path)?;
     let ablation = a.ablation.ablation();
@@ -31,10 +35,13 @@ pub fn bench(a: BenchLocalizeArgs) -> anyhow::Result<()> {
         ablation.localize(&loc, img, m, gt.as_ref())?;
     }
     let mut stages: std::collections::BTreeMap<String, Vec<f64>> = Default::default();
+    let (mut points, mut pruned) = (0usize, 0usize);
     let bar = indicatif::ProgressBar::new((a.repeats * inputs.len()) as u64);
     for _ in 0..a.repeats {
         for (img, m, gt) in &inputs {
             let r = ablation.localize(&loc, img, m, gt.as_ref())?;
+            points += r.retrieval.num_submap_points;
+            pruned += r.retrieval.num_pruned_points;
             for (k, v) in r.timing_ms {
                 stages.entry(k).or_default().push(v);
             }
@@ -44,6 +51,8 @@ pub fn bench(a: BenchLocalizeArgs) -> anyhow::Result<()> {
     bar.finish_and_clear();
     let n = stages.get("total").map_or(0, Vec::len);
     println!("{n} warm runs over {} queries, sequential, {} intra-op threads", inputs.len(), loc.config().intra_threads);
+    let runs = (a.repeats * inputs.len()).max(1);
+    println!("sub-map: {} points a query on average, {} more left out by the prior frustum", points / runs, pruned / runs);
     let isa = crate::matching::simd::isa();
     let product = crate::matching::dual_softmax::kernel_name(loc.config().matcher.dual_softmax.product);
     println!(
