@@ -49,6 +49,8 @@ fn outcome(cond: &str, status: &str, t: Option<f64>, r: Option<f64>, has_gt: boo
         candidate_h_err_m: t,
         accuracy: None,
         num_matches: 100,
+        num_submap_points: 600,
+        num_pruned_points: 0,
     }
 }
 
