@@ -55,7 +55,7 @@ impl PriorFrustum {
         let theta = eps * (1.0 + 1.0 / pitch.cos());
         let [left, right, top, bottom] = dilate(half_angles(camera), theta)?;
         let half_sector = sector_half_width(&rotation, heading.to_radians(), [left, right, top, bottom])? + heading_slack;
-        if half_sector >= std::f64::consts::FRAC_PI_2 * 2.0 {
+        if half_sector >= std::f64::consts::PI {
             return None;
         }
         Some(Self { centre_xy: centre.xy(), radius_m, heading_rad: heading.to_radians(), half_sector_rad: half_sector })
