@@ -12,7 +12,6 @@ BIN=${SENSLOC_BIN:-target/release/sensloc}
 MATCHERS=${MATCHERS:-direct auto}
 GPS_SIGMAS=${GPS_SIGMAS:-10 3}
 export RUST_LOG=warn
-runs=()
 for d in "$W"/lund-f[0-5] "$W"/herzjesus; do
   map=$(ls -d "$d"/map-colmap-640 2>/dev/null) || continue
   src=$d/queries/queries.jsonl

@@ -43,7 +43,7 @@ impl PriorFrustum {
     pub fn new(prior: &SensorPrior, camera: &Camera, sigmas: f64) -> Option<Self> {
         let centre = prior.position_enu?;
         let radius_m = sigmas * prior.horizontal_sigma_m?;
-        let heading = prior.heading_deg?;
+        let heading = prior.heading_deg?.to_radians();
         let heading_slack = (sigmas * prior.heading_sigma_deg?).to_radians();
         let rotation = prior.rotation?;
         let gravity = prior.gravity?;
@@ -54,11 +54,11 @@ impl PriorFrustum {
         }
         let theta = eps * (1.0 + 1.0 / pitch.cos());
         let [left, right, top, bottom] = dilate(half_angles(camera), theta)?;
-        let half_sector = sector_half_width(&rotation, heading.to_radians(), [left, right, top, bottom])? + heading_slack;
+        let half_sector = sector_half_width(&rotation, heading, [left, right, top, bottom])? + heading_slack;
         if half_sector >= std::f64::consts::PI {
             return None;
         }
-        Some(Self { centre_xy: centre.xy(), radius_m, heading_rad: heading.to_radians(), half_sector_rad: half_sector })
+        Some(Self { centre_xy: centre.xy(), radius_m, heading_rad: heading, half_sector_rad: half_sector })
     }
 
     /// Whether some camera consistent with the prior could see the world point `p`.
