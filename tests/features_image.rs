@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 use image::{ImageFormat, RgbImage};
 use sensloc::features::{
-    decode_image, preprocess, FocalSource, ImageError, ImageLimits, RuntimeConfig, UprightImage, XFeat,
+    decode_image, decode_image_for, preprocess, FocalSource, ImageError, ImageLimits, RuntimeConfig, UprightImage, XFeat,
 };
 
 fn data(p: &str) -> Vec<u8> {
@@ -162,4 +162,50 @@ fn exif_rotated_image_gives_upright_features() {
         // And they are not the stored (landscape) image's features.
         assert_ne!((unrotated.cells_w, unrotated.cells_h), (a.cells_w, a.cells_h));
     }
+}
+
+/// Sub-pixel shift of `b` against `a` (network pixels, x and y), one Lucas–Kanade step over
+/// the luma of two CHW inputs of one size.
+fn shift(a: &[f32], b: &[f32], w: usize, h: usize) -> (f64, f64) {
+    let luma = |c: &[f32], i: usize| (0.299 * c[i] + 0.587 * c[w * h + i] + 0.114 * c[2 * w * h + i]) as f64;
+    let (mut gxx, mut gxy, mut gyy, mut bx, mut by) = (0.0, 0.0, 0.0, 0.0, 0.0);
+    for y in 1..h - 1 {
+        for x in 1..w - 1 {
+            let i = y * w + x;
+            let ix = 0.5 * (luma(a, i + 1) - luma(a, i - 1));
+            let iy = 0.5 * (luma(a, i + w) - luma(a, i - w));
+            let it = luma(b, i) - luma(a, i);
+            gxx += ix * ix;
+            gxy += ix * iy;
+            gyy += iy * iy;
+            bx += ix * it;
+            by += iy * it;
+        }
+    }
+    let det = gxx * gyy - gxy * gxy;
+    (-(gyy * bx - gxy * by) / det, -(gxx * by - gxy * bx) / det)
+}
+
+#[test]
+fn a_phone_photo_decoded_at_reduced_scale_gives_the_same_network_input() {
+    // A real 3264 × 2448 phone photo, for an 800-pixel network input: decoded at 1/4 scale.
+    let jpeg = data("berlin/images/01.jpg");
+    let full = decode_image(&jpeg, &ImageLimits::default()).unwrap();
+    let small = decode_image_for(&jpeg, &ImageLimits::default(), 800, 1.0).unwrap();
+    assert_eq!((small.width, small.height, small.reduction), (3264, 2448, 4));
+    assert_eq!(small.rgb.dimensions(), (816, 612));
+    let (a, b) = (preprocess(&full, 800), preprocess(&small, 800));
+    assert_eq!((a.width, a.height, a.scale_x, a.scale_y), (b.width, b.height, b.scale_x, b.scale_y));
+    // Registered to a twentieth of a network pixel (a quarter-pixel slip of the reduced image
+    // would be 0.3), and the same pixels up to the filters' difference.
+    let (dx, dy) = shift(&a.chw, &b.chw, a.width as usize, a.height as usize);
+    eprintln!("shift ({dx:.4}, {dy:.4})");
+    assert!(dx.abs() < 0.05 && dy.abs() < 0.05, "reduced decode shifted by ({dx:.3}, {dy:.3}) network px");
+    let mad = a.chw.iter().zip(&b.chw).map(|(p, q)| (p - q).abs() as f64).sum::<f64>() / a.chw.len() as f64;
+    assert!(mad < 3.0 / 255.0, "mean absolute difference {:.2} levels", mad * 255.0);
+    // EXIF orientation applies to the reduced pixels, and the upright size stays the photo's.
+    let tagged = decode_image_for(&with_orientation(&jpeg, 6), &ImageLimits::default(), 800, 1.0).unwrap();
+    assert_eq!((tagged.width, tagged.height, tagged.reduction, tagged.rgb.width()), (2448, 3264, 4, 612));
+    // Not twice the network size: decoded in full.
+    assert_eq!(decode_image_for(&jpeg, &ImageLimits::default(), 2000, 1.0).unwrap().reduction, 1);
 }

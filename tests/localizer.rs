@@ -275,3 +275,44 @@ fn lighterglue_on_a_version_1_bundle_is_refused_and_auto_runs_direct() {
     let r = loc.localize(&img, &meta).unwrap();
     assert_eq!((r.status, r.matcher.as_str()), (Status::Localized, "direct"));
 }
+
+/// A demo query as a phone would send it: 4× the size (4096 × 3072), its intrinsics scaled.
+fn phone_size(i: usize) -> (Vec<u8>, RequestMetadata) {
+    let (img, mut meta) = query(i);
+    let small = image::load_from_memory(&img).unwrap().to_rgb8();
+    let big = image::imageops::resize(&small, 4 * small.width(), 4 * small.height(), image::imageops::FilterType::CatmullRom);
+    let mut jpeg = Vec::new();
+    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, 92).encode_image(&big).unwrap();
+    let cam = meta.camera.as_mut().expect("demo queries carry their camera");
+    (cam.width, cam.height) = (4 * cam.width, 4 * cam.height);
+    // f, cx, cy scale with the image (pixel centres at +0.5); distortion does not.
+    for p in cam.params.iter_mut().take(3) {
+        *p *= 4.0;
+    }
+    (jpeg, meta)
+}
+
+#[test]
+fn a_phone_size_frame_decoded_at_reduced_scale_localizes_as_the_original() {
+    let (queries, _) = read_queries(QUERIES.as_ref()).unwrap();
+    let full_decode = Localizer::from_maps_dir(MAP.as_ref(), LocalizerConfig { decode_headroom: 0.0, ..Default::default() }).unwrap();
+    for (i, q) in queries.iter().enumerate() {
+        let (jpeg, meta) = phone_size(i);
+        assert_eq!(sensloc::features::decode_image_for(&jpeg, &Default::default(), 800, 1.0).unwrap().reduction, 4);
+        let gt = q.gt.expect("demo queries have ground truth");
+        let mut inliers = Vec::new();
+        for (what, l) in [("reduced decode", localizer()), ("full decode", &full_decode)] {
+            let r = l.localize(&jpeg, &meta).unwrap();
+            assert_eq!(r.status, Status::Localized, "{} ({what}): {:?}", q.record.id, r.reason);
+            let p = r.cam_from_world.unwrap();
+            let (t, rot) = pose_error(&sensloc::pose::CamFromWorld::from_wxyz(p.rotation_wxyz, p.translation).unwrap(), &gt);
+            eprintln!("{} ({what}): {t:.3} m, {rot:.2}°, {} inliers, decode {:.1} ms", q.record.id, r.inliers.num_inliers, r.timing_ms["decode"]);
+            // Measured (2026-12-24): at most 0.63 m (query 21 reduced; 0.38 m in full) and 0.4°.
+            assert!(t <= 1.0 && rot <= 2.0, "{} ({what}): {t:.3} m / {rot:.2}° from the truth", q.record.id);
+            inliers.push(r.inliers.num_inliers as f64);
+        }
+        // The same matches, up to the filters' difference (measured: within 6 %).
+        let rel = (inliers[0] - inliers[1]).abs() / inliers[1];
+        assert!(rel <= 0.15, "{}: {} inliers with the reduced decode against {} in full", q.record.id, inliers[0], inliers[1]);
+    }
+}

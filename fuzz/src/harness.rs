@@ -10,7 +10,7 @@ use std::sync::OnceLock;
 use axum::body::Bytes;
 use prost::Message as _;
 
-use sensloc::features::{decode_image, preprocess, ExifInfo, ImageLimits};
+use sensloc::features::{decode_image, decode_image_for, preprocess, ExifInfo, ImageLimits};
 use sensloc::geodesy::{EnuFrame, Geodetic};
 use sensloc::localizer::camera::query_camera;
 use sensloc::map::{bundle, colmap};
@@ -89,6 +89,14 @@ pub fn image(data: &[u8]) {
     }
     let net = preprocess(&img, NET_LONG_SIDE);
     net.validate().expect("preprocess output invariants");
+    // The reduced-scale decode of the same bytes: the same upright size, its pixels 1/r of it.
+    if let Ok(small) = decode_image_for(data, &limits, 32, 1.0) {
+        let r = small.reduction;
+        assert!([1, 2, 4, 8].contains(&r), "reduction {r}");
+        assert_eq!((small.width, small.height), (img.width, img.height), "reduced decode's upright size");
+        assert_eq!((small.rgb.width() * r, small.rgb.height() * r), (small.width, small.height));
+        preprocess(&small, NET_LONG_SIDE).validate().expect("preprocess of a reduced decode");
+    }
 }
 
 /// Checks the validated request the way the localizer uses it: the prior must be finite.
@@ -113,6 +121,7 @@ fn use_validated(req: &ValidatedRequest, image_w: u32, image_h: u32) {
             width: image_w,
             height: image_h,
             rgb: Default::default(),
+            reduction: 1,
             exif: ExifInfo::default(),
         };
         if let Err(e) = query_camera(Some(cam), &img) {

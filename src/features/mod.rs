@@ -33,7 +33,7 @@ pub use self::error::{FeatureError, ImageError};
 pub use self::keypoints::{Keypoint, KeypointConfig};
 pub use self::image_check::{check_image, ImageHeader, ALLOWED_IMAGES};
 pub use self::exif::{ExifGps, ExifInfo, FocalSource};
-pub use self::preprocess::{decode_image, preprocess, ImageLimits, NetInput, UprightImage, DEFAULT_LONG_SIDE};
+pub use self::preprocess::{decode_image, decode_image_for, preprocess, ImageLimits, NetInput, UprightImage, DEFAULT_LONG_SIDE};
 pub use self::queue::{BatchInfo, Extracted, FeatureQueue, QueueConfig, QueueObserver, Ticket};
 
 

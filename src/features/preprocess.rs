@@ -35,16 +35,22 @@ impl Default for ImageLimits {
 /// Decoded, EXIF-oriented (upright) RGB8 image.
 #[derive(Clone, Debug)]
 pub struct UprightImage {
+    /// The upright image's size in its own pixels, the frame of every intrinsic and keypoint.
     pub width: u32,
     pub height: u32,
+    /// Its pixels: `width × height`, or `width / reduction × height / reduction` when the JPEG
+    /// was decoded at reduced scale (pixel (i, j) then covers the original pixels
+    /// [r·i, r·(i + 1)) × [r·j, r·(j + 1)), so scaling by r maps it back exactly).
     pub rgb: RgbImage,
+    /// 1, or the DCT scale denominator (2, 4, 8) of a reduced decode.
+    pub reduction: u32,
     pub exif: ExifInfo,
 }
 
 impl UprightImage {
     /// Wraps pixels that are already upright (no EXIF).
     pub fn from_rgb(rgb: RgbImage) -> Self {
-        UprightImage { width: rgb.width(), height: rgb.height(), rgb, exif: ExifInfo::default() }
+        UprightImage { width: rgb.width(), height: rgb.height(), rgb, reduction: 1, exif: ExifInfo::default() }
     }
 }
 
@@ -73,7 +79,65 @@ pub fn decode_image(bytes: &[u8], limits: &ImageLimits) -> Result<UprightImage, 
         img.apply_orientation(o);
     }
     let rgb = img.into_rgb8();
-    Ok(UprightImage { width: rgb.width(), height: rgb.height(), rgb, exif })
+    Ok(UprightImage { width: rgb.width(), height: rgb.height(), rgb, reduction: 1, exif })
+}
+
+/// [`decode_image`] for a network input of `long_side`. A JPEG over twice the network size is
+/// decoded at 1/2, 1/4 or 1/8 scale inside its inverse DCT (from each 8 × 8 block's lowest
+/// frequencies, so the decode is also the first, low-pass, step of the resize), which skips
+/// most of the IDCT, colour conversion and resize work of a phone-size frame. The factor is the
+/// largest that divides both sides (so that the mapping back is exact) and keeps the long side
+/// at least `headroom` × the network's (0: always in full). Anything else, or a JPEG the scaled
+/// decoder cannot read, is decoded in full.
+pub fn decode_image_for(bytes: &[u8], limits: &ImageLimits, long_side: u32, headroom: f64) -> Result<UprightImage, ImageError> {
+    let ImageHeader { format, width, height } = check_image(bytes, limits.max_pixels)?;
+    let (nw, nh) = net_size(width, height, long_side);
+    let min_long = if headroom > 0.0 { (headroom.max(1.0) * nw.max(nh) as f64).ceil() as u32 } else { u32::MAX };
+    let r = dct_reduction(width, height, min_long);
+    if format != image::ImageFormat::Jpeg || r == 1 || width < limits.min_side || height < limits.min_side {
+        return decode_image(bytes, limits);
+    }
+    match decode_jpeg_reduced(bytes, width, height, r) {
+        Some(small) => {
+            let exif = ExifInfo::parse(bytes);
+            let mut img = DynamicImage::ImageRgb8(small);
+            if let Some(o) = u8::try_from(exif.orientation).ok().and_then(Orientation::from_exif) {
+                img.apply_orientation(o);
+            }
+            let rgb = img.into_rgb8();
+            Ok(UprightImage { width: rgb.width() * r, height: rgb.height() * r, rgb, reduction: r, exif })
+        }
+        None => decode_image(bytes, limits),
+    }
+}
+
+/// The largest DCT scale denominator r ∈ {8, 4, 2} that divides both sides and keeps the long
+/// side at least `min_long`; 1 when none does.
+pub fn dct_reduction(width: u32, height: u32, min_long: u32) -> u32 {
+    [8, 4, 2].into_iter().find(|&r| width % r == 0 && height % r == 0 && width.max(height) / r >= min_long).unwrap_or(1)
+}
+
+/// The JPEG at 1/r scale as RGB8, or None when the scaled decoder refuses it or gives another
+/// size (the caller then decodes in full).
+fn decode_jpeg_reduced(bytes: &[u8], width: u32, height: u32, r: u32) -> Option<RgbImage> {
+    let (w, h) = (width / r, height / r);
+    // A second decoder on client bytes: a panic in it falls back to the full decode.
+    let (px, format) = std::panic::catch_unwind(|| {
+        let mut dec = jpeg_decoder::Decoder::new(Cursor::new(bytes));
+        dec.set_max_decoding_buffer_size((w as usize * h as usize * 4).saturating_add(1 << 20));
+        let out = dec.scale(u16::try_from(w).ok()?, u16::try_from(h).ok()?).ok()?;
+        if (out.0 as u32, out.1 as u32) != (w, h) {
+            return None;
+        }
+        let px = dec.decode().ok()?;
+        Some((px, dec.info()?.pixel_format))
+    })
+    .ok()??;
+    match format {
+        jpeg_decoder::PixelFormat::RGB24 => RgbImage::from_raw(w, h, px),
+        jpeg_decoder::PixelFormat::L8 => image::GrayImage::from_raw(w, h, px).map(|g| DynamicImage::ImageLuma8(g).to_rgb8()),
+        _ => None,
+    }
 }
 
 /// Network input: RGB in [0, 1], CHW.
@@ -234,6 +298,38 @@ mod tests {
             // `image` rounds to u8 (0.5/255); allow float-order slack on top.
             assert!(worst <= 1.01 / 255.0, "{w}x{h}: max diff {} levels", worst * 255.0);
         }
+    }
+
+    #[test]
+    fn dct_reduction_keeps_the_network_size_and_divides_both_sides() {
+        assert_eq!(dct_reduction(3264, 2448, 800), 4); // 816 × 612; 1/8 would be 408
+        assert_eq!(dct_reduction(4032, 3024, 800), 4);
+        assert_eq!(dct_reduction(1920, 1440, 800), 2);
+        assert_eq!(dct_reduction(4032, 3024, 480), 8);
+        assert_eq!(dct_reduction(1024, 768, 800), 1); // under twice the network size
+        assert_eq!(dct_reduction(2049, 1537, 800), 1); // 1/2 would not map back exactly
+        assert_eq!(dct_reduction(2050, 1538, 800), 2);
+    }
+
+    fn jpeg(img: &RgbImage) -> Vec<u8> {
+        let mut out = Vec::new();
+        image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, 95).encode_image(img).unwrap();
+        out
+    }
+
+    #[test]
+    fn reduced_decode_only_for_large_jpegs() {
+        let big = RgbImage::from_fn(2048, 1536, |x, y| image::Rgb([(x / 7) as u8, (y / 5) as u8, ((x + y) / 9) as u8]));
+        let d = decode_image_for(&jpeg(&big), &ImageLimits::default(), 800, 1.0).unwrap();
+        assert_eq!((d.width, d.height, d.reduction, d.rgb.width(), d.rgb.height()), (2048, 1536, 2, 1024, 768));
+        let odd = image::imageops::crop_imm(&big, 0, 0, 2047, 1535).to_image();
+        let d = decode_image_for(&jpeg(&odd), &ImageLimits::default(), 800, 1.0).unwrap();
+        assert_eq!((d.width, d.height, d.reduction, d.rgb.width()), (2047, 1535, 1, 2047));
+        let mut png = Vec::new();
+        image::DynamicImage::ImageRgb8(big).write_to(&mut Cursor::new(&mut png), image::ImageFormat::Png).unwrap();
+        assert_eq!(decode_image_for(&png, &ImageLimits::default(), 800, 1.0).unwrap().reduction, 1);
+        // Errors are the full decoder's.
+        assert!(matches!(decode_image_for(&[0xFF, 0xD8, 0xFF], &ImageLimits::default(), 800, 1.0), Err(_)));
     }
 
     #[test]

@@ -63,6 +63,9 @@ pub struct LocalizerConfig {
     pub fusion_secret: Option<String>,
     /// Network input long side.
     pub long_side: u32,
+    /// A JPEG query is decoded at the smallest DCT scale (1/2, 1/4, 1/8) that keeps its long
+    /// side at least this × the network's (`features::decode_image_for`); 0 decodes in full.
+    pub decode_headroom: f64,
     pub max_pixels: u64,
     pub queue_capacity: usize,
     pub max_batch: usize,
@@ -93,6 +96,7 @@ impl Default for LocalizerConfig {
             fusion: crate::fusion::FusionConfig::default(),
             fusion_secret: None,
             long_side: QUERY_LONG_SIDE,
+            decode_headroom: 1.0,
             max_pixels: features::preprocess::DEFAULT_MAX_PIXELS,
             queue_capacity: 64,
             max_batch: 8,

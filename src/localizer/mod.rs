@@ -284,7 +284,9 @@ impl Localizer {
     pub fn observe(&self, image: &[u8], mut req: ValidatedRequest, opts: &QueryOptions) -> Result<Observed<'_>, LocalizeError> {
         let t_start = Instant::now();
         let mut timing = BTreeMap::new();
-        let img = features::decode_image(image, &ImageLimits { max_pixels: self.cfg.max_pixels, ..Default::default() })
+        let long_side = opts.long_side.or(req.query_long_side).unwrap_or(self.cfg.long_side);
+        let limits = ImageLimits { max_pixels: self.cfg.max_pixels, ..Default::default() };
+        let img = features::decode_image_for(image, &limits, long_side, self.cfg.decode_headroom)
             .map_err(|e| LocalizeError::validation("image", e.to_string(), "a JPEG or PNG image"))?;
         if req.gps.is_none() && !opts.no_exif_gps {
             req.gps = img.exif.gps.as_ref().and_then(sensor::validate::ValidGps::from_exif);
@@ -306,7 +308,7 @@ impl Localizer {
         }
 
         let t_pre = Instant::now();
-        let input = features::preprocess(&img, opts.long_side.or(req.query_long_side).unwrap_or(self.cfg.long_side));
+        let input = features::preprocess(&img, long_side);
         let brightness = matching::mean_brightness_chw(&input.chw);
         lap(&mut timing, "preprocess", t_pre);
         let ex = self.queue.extract(input).map_err(feature_error)?;
