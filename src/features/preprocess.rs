@@ -57,29 +57,8 @@ impl UprightImage {
 /// Decodes a JPEG or PNG: [`check_image`] (format, size limits, a complete container) → decode → RGB8 (16-bit, grayscale and
 /// alpha are converted) → EXIF orientation. A garbage orientation value is ignored with a warning.
 pub fn decode_image(bytes: &[u8], limits: &ImageLimits) -> Result<UprightImage, ImageError> {
-    let ImageHeader { format, width, height } = check_image(bytes, limits.max_pixels)?;
-    let pixels = width as u64 * height as u64;
-    if width < limits.min_side || height < limits.min_side {
-        return Err(ImageError::TooSmall { width, height, min_side: limits.min_side });
-    }
-    let mut reader = ImageReader::with_format(Cursor::new(bytes), format);
-    let mut lim = image::Limits::default();
-    lim.max_image_width = Some(width);
-    lim.max_image_height = Some(height);
-    // 16-bit RGBA is the largest decoded form (8 bytes/px), plus the RGB8 copy.
-    lim.max_alloc = Some(pixels.saturating_mul(8 + 3).saturating_add(1 << 20));
-    reader.limits(lim);
-    let decoded = reader.decode().map_err(|e| ImageError::Decode(e.to_string()))?;
-    let exif = ExifInfo::parse(bytes);
-    let mut img = match decoded {
-        DynamicImage::ImageRgb8(rgb) => DynamicImage::ImageRgb8(rgb),
-        other => DynamicImage::ImageRgb8(other.to_rgb8()),
-    };
-    if let Some(o) = u8::try_from(exif.orientation).ok().and_then(Orientation::from_exif) {
-        img.apply_orientation(o);
-    }
-    let rgb = img.into_rgb8();
-    Ok(UprightImage { width: rgb.width(), height: rgb.height(), rgb, reduction: 1, exif })
+    let header = checked_header(bytes, limits)?;
+    decode_full(bytes, &header)
 }
 
 /// [`decode_image`] for a network input of `long_side`. A JPEG over twice the network size is
@@ -90,25 +69,51 @@ pub fn decode_image(bytes: &[u8], limits: &ImageLimits) -> Result<UprightImage, 
 /// at least `headroom` × the network's (0: always in full). Anything else, or a JPEG the scaled
 /// decoder cannot read, is decoded in full.
 pub fn decode_image_for(bytes: &[u8], limits: &ImageLimits, long_side: u32, headroom: f64) -> Result<UprightImage, ImageError> {
-    let ImageHeader { format, width, height } = check_image(bytes, limits.max_pixels)?;
+    let header = checked_header(bytes, limits)?;
+    let ImageHeader { format, width, height } = header;
     let (nw, nh) = net_size(width, height, long_side);
     let min_long = if headroom > 0.0 { (headroom.max(1.0) * nw.max(nh) as f64).ceil() as u32 } else { u32::MAX };
     let r = dct_reduction(width, height, min_long);
-    if format != image::ImageFormat::Jpeg || r == 1 || width < limits.min_side || height < limits.min_side {
-        return decode_image(bytes, limits);
+    let small = (format == image::ImageFormat::Jpeg && r > 1).then(|| decode_jpeg_reduced(bytes, width, height, r)).flatten();
+    match small {
+        Some(small) => Ok(upright(DynamicImage::ImageRgb8(small), ExifInfo::parse(bytes), r)),
+        None => decode_full(bytes, &header),
     }
-    match decode_jpeg_reduced(bytes, width, height, r) {
-        Some(small) => {
-            let exif = ExifInfo::parse(bytes);
-            let mut img = DynamicImage::ImageRgb8(small);
-            if let Some(o) = u8::try_from(exif.orientation).ok().and_then(Orientation::from_exif) {
-                img.apply_orientation(o);
-            }
-            let rgb = img.into_rgb8();
-            Ok(UprightImage { width: rgb.width() * r, height: rgb.height() * r, rgb, reduction: r, exif })
-        }
-        None => decode_image(bytes, limits),
+}
+
+/// [`check_image`], and both sides at least the minimum.
+fn checked_header(bytes: &[u8], limits: &ImageLimits) -> Result<ImageHeader, ImageError> {
+    let header = check_image(bytes, limits.max_pixels)?;
+    if header.width < limits.min_side || header.height < limits.min_side {
+        return Err(ImageError::TooSmall { width: header.width, height: header.height, min_side: limits.min_side });
     }
+    Ok(header)
+}
+
+/// Every pixel of a checked image, within the memory its header allows.
+fn decode_full(bytes: &[u8], &ImageHeader { format, width, height }: &ImageHeader) -> Result<UprightImage, ImageError> {
+    let mut reader = ImageReader::with_format(Cursor::new(bytes), format);
+    let mut lim = image::Limits::default();
+    lim.max_image_width = Some(width);
+    lim.max_image_height = Some(height);
+    // 16-bit RGBA is the largest decoded form (8 bytes/px), plus the RGB8 copy.
+    lim.max_alloc = Some((width as u64 * height as u64).saturating_mul(8 + 3).saturating_add(1 << 20));
+    reader.limits(lim);
+    let decoded = reader.decode().map_err(|e| ImageError::Decode(e.to_string()))?;
+    let img = match decoded {
+        DynamicImage::ImageRgb8(rgb) => DynamicImage::ImageRgb8(rgb),
+        other => DynamicImage::ImageRgb8(other.to_rgb8()),
+    };
+    Ok(upright(img, ExifInfo::parse(bytes), 1))
+}
+
+/// The decoded pixels turned by the EXIF orientation; the upright size is theirs × `reduction`.
+fn upright(mut img: DynamicImage, exif: ExifInfo, reduction: u32) -> UprightImage {
+    if let Some(o) = u8::try_from(exif.orientation).ok().and_then(Orientation::from_exif) {
+        img.apply_orientation(o);
+    }
+    let rgb = img.into_rgb8();
+    UprightImage { width: rgb.width() * reduction, height: rgb.height() * reduction, rgb, reduction, exif }
 }
 
 /// The largest DCT scale denominator r ∈ {8, 4, 2} that divides both sides and keeps the long
@@ -329,7 +334,7 @@ mod tests {
         image::DynamicImage::ImageRgb8(big).write_to(&mut Cursor::new(&mut png), image::ImageFormat::Png).unwrap();
         assert_eq!(decode_image_for(&png, &ImageLimits::default(), 800, 1.0).unwrap().reduction, 1);
         // Errors are the full decoder's.
-        assert!(matches!(decode_image_for(&[0xFF, 0xD8, 0xFF], &ImageLimits::default(), 800, 1.0), Err(_)));
+        assert!(decode_image_for(&[0xFF, 0xD8, 0xFF], &ImageLimits::default(), 800, 1.0).is_err());
     }
 
     #[test]
