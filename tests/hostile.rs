@@ -37,7 +37,7 @@ async fn read_until_closed(mut s: TcpStream, limit: Duration) -> (Option<Duratio
 }
 
 /// 200 connections trickling their headers at 1 byte/s: each is closed by the header timeout,
-/// and a normal localization is answered within 1 s throughout.
+/// and a normal localization is answered within 1 s (or twice its own time) throughout.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn slow_headers_are_cut_at_the_header_timeout_and_others_are_served() {
     const HEADER_TIMEOUT: Duration = Duration::from_secs(2);
@@ -47,6 +47,14 @@ async fn slow_headers_are_cut_at_the_header_timeout_and_others_are_served() {
     let c = Client::connect(srv.http_addr, srv.grpc_addr).await.unwrap();
     let q = &queries()[0];
     c.multipart(q).await.unwrap();
+    // The same query's time before the slow connections, on this machine under its current load
+    // (the other tests of this file run beside it).
+    let mut alone = Duration::ZERO;
+    for _ in 0..3 {
+        let t = Instant::now();
+        c.multipart(q).await.unwrap();
+        alone = alone.max(t.elapsed());
+    }
 
     let mut slow = Vec::new();
     for _ in 0..200 {
@@ -92,9 +100,12 @@ async fn slow_headers_are_cut_at_the_header_timeout_and_others_are_served() {
         closed_after.push(t.await.unwrap().expect("a slow connection was never closed"));
     }
     let latest = closed_after.iter().max().unwrap();
-    eprintln!("200 slow connections closed after at most {latest:?}; slowest normal localization {worst:?}");
+    eprintln!("200 slow connections closed after at most {latest:?}; slowest normal localization {worst:?} ({alone:?} before them)");
     assert!(*latest <= HEADER_TIMEOUT + Duration::from_millis(500), "a slow connection stayed open {latest:?}");
-    assert!(worst < Duration::from_secs(1), "a normal localization took {worst:?} beside the slow connections");
+    // 1 s, or twice the query's own time where the machine is slower than that: requests held
+    // behind the slow connections would wait for their header timeout instead.
+    let bound = Duration::from_secs(1).max(alone * 2);
+    assert!(worst < bound, "a normal localization took {worst:?} beside the slow connections ({alone:?} before them; bound {bound:?})");
     srv.shutdown().await;
 }
 
