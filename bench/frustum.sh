@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The prior-frustum pruning on the development benchmark: the sub-map's size, the matching time
-# and the recall with the pruning (the default, 3σ) and without it, at the queries' own GPS
-# accuracy (10 m) and at a stated 3 m. Needs the maps and queries of bench/devset.sh in WORK_DIR.
+# and the recall with the pruning (the default, 3σ) and without it, with every query's GPS
+# accuracy set to 10 m and to 3 m (the lund queries carry their EXIF 5 m, two of them the 10 m
+# default). Needs the maps and queries of bench/devset.sh in WORK_DIR.
 #   bash bench/frustum.sh [WORK_DIR]      env: MATCHERS="direct auto" GPS_SIGMAS="10 3"
 # Calibration = lund folds 0, 2, 4 (odd frames); test = folds 1, 3, 5 (even frames); herzjesus-p8
 # (when its map is there) is test only.

@@ -294,7 +294,7 @@ impl Localizer {
         let camera = camera::query_camera(req.camera.as_ref(), &img)?;
         lap(&mut timing, "decode", t_start);
 
-        let gps = req.gps.as_ref().map(|g| (g, self.cfg.prior.radius_m(g.horizontal_accuracy_m)));
+        let gps = req.gps.as_ref().map(|g| (g, self.cfg.prior.coverage_radius_m(g.horizontal_accuracy_m)));
         let Some(map) = self.maps.select(req.map.as_deref(), gps)? else {
             return Ok(Observed::NoCoverage(not_localized(None, Reason::NoMapCoverage, timing, t_start, &req)));
         };

@@ -18,18 +18,34 @@ pub struct PriorConfig {
     pub tau_o_deg: f64,
     /// τ_ε: minimum gravity-direction tolerance for pose hypotheses (degrees).
     pub tau_eps_deg: f64,
+    /// The retrieval radius grows past τ_t to this many σ_h of the fix. 2, chosen on the
+    /// development benchmark's calibration half over 3: a wider disc lets the global descriptor
+    /// pick references farther from the fix, and at night it picks wrong ones.
+    #[serde(default = "default_gate_sigmas")]
+    pub gate_sigmas: f64,
+}
+
+fn default_gate_sigmas() -> f64 {
+    2.0
 }
 
 impl Default for PriorConfig {
     fn default() -> Self {
-        Self { tau_t_m: 20.0, tau_o_deg: 60.0, tau_eps_deg: 2.0 }
+        Self { tau_t_m: 20.0, tau_o_deg: 60.0, tau_eps_deg: 2.0, gate_sigmas: default_gate_sigmas() }
     }
 }
 
+/// How many σ_h a map's coverage test allows: generous, since a miss answers NO_MAP_COVERAGE.
+const COVERAGE_SIGMAS: f64 = 3.0;
+
 impl PriorConfig {
-    /// Effective retrieval radius max(τ_t, 3σ_h); σ unknown → τ_t.
+    /// Effective retrieval radius max(τ_t, gate_sigmas·σ_h); σ unknown → τ_t.
     pub fn radius_m(&self, horizontal_sigma_m: Option<f64>) -> f64 {
-        self.tau_t_m.max(3.0 * horizontal_sigma_m.unwrap_or(0.0))
+        self.tau_t_m.max(self.gate_sigmas * horizontal_sigma_m.unwrap_or(0.0))
+    }
+    /// The disc about the fix that must meet a map's coverage: max(τ_t, 3σ_h).
+    pub fn coverage_radius_m(&self, horizontal_sigma_m: Option<f64>) -> f64 {
+        self.tau_t_m.max(COVERAGE_SIGMAS * horizontal_sigma_m.unwrap_or(0.0))
     }
     /// Principal-axis gate max(τ_o, 3σ_heading), capped at 180° (beyond that it gates nothing).
     pub fn axis_gate_deg(&self, heading_sigma_deg: Option<f64>) -> f64 {

@@ -184,7 +184,10 @@ fn gates_from_accuracies() {
     let cfg = PriorConfig::default();
     assert_eq!(cfg.radius_m(None), 20.0);
     assert_eq!(cfg.radius_m(Some(5.0)), 20.0);
-    assert_eq!(cfg.radius_m(Some(10.0)), 30.0);
+    assert_eq!(cfg.radius_m(Some(10.0)), 20.0);
+    assert_eq!(cfg.radius_m(Some(15.0)), 30.0);
+    assert_eq!(cfg.coverage_radius_m(Some(10.0)), 30.0);
+    assert_eq!(cfg.coverage_radius_m(None), 20.0);
     assert_eq!(cfg.axis_gate_deg(Some(10.0)), 60.0);
     assert_eq!(cfg.axis_gate_deg(Some(25.0)), 75.0);
     assert_eq!(cfg.axis_gate_deg(Some(90.0)), 180.0);
@@ -194,14 +197,14 @@ fn gates_from_accuracies() {
     let frame = EnuFrame::new(Geodetic::new(55.6982, 13.1954, 37.0).unwrap());
     let r = parse(EXAMPLE).unwrap();
     let p = SensorPrior::from_request(&r, &frame, &cfg);
-    assert_eq!(p.radius_m, Some(30.0));
+    assert_eq!(p.radius_m, Some(20.0));
     assert_eq!(p.axis_gate_deg, Some(60.0));
     assert_eq!(p.gravity_gate_deg, Some(2.0));
     assert!(p.position_enu.unwrap().norm() < 1e-6);
-    // Hand-made layout: points 25 m and 35 m north of the GPS position.
-    assert!(p.within_radius([0.0, 25.0], 1.0));
-    assert!(!p.within_radius([0.0, 35.0], 1.0));
-    assert!(p.within_radius([0.0, 35.0], 2.0));
+    // Hand-made layout: points 15 m and 25 m north of the GPS position.
+    assert!(p.within_radius([0.0, 15.0], 1.0));
+    assert!(!p.within_radius([0.0, 25.0], 1.0));
+    assert!(p.within_radius([0.0, 25.0], 2.0));
     // Reference axes: along the query heading passes; 90° away fails; passes when widened 2×.
     let az = |deg: f64| Vector3::new(deg.to_radians().sin(), deg.to_radians().cos(), 0.0);
     assert!(p.axis_gate_accepts(&az(312.5 + 30.0), 1.0));
