@@ -163,6 +163,35 @@ async fn stalled_uploads_hold_no_more_than_the_budget_and_are_closed_at_the_body
     srv.shutdown().await;
 }
 
+/// A stream opened without `grpc-timeout` lives past the default deadline: that bounds each
+/// frame, not an AR session that streams for minutes.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_stream_without_grpc_timeout_outlives_the_default_deadline() {
+    let mut cfg = common::server_config(maps_dir());
+    cfg.limits.default_deadline = Duration::from_secs(2);
+    let srv = start_with(cfg).await;
+    let c = Client::connect(srv.http_addr, srv.grpc_addr).await.unwrap();
+    let q = &queries()[0];
+    let frame = sensloc::server::convert::metadata_to_proto(q.image.clone(), &q.request).unwrap();
+    let (tx, rx) = tokio::sync::mpsc::channel::<pb::LocalizeRequest>(1);
+    let mut out = c.grpc.clone().localize_stream(tokio_stream::wrappers::ReceiverStream::new(rx)).await.unwrap().into_inner();
+    let t0 = Instant::now();
+    for i in 0..2 {
+        if i == 1 {
+            tokio::time::sleep(Duration::from_millis(2500).saturating_sub(t0.elapsed())).await;
+        }
+        tx.send(frame.clone()).await.unwrap();
+        let r = out.message().await.unwrap_or_else(|e| panic!("frame {i} at {:?}: {e}", t0.elapsed())).expect("a result");
+        match r.outcome.unwrap() {
+            pb::stream_result::Outcome::Result(res) => assert_eq!(res.status, pb::Status::Localized as i32, "frame {i}"),
+            pb::stream_result::Outcome::Error(e) => panic!("frame {i} at {:?}: {e:?}", t0.elapsed()),
+        }
+    }
+    drop(tx);
+    assert!(out.message().await.unwrap().is_none(), "the stream ends when the client closes it");
+    srv.shutdown().await;
+}
+
 /// Sends `LocalizeStream` through hyper directly (no tonic client deadline) with `grpc-timeout`
 /// and no frame: the server ends it with DEADLINE_EXCEEDED at the deadline.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

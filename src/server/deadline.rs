@@ -74,17 +74,21 @@ pub fn requested_timeout(headers: &HeaderMap) -> Result<Option<Duration>, ApiErr
 pub struct Deadline {
     pub start: Instant,
     pub at: Instant,
+    /// The client asked for it (a timeout header), rather than the configured default. A stream
+    /// is bounded only by a requested one: the default is per frame, not per session.
+    pub requested: bool,
 }
 
 impl Deadline {
     pub fn from_headers(headers: &HeaderMap, limits: &Limits) -> Result<Self, ApiError> {
-        let timeout = requested_timeout(headers)?.unwrap_or(limits.default_deadline).min(limits.max_deadline);
-        Ok(Self::after(timeout))
+        let requested = requested_timeout(headers)?;
+        let timeout = requested.unwrap_or(limits.default_deadline).min(limits.max_deadline);
+        Ok(Self { requested: requested.is_some(), ..Self::after(timeout) })
     }
 
     pub fn after(timeout: Duration) -> Self {
         let start = Instant::now();
-        Self { start, at: start + timeout }
+        Self { start, at: start + timeout, requested: false }
     }
 
     pub fn elapsed_ms(&self) -> f64 {
@@ -141,6 +145,7 @@ mod tests {
         let limits = Limits::default();
         let d = Deadline::from_headers(&HeaderMap::new(), &limits).unwrap();
         assert_eq!(d.at - d.start, Duration::from_secs(10));
+        assert!(!d.requested, "the default is not the client's");
         let mut h = HeaderMap::new();
         h.insert("grpc-timeout", "5H".parse().unwrap());
         let d = Deadline::from_headers(&h, &limits).unwrap();
@@ -149,6 +154,7 @@ mod tests {
         h.insert(HTTP_TIMEOUT_HEADER, "250".parse().unwrap());
         let d = Deadline::from_headers(&h, &limits).unwrap();
         assert_eq!(d.at - d.start, Duration::from_millis(250));
+        assert!(d.requested);
     }
 
     #[test]

@@ -125,7 +125,7 @@ impl Localization for LocalizationService {
             }
         };
         let peer = super::peer_ip(req.extensions());
-        let stream_deadline = req.extensions().get::<Deadline>().copied();
+        let stream_deadline = req.extensions().get::<Deadline>().copied().filter(|d| d.requested);
         let mut inbound = req.into_inner();
         let (tx, rx) = mpsc::channel::<Result<pb::StreamResult, Status>>(2);
         let core = self.core.clone();
