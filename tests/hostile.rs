@@ -176,10 +176,9 @@ async fn a_stream_without_grpc_timeout_outlives_the_default_deadline() {
     let (tx, rx) = tokio::sync::mpsc::channel::<pb::LocalizeRequest>(1);
     let mut out = c.grpc.clone().localize_stream(tokio_stream::wrappers::ReceiverStream::new(rx)).await.unwrap().into_inner();
     let t0 = Instant::now();
-    for i in 0..2 {
-        if i == 1 {
-            tokio::time::sleep(Duration::from_millis(2500).saturating_sub(t0.elapsed())).await;
-        }
+    // The second frame is sent after the 2 s default has passed since the stream opened.
+    for (i, sent_at) in [Duration::ZERO, Duration::from_millis(2500)].into_iter().enumerate() {
+        tokio::time::sleep(sent_at.saturating_sub(t0.elapsed())).await;
         tx.send(frame.clone()).await.unwrap();
         let r = out.message().await.unwrap_or_else(|e| panic!("frame {i} at {:?}: {e}", t0.elapsed())).expect("a result");
         match r.outcome.unwrap() {

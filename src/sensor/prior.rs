@@ -41,11 +41,14 @@ const COVERAGE_SIGMAS: f64 = 3.0;
 impl PriorConfig {
     /// Effective retrieval radius max(τ_t, gate_sigmas·σ_h); σ unknown → τ_t.
     pub fn radius_m(&self, horizontal_sigma_m: Option<f64>) -> f64 {
-        self.tau_t_m.max(self.gate_sigmas * horizontal_sigma_m.unwrap_or(0.0))
+        self.disc_m(self.gate_sigmas, horizontal_sigma_m)
     }
     /// The disc about the fix that must meet a map's coverage: max(τ_t, 3σ_h).
     pub fn coverage_radius_m(&self, horizontal_sigma_m: Option<f64>) -> f64 {
-        self.tau_t_m.max(COVERAGE_SIGMAS * horizontal_sigma_m.unwrap_or(0.0))
+        self.disc_m(COVERAGE_SIGMAS, horizontal_sigma_m)
+    }
+    fn disc_m(&self, sigmas: f64, horizontal_sigma_m: Option<f64>) -> f64 {
+        self.tau_t_m.max(sigmas * horizontal_sigma_m.unwrap_or(0.0))
     }
     /// Principal-axis gate max(τ_o, 3σ_heading), capped at 180° (beyond that it gates nothing).
     pub fn axis_gate_deg(&self, heading_sigma_deg: Option<f64>) -> f64 {
