@@ -23,6 +23,7 @@ pub mod error;
 pub mod exif;
 pub mod image_check;
 pub mod keypoints;
+pub mod low_light;
 pub mod preprocess;
 pub mod queue;
 pub mod runtime;

@@ -61,6 +61,9 @@ pub struct LocalizerConfig {
     /// Secret of the `fusion_state` signature (`SENSLOC_FUSION_SECRET`); never serialized.
     #[serde(skip)]
     pub fusion_secret: Option<String>,
+    /// Contrast remapping of a dark query's grey before the network; off (`none`), which the
+    /// calibration half chose over CLAHE, gamma and denoising (docs/eval.md, "Low-light contrast").
+    pub low_light: features::low_light::LowLightConfig,
     /// Network input long side.
     pub long_side: u32,
     /// A JPEG query is decoded at the smallest DCT scale (1/2, 1/4, 1/8) that keeps its long
@@ -95,6 +98,7 @@ impl Default for LocalizerConfig {
             decision: DecisionConfig::default(),
             fusion: crate::fusion::FusionConfig::default(),
             fusion_secret: None,
+            low_light: features::low_light::LowLightConfig::default(),
             long_side: QUERY_LONG_SIDE,
             decode_headroom: 1.0,
             max_pixels: features::preprocess::DEFAULT_MAX_PIXELS,

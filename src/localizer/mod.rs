@@ -308,8 +308,12 @@ impl Localizer {
         }
 
         let t_pre = Instant::now();
-        let input = features::preprocess(&img, long_side);
+        let mut input = features::preprocess(&img, long_side);
+        // The brightness of the frame as shot: it also picks θ and `auto`'s path.
         let brightness = matching::mean_brightness_chw(&input.chw);
+        if self.cfg.low_light.applies(brightness) {
+            self.cfg.low_light.apply(&mut input.chw, input.width as usize, input.height as usize);
+        }
         lap(&mut timing, "preprocess", t_pre);
         let ex = self.queue.extract(input).map_err(feature_error)?;
         timing.insert("queue".into(), ex.queue_ms);
