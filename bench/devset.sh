@@ -8,6 +8,8 @@
 #        MATCHERS="direct lighterglue auto"   TRIANGULATE=colmap (or xfeat)
 #        PIPELINE=file.json  pipeline settings for `sensloc eval --pipeline`, TAG=name for its records
 #        BUILD_ARGS="--pair-matcher lighterglue" extra `map build` flags, MAPTAG=-glue naming those maps
+#        NIGHT_SEEDS="8 9"  more seeds of the night degradation (its light pools, noise and blur
+#        are drawn per seed), pooled into the night rows: 15 calibration frames are too few to tell
 # - lund, 6-fold: fold f holds out frames f+1, f+7, f+13, ... and localizes each against a map
 #   built without it (and without the other held-out frames; its neighbours along the walk stay
 #   in the map, as in leave-one-out). Folds 0, 2, 4 hold the odd frames: the CALIBRATION half;
@@ -20,6 +22,7 @@ W=${1:-target/devset}
 SIDES=${SIDES:-640:800}
 MATCHERS=${MATCHERS:-direct lighterglue auto}
 TRIANGULATE=${TRIANGULATE:-colmap}
+NIGHT_SEEDS=${NIGHT_SEEDS-8 9}
 BIN=${SENSLOC_BIN:-target/release/sensloc}
 [ -n "${SENSLOC_BIN:-}" ] || cargo build --release --quiet
 LUND=${SENSLOC_LUND:-data/lund}
@@ -34,6 +37,10 @@ evaluate() {  # map queries out_prefix query_side
   for m in $MATCHERS; do
     "$BIN" eval --map "$1" --queries "$2" --degrade none,dark,night --seed 7 --matcher "$m" --long-side "$4" \
       "${PIPE[@]}" --json "$3.$m.json" > /dev/null 2> "$3.$m.log" || { echo "eval failed: $3.$m.log" >&2; tail -5 "$3.$m.log" >&2; exit 1; }
+    for seed in $NIGHT_SEEDS; do
+      "$BIN" eval --map "$1" --queries "$2" --degrade night --seed "$seed" --matcher "$m" --long-side "$4" \
+        "${PIPE[@]}" --json "$3.$m.night-s$seed.json" > /dev/null 2> "$3.$m.night-s$seed.log" || { echo "eval failed: $3.$m.night-s$seed.log" >&2; exit 1; }
+    done
   done
 }
 for s in $SIDES; do

@@ -38,13 +38,10 @@ def variants():
 
 
 def split(v, name):
+    """The records of one variant on one split, with the night runs of every extra seed."""
     tri, ms, qs, m = v
-    f = f"eval-{tri}-{ms}-{qs}.{m}.json"
-    if name == "calibration":
-        return load(f"{W}/lund-f[024]/{f}")
-    if name == "test":
-        return load(f"{W}/lund-f[135]/{f}")
-    return load(f"{W}/herzjesus/{f}")
+    d = {"calibration": "lund-f[024]", "test": "lund-f[135]"}.get(name, "herzjesus")
+    return sum((load(f"{W}/{d}/eval-{tri}-{ms}-{qs}.{m}{s}.json") for s in ("", ".night-s*")), [])
 
 
 def within(r, t, a):
