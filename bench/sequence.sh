@@ -4,6 +4,8 @@
 # of the frames before it through simulated VIO, under day, `dark` and `night`.
 #   bash bench/sequence.sh [WORK_DIR]     (WORK_DIR of bench/devset.sh, default target/devset)
 #   env: PIPELINE=file.json (sensloc eval --pipeline), TAG=name, VIO="--vio-drift 0.01 ..."
+#        NIGHT_SEEDS="8 9": the walks again at night with these seeds of the degradation (and of
+#        the simulated VIO), each its own record
 # - CALIBRATION: the odd frames (folds 0, 2, 4) as one walk, a frame every ~12 m (8 s);
 # - TEST: the even frames (folds 1, 3, 5), the same way;
 # - herzjesus-p8 (../shared, development only): its 3 day queries by position, TEST only.
@@ -14,6 +16,7 @@ BIN=${SENSLOC_BIN:-target/release/sensloc}
 [ -n "${SENSLOC_BIN:-}" ] || cargo build --release --quiet
 HJ=${SENSLOC_HERZJESUS:-../shared/data/herzjesus-p8}
 MS=${MAP_SIDE:-640}; QS=${QUERY_SIDE:-800}
+NIGHT_SEEDS=${NIGHT_SEEDS-8 9}
 PIPE=()
 [ -z "${PIPELINE:-}" ] || PIPE=(--pipeline "$PIPELINE")
 read -r -a VIO_ARGS <<< "${VIO:-}"
@@ -24,9 +27,15 @@ half() {  # name folds...
   local parts=()
   for f in "$@"; do parts+=(--sequence-part "$W/lund-f$f/map-colmap-$MS,$W/lund-f$f/queries/queries.jsonl"); done
   echo "== $(date +%T) lund $name (folds $first $*)" >&2
-  "$BIN" eval --sequence --map "$W/lund-f$first/map-colmap-$MS" --queries "$W/lund-f$first/queries/queries.jsonl" "${parts[@]}" \
-    --degrade none,dark,night --seed 7 --long-side "$QS" --frame-interval-s 8 "${VIO_ARGS[@]}" "${PIPE[@]}" \
-    --json "$W/sequence-$name${TAG:-}.json"
+  run() {  # degradations seed json
+    "$BIN" eval --sequence --map "$W/lund-f$first/map-colmap-$MS" --queries "$W/lund-f$first/queries/queries.jsonl" "${parts[@]}" \
+      --degrade "$1" --seed "$2" --long-side "$QS" --frame-interval-s 8 "${VIO_ARGS[@]}" "${PIPE[@]}" --json "$3"
+  }
+  run none,dark,night 7 "$W/sequence-$name${TAG:-}.json"
+  for seed in $NIGHT_SEEDS; do
+    echo "== $(date +%T) lund $name at night, seed $seed" >&2
+    run night "$seed" "$W/sequence-$name${TAG:-}-night-s$seed.json"
+  done
 }
 for f in 0 1 2 3 4 5; do
   [ -f "$W/lund-f$f/map-colmap-$MS/manifest.json" ] || { echo "no $W/lund-f$f/map-colmap-$MS: run bench/devset.sh $W first" >&2; exit 1; }
