@@ -32,14 +32,16 @@ PIPE=()
 [ -z "${PIPELINE:-}" ] || PIPE=(--pipeline "$PIPELINE")
 mkdir -p "$W"
 export RUST_LOG=warn
+eval_one() {  # map queries matcher query_side degradations seed out_prefix
+  "$BIN" eval --map "$1" --queries "$2" --degrade "$5" --seed "$6" --matcher "$3" --long-side "$4" \
+    "${PIPE[@]}" --json "$7.json" > /dev/null 2> "$7.log" || { echo "eval failed: $7.log" >&2; tail -5 "$7.log" >&2; exit 1; }
+}
 evaluate() {  # map queries out_prefix query_side
-  local m
+  local m seed
   for m in $MATCHERS; do
-    "$BIN" eval --map "$1" --queries "$2" --degrade none,dark,night --seed 7 --matcher "$m" --long-side "$4" \
-      "${PIPE[@]}" --json "$3.$m.json" > /dev/null 2> "$3.$m.log" || { echo "eval failed: $3.$m.log" >&2; tail -5 "$3.$m.log" >&2; exit 1; }
+    eval_one "$1" "$2" "$m" "$4" none,dark,night 7 "$3.$m"
     for seed in $NIGHT_SEEDS; do
-      "$BIN" eval --map "$1" --queries "$2" --degrade night --seed "$seed" --matcher "$m" --long-side "$4" \
-        "${PIPE[@]}" --json "$3.$m.night-s$seed.json" > /dev/null 2> "$3.$m.night-s$seed.log" || { echo "eval failed: $3.$m.night-s$seed.log" >&2; exit 1; }
+      eval_one "$1" "$2" "$m" "$4" night "$seed" "$3.$m.night-s$seed"
     done
   done
 }

@@ -117,10 +117,8 @@ fn clahe(grey: &[f32], w: usize, h: usize, tiles: usize, clip_limit: f32) -> Vec
             }
         }
     }
-    let lookup = |t: usize, v: f32| {
-        let b = bin(v);
-        let k = b as usize;
-        let f = b - k as f32;
+    // A tile's mapping at bin k, a fraction f into it.
+    let lookup = |t: usize, (k, f): (usize, f32)| {
         let m = &maps[t];
         m[k] + f * (m[k + 1] - m[k])
     };
@@ -137,7 +135,8 @@ fn clahe(grey: &[f32], w: usize, h: usize, tiles: usize, clip_limit: f32) -> Vec
         let (j0, j1, fy) = axis(y, ty);
         for x in 0..w {
             let (i0, i1, fx) = axis(x, tx);
-            let v = grey[y * w + x];
+            let b = bin(grey[y * w + x]);
+            let v = (b as usize, b.fract());
             let top = (1.0 - fx) * lookup(j0 * tx + i0, v) + fx * lookup(j0 * tx + i1, v);
             let bottom = (1.0 - fx) * lookup(j1 * tx + i0, v) + fx * lookup(j1 * tx + i1, v);
             out[y * w + x] = (1.0 - fy) * top + fy * bottom;
