@@ -84,6 +84,33 @@ fn demo_queries_without_gps() {
     assert_all_within(&run(&["gps"]), 0.5, "no GPS");
 }
 
+/// Search by projection polishes every demo pose (it moves, and stays within 0.5 m and 2° of the
+/// truth) without touching the decision: the inlier figures are the first pass's.
+#[test]
+fn search_by_projection_polishes_the_pose_and_leaves_the_decision_alone() {
+    let (queries, _) = read_queries(QUERIES.as_ref()).unwrap();
+    let cfg = |enabled| LocalizerConfig { guided: sensloc::matching::guided::GuidedConfig { enabled, ..Default::default() }, ..Default::default() };
+    let first_only = Localizer::from_maps_dir(MAP.as_ref(), cfg(false)).unwrap();
+    let polished = Localizer::from_maps_dir(MAP.as_ref(), cfg(true)).unwrap();
+    let pose = |r: &LocalizeResult| {
+        let p = r.cam_from_world.clone().expect("a LOCALIZED pose");
+        sensloc::pose::CamFromWorld::from_wxyz(p.rotation_wxyz, p.translation).unwrap()
+    };
+    for (i, q) in queries.iter().enumerate() {
+        let (jpeg, meta) = query(i);
+        let a = first_only.localize(&jpeg, &meta).unwrap();
+        let b = polished.localize(&jpeg, &meta).unwrap();
+        assert_eq!((a.status, b.status), (Status::Localized, Status::Localized), "{}", q.record.id);
+        assert_eq!(a.inliers, b.inliers, "{}: the decision's figures changed", q.record.id);
+        assert!(b.timing_ms.contains_key("guided") && !a.timing_ms.contains_key("guided"));
+        let moved = (pose(&a).centre() - pose(&b).centre()).norm();
+        let (t, rot) = pose_error(&pose(&b), &q.gt.expect("demo queries have ground truth"));
+        eprintln!("{}: polished {t:.3} m, {rot:.2}°, moved {moved:.3} m", q.record.id);
+        assert!(moved > 1e-6, "{}: the polish did not move the pose", q.record.id);
+        assert!(t <= 0.5 && rot <= 2.0, "{}: polished {t:.3} m / {rot:.2}° from the truth", q.record.id);
+    }
+}
+
 /// Every LOCALIZED answer meets the decision rule and is within the rule's accuracy limits of
 /// the truth, also when a tighter RANSAC threshold and a stricter matching threshold push the
 /// inliers down to the rule's limits (on the demo queries these settings give, among others,

@@ -9,7 +9,7 @@ use rand::{Rng, SeedableRng};
 use rand_distr_free::normal;
 use sensloc::pose::rotation::{exp_so3, rotation_angle_deg, WORLD_DOWN};
 use sensloc::pose::{
-    estimate_absolute_pose, AbsolutePoseOptions, CamFromWorld, Camera, CameraModel, PoseError, PoseMode,
+    estimate_absolute_pose, polish_absolute_pose, AbsolutePoseOptions, CamFromWorld, Camera, CameraModel, PoseError, PoseMode,
 };
 
 /// Box–Muller normal samples (keeps the dev-dependencies to proptest).
@@ -138,6 +138,27 @@ fn refinement_lowers_the_error() {
     let (er0, ep0) = errors(&raw.pose, &s.pose);
     let (er1, ep1) = errors(&refined.pose, &s.pose);
     assert!(er1 < er0 && ep1 < ep0, "raw {er0} {ep0}, refined {er1} {ep1}");
+}
+
+/// A pose found from 40 matches, polished with 800 more: closer to the truth, the polished
+/// inliers include the new matches, and a start outside every correspondence's threshold is
+/// refused rather than moved.
+#[test]
+fn polishing_with_more_matches_lowers_the_error() {
+    let s = scene(35, 840, 0.2, 1.5, pinhole());
+    let opts = AbsolutePoseOptions::with_threshold(PoseMode::Up2p, 6.0);
+    let g = Some((s.gravity, 0.5));
+    // The last 40 correspondences alone (all inliers, the outliers are the first 168), as a weak
+    // first pass.
+    let first = estimate_absolute_pose(&s.p2[800..], &s.p3[800..], &s.camera, g, &opts).unwrap();
+    let polished = polish_absolute_pose(&s.p2, &s.p3, &s.camera, g, &first.pose, &opts).unwrap();
+    let (er0, ep0) = errors(&first.pose, &s.pose);
+    let (er1, ep1) = errors(&polished.pose, &s.pose);
+    assert!(ep1 < 0.5 * ep0 && er1 < er0, "first {er0}° {ep0} m, polished {er1}° {ep1} m");
+    assert!(polished.stats.num_inliers > 600, "{}", polished.stats.num_inliers);
+    // Moved 30 m: nothing reprojects within the threshold, so there is nothing to polish on.
+    let far = CamFromWorld::new(s.pose.rotation, s.pose.translation + Vector3::new(30.0, 0.0, 0.0));
+    assert!(matches!(polish_absolute_pose(&s.p2, &s.p3, &s.camera, g, &far, &opts), Err(PoseError::NoPoseFound(_))));
 }
 
 /// ≥ 200 noisy re-draws of one problem: empirical centre covariance within a factor 2 of the

@@ -64,6 +64,8 @@ pub struct LocalizerConfig {
     /// Contrast remapping of a dark query's grey before the network; off (`none`), which the
     /// calibration half chose over CLAHE, gamma and denoising (docs/eval.md, "Low-light contrast").
     pub low_light: features::low_light::LowLightConfig,
+    /// Search by projection after the first pose (`matching::guided`).
+    pub guided: crate::matching::guided::GuidedConfig,
     /// Network input long side.
     pub long_side: u32,
     /// A JPEG query is decoded at the smallest DCT scale (1/2, 1/4, 1/8) that keeps its long
@@ -99,6 +101,7 @@ impl Default for LocalizerConfig {
             fusion: crate::fusion::FusionConfig::default(),
             fusion_secret: None,
             low_light: features::low_light::LowLightConfig::default(),
+            guided: crate::matching::guided::GuidedConfig::default(),
             long_side: QUERY_LONG_SIDE,
             decode_headroom: 1.0,
             max_pixels: features::preprocess::DEFAULT_MAX_PIXELS,

@@ -443,6 +443,7 @@ impl Localizer {
             }
             Err(e) => return Err(internal(e)),
         };
+        let est = if self.cfg.guided.enabled { self.polish_by_projection(obs, retrieved, &c, est, gravity, &popts, stage) } else { est };
         let s = &est.stats;
         result.inliers = InlierStats {
             num_matches: p2.len(),
@@ -468,6 +469,55 @@ impl Localizer {
         result.timing_ms = finish(obs.timing.clone(), t_start);
         let single = verdict.is_none().then_some((est.pose, est.covariance));
         Ok((result, frame_matches(&obs.camera, &c, single)))
+    }
+
+    /// Stage 6b: the pose polished on its inliers and on the sub-map points found near where it
+    /// projects them (`matching::guided`). Those matches are drawn towards the pose that found
+    /// them, so the inlier figures, the covariance and hence the decision stay the first pass's;
+    /// and a polished pose that loses a tenth of the first pass's inliers is not taken.
+    #[allow(clippy::too_many_arguments)]
+    fn polish_by_projection(
+        &self,
+        obs: &mut Observation,
+        retrieved: &Retrieved,
+        c: &Correspondences,
+        est: pose::AbsolutePoseResult,
+        gravity: Option<(Vector3<f64>, f64)>,
+        popts: &AbsolutePoseOptions,
+        stage: &str,
+    ) -> pose::AbsolutePoseResult {
+        let t = Instant::now();
+        let map = &obs.map.map;
+        let mut desc = Vec::new();
+        map.gather_descriptors(&retrieved.points, &mut desc);
+        let projected: Vec<(u32, [f64; 2])> = retrieved
+            .points
+            .iter()
+            .enumerate()
+            .filter_map(|(row, &id)| obs.camera.project(&est.pose.transform(&map.point_position(id as usize))).map(|p| (row as u32, [p.x, p.y])))
+            .collect();
+        let found = matching::guided::search_by_projection(&obs.features, &desc, &projected, &self.cfg.guided, self.cfg.matcher.min_cell_reliability);
+        // The first pass's inliers, then the points found that they do not already hold.
+        let key = |x: &Vector3<f64>| [x.x.to_bits(), x.y.to_bits(), x.z.to_bits()];
+        let first: Vec<usize> = (0..c.points2d.len()).filter(|&i| est.inliers[i]).collect();
+        let held: std::collections::HashSet<[u64; 3]> = first.iter().map(|&i| key(&c.points3d[i])).collect();
+        let mut p2: Vec<Vector2<f64>> = first.iter().map(|&i| c.points2d[i]).collect();
+        let mut p3: Vec<Vector3<f64>> = first.iter().map(|&i| c.points3d[i]).collect();
+        for m in &found {
+            let x = map.point_position(retrieved.points[m.point as usize] as usize);
+            if !held.contains(&key(&x)) {
+                p2.push(Vector2::new(m.xy[0], m.xy[1]));
+                p3.push(x);
+            }
+        }
+        let added = p2.len() - first.len();
+        let polished = pose::polish_absolute_pose(&p2, &p3, &obs.camera, gravity, &est.pose, popts);
+        lap(&mut obs.timing, &format!("{stage}guided"), t);
+        tracing::debug!(found = found.len(), added, "search by projection");
+        match polished {
+            Ok(p) if 10 * p.inliers[..first.len()].iter().filter(|&&b| b).count() >= 9 * first.len() => pose::AbsolutePoseResult { pose: p.pose, ..est },
+            _ => est,
+        }
     }
 
     /// Stage 4: the sensor gate, VLAD ranking, top-k, and the sub-map's point ids.

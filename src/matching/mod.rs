@@ -11,6 +11,7 @@ mod int8;
 pub mod dual_softmax;
 mod kernels;
 pub mod lighterglue;
+pub mod guided;
 pub mod refine;
 
 pub use dual_softmax::{match_descriptors, DualSoftmaxParams, Match, MatchResult, PointDescriptors, Product, DESCRIPTOR_DIM};

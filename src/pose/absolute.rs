@@ -584,16 +584,55 @@ pub fn estimate_absolute_pose(
     let refined_score = problem.score(&refined.pose, f64::INFINITY).unwrap_or(f64::INFINITY);
     let pose = if refined_score <= best_score * 1.01 { refined.pose } else { best };
 
-    // Inliers, errors and covariance at the final pose (f64).
+    let refine_stats = AbsolutePoseStats { trials: rstats.trials, gravity_rejected: rstats.rejected, local_optimizations: rstats.local_optimizations, refine_iterations: refined.iterations, ..Default::default() };
+    final_result(&data, thr, pose, g, sample_size, refine_stats)
+}
+
+/// Refines `init` on every correspondence within the threshold of it (LM with the robust loss
+/// and the gravity prior of `opts.mode`), without sampling: for a pose already found, with
+/// more correspondences than found it. The refined pose is kept only when its truncated score
+/// is not worse than the initial one's.
+pub fn polish_absolute_pose(
+    points2d: &[Vector2<f64>],
+    points3d: &[Vector3<f64>],
+    camera: &Camera,
+    gravity_cam: Option<(Vector3<f64>, f64)>,
+    init: &CamFromWorld,
+    opts: &AbsolutePoseOptions,
+) -> Result<AbsolutePoseResult, PoseError> {
+    let gravity = validate(points2d, points3d, gravity_cam, opts)?;
+    let xn: Vec<Vector2<f64>> = points2d.iter().map(|p| camera.pixel_to_normalized(p)).collect();
+    let (fx, fy) = camera.focal();
+    let thr = opts.max_reproj_error_px;
+    let data = PoseData { xn: &xn, xw: points3d, fx, fy };
+    let init = init.to_rt();
+    let truncated = |pose: &RtPose| -> f64 {
+        (0..xn.len()).map(|i| reprojection_error(&data, pose, i).map_or(thr * thr, |e| (e * e).min(thr * thr))).sum()
+    };
+    let idx: Vec<usize> = (0..xn.len()).filter(|&i| reprojection_error(&data, &init, i).is_some_and(|e| e < thr)).collect();
+    let g = if opts.mode.uses_gravity() { gravity.as_ref() } else { None };
+    let refined = refine_pose(&data, &idx, &init, g, &opts.refine);
+    let pose = if truncated(&refined.pose) <= truncated(&init) { refined.pose } else { init };
+    let sample_size = opts.mode.sample_size();
+    final_result(&data, thr, pose, g, sample_size, AbsolutePoseStats { refine_iterations: refined.iterations, ..Default::default() })
+}
+
+/// Pixel reprojection error of correspondence `i` at `pose`; None behind the camera.
+fn reprojection_error(data: &PoseData, pose: &RtPose, i: usize) -> Option<f64> {
+    let p = pose.r * data.xw[i] + pose.t;
+    (p.z > 1e-9).then(|| Vector2::new(data.fx * (p.x / p.z - data.xn[i].x), data.fy * (p.y / p.z - data.xn[i].y)).norm())
+}
+
+/// Inliers, errors, score and covariance at the final pose (f64).
+fn final_result(data: &PoseData, thr: f64, pose: RtPose, g: Option<&GravityPrior>, sample_size: usize, stats: AbsolutePoseStats) -> Result<AbsolutePoseResult, PoseError> {
+    let n = data.xn.len();
     let mut inliers = vec![false; n];
     let mut errs = Vec::with_capacity(n);
-    idx.clear();
+    let mut idx = Vec::with_capacity(n);
     let mut score = 0.0;
     for i in 0..n {
-        let p = pose.r * points3d[i] + pose.t;
         score += thr * thr;
-        if p.z > 1e-9 {
-            let e = Vector2::new(fx * (p.x / p.z - xn[i].x), fy * (p.y / p.z - xn[i].y)).norm();
+        if let Some(e) = reprojection_error(data, &pose, i) {
             score += (e * e).min(thr * thr) - thr * thr;
             if e < thr {
                 inliers[i] = true;
@@ -609,17 +648,7 @@ pub fn estimate_absolute_pose(
     errs.sort_by(|a, b| a.total_cmp(b));
     let m = errs.len();
     let median = if m % 2 == 1 { errs[m / 2] } else { 0.5 * (errs[m / 2 - 1] + errs[m / 2]) };
-    let covariance = pose_covariance(&data, &idx, &pose, g);
-    let stats = AbsolutePoseStats {
-        trials: rstats.trials,
-        gravity_rejected: rstats.rejected,
-        local_optimizations: rstats.local_optimizations,
-        refine_iterations: refined.iterations,
-        num_inliers: m,
-        inlier_ratio: m as f64 / n as f64,
-        score,
-        mean_reproj_error_px: mean,
-        median_reproj_error_px: median,
-    };
+    let covariance = pose_covariance(data, &idx, &pose, g);
+    let stats = AbsolutePoseStats { num_inliers: m, inlier_ratio: m as f64 / n as f64, score, mean_reproj_error_px: mean, median_reproj_error_px: median, ..stats };
     Ok(AbsolutePoseResult { pose: CamFromWorld::from_rt(&pose), inliers, stats, covariance })
 }

@@ -45,7 +45,7 @@ pub(crate) mod test_util;
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 
 pub use absolute::{
-    estimate_absolute_pose, AbsolutePoseOptions, AbsolutePoseResult, AbsolutePoseStats, PoseError, PoseMode,
+    estimate_absolute_pose, polish_absolute_pose, AbsolutePoseOptions, AbsolutePoseResult, AbsolutePoseStats, PoseError, PoseMode,
 };
 pub use camera::{Camera, CameraError, CameraModel};
 pub use generalized::{
