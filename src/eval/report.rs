@@ -13,7 +13,7 @@ fn num(v: Option<f64>, digits: usize) -> String {
 }
 
 /// The stage order of the localizer, then anything else alphabetically.
-const STAGES: [&str; 8] = ["decode", "preprocess", "queue", "inference", "retrieval", "matching", "pose", "total"];
+const STAGES: [&str; 9] = ["decode", "preprocess", "queue", "inference", "retrieval", "matching", "pose", "guided", "total"];
 
 fn ordered_stages(c: &ConditionSummary) -> Vec<&str> {
     let mut v: Vec<&str> = STAGES.iter().copied().filter(|s| c.timing_ms.contains_key(*s)).collect();
