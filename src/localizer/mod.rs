@@ -443,7 +443,8 @@ impl Localizer {
             }
             Err(e) => return Err(internal(e)),
         };
-        let est = if self.cfg.guided.enabled { self.polish_by_projection(obs, retrieved, &c, est, gravity, &popts, stage) } else { est };
+        let polish = self.cfg.guided.enabled && est.stats.num_inliers < self.cfg.guided.max_first_pass_inliers;
+        let est = if polish { self.polish_by_projection(obs, retrieved, &c, est, gravity, &popts, stage) } else { est };
         let s = &est.stats;
         result.inliers = InlierStats {
             num_matches: p2.len(),
@@ -471,7 +472,8 @@ impl Localizer {
         Ok((result, frame_matches(&obs.camera, &c, single)))
     }
 
-    /// Stage 6b: the pose polished on its inliers and on the sub-map points found near where it
+    /// Stage 6b (for a first pass under `guided.max_first_pass_inliers`): the pose polished on its
+    /// inliers and on the sub-map points found near where it
     /// projects them (`matching::guided`). Those matches are drawn towards the pose that found
     /// them, so the inlier figures, the covariance and hence the decision stay the first pass's;
     /// and a polished pose that loses a tenth of the first pass's inliers is not taken.

@@ -22,13 +22,17 @@ pub struct GuidedConfig {
     pub radius_cells: usize,
     /// Least cosine between a point's descriptor and the cell's.
     pub min_cosine: f32,
+    /// A first pass with this many inliers or more is not polished: its LM barely moves, and on
+    /// 1536 × 1024 queries the search costs ~12 ms. The smallest of 100, 200, 300 and 500 that
+    /// lost nothing on the calibration half.
+    pub max_first_pass_inliers: usize,
 }
 
 impl Default for GuidedConfig {
     fn default() -> Self {
         // Chosen on the development benchmark's calibration half among cosines 0.5–0.9 and
         // radii 0–2 (docs/eval.md, "Search by projection").
-        Self { enabled: true, radius_cells: 1, min_cosine: 0.7 }
+        Self { enabled: true, radius_cells: 1, min_cosine: 0.7, max_first_pass_inliers: 300 }
     }
 }
 
