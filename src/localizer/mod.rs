@@ -473,10 +473,10 @@ impl Localizer {
     }
 
     /// Stage 6b (for a first pass under `guided.max_first_pass_inliers`): the pose polished on its
-    /// inliers and on the sub-map points found near where it
-    /// projects them (`matching::guided`). Those matches are drawn towards the pose that found
-    /// them, so the inlier figures, the covariance and hence the decision stay the first pass's;
-    /// and a polished pose that loses a tenth of the first pass's inliers is not taken.
+    /// inliers and on the sub-map points found near where it projects them (`matching::guided`).
+    /// Those matches are drawn towards the pose that found them, so the inlier figures, the
+    /// covariance and hence the decision stay the first pass's; and a polished pose that loses a
+    /// tenth of the first pass's inliers is not taken.
     #[allow(clippy::too_many_arguments)]
     fn polish_by_projection(
         &self,
