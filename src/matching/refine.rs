@@ -103,22 +103,46 @@ pub fn refine_by_descriptor(
     let (row, col) = ((cell / cells_w) as f64, (cell % cells_w) as f64);
     let steps = steps.max(1);
     let n = 2 * steps + 1;
+    // Every sample within ±1 cell blends (bilinearly) cells of the 3×3 block around the matched
+    // cell; a fourth row or column can only enter with weight 0. The blend is linear, so
+    // <Σ w_k d_k, p> = Σ w_k <d_k, p> and ‖Σ w_k d_k‖² = Σ w_k w_l <d_k, d_l>: the block's 9
+    // similarities and its Gram matrix, computed once, replace a 64-D blend per sample.
+    let (r0, c0) = ((cell / cells_w).saturating_sub(1), (cell % cells_w).saturating_sub(1));
+    let (r1, c1) = ((cell / cells_w + 1).min(cells_h - 1), (cell % cells_w + 1).min(cells_w - 1));
+    let local = |r: usize, c: usize| (r - r0) * 3 + (c - c0);
+    let desc = |k: usize| {
+        let (r, c) = (r0 + k / 3, c0 + k % 3);
+        &dense[(r * cells_w + c) * D..(r * cells_w + c + 1) * D]
+    };
+    let dot = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| x * y).sum::<f32>();
+    let present = |k: usize| r0 + k / 3 <= r1 && c0 + k % 3 <= c1;
+    let mut to_point = [0f32; 9];
+    let mut gram = [0f32; 81];
+    for k in (0..9).filter(|&k| present(k)) {
+        to_point[k] = dot(desc(k), point);
+        for l in (k..9).filter(|&l| present(l)) {
+            let g = dot(desc(k), desc(l));
+            (gram[k * 9 + l], gram[l * 9 + k]) = (g, g);
+        }
+    }
     // Similarity at cell coordinates (u, v) = (col, row) + offset; bilinear over cell centres.
     let sim = |u: f64, v: f64| -> f32 {
         let u = u.clamp(0.0, (cells_w - 1) as f64);
         let v = v.clamp(0.0, (cells_h - 1) as f64);
         let (u0, v0) = (u.floor() as usize, v.floor() as usize);
-        let (u1, v1) = ((u0 + 1).min(cells_w - 1), (v0 + 1).min(cells_h - 1));
         let (fu, fv) = ((u - u0 as f64) as f32, (v - v0 as f64) as f32);
-        let mut acc = [0f32; D];
-        for (r, c, w) in [(v0, u0, (1.0 - fu) * (1.0 - fv)), (v0, u1, fu * (1.0 - fv)), (v1, u0, (1.0 - fu) * fv), (v1, u1, fu * fv)] {
-            let d = &dense[(r * cells_w + c) * D..(r * cells_w + c + 1) * D];
-            for k in 0..D {
-                acc[k] += w * d[k];
+        let mut terms = [(0usize, 0f32); 4];
+        let mut len = 0;
+        for (dr, dc, w) in [(0, 0, (1.0 - fu) * (1.0 - fv)), (0, 1, fu * (1.0 - fv)), (1, 0, (1.0 - fu) * fv), (1, 1, fu * fv)] {
+            if w != 0.0 {
+                terms[len] = (local(v0 + dr, u0 + dc), w);
+                len += 1;
             }
         }
-        let norm = acc.iter().map(|x| x * x).sum::<f32>().sqrt().max(1e-12);
-        acc.iter().zip(point).map(|(a, p)| a * p).sum::<f32>() / norm
+        let terms = &terms[..len];
+        let num: f32 = terms.iter().map(|&(k, w)| w * to_point[k]).sum();
+        let sq: f32 = terms.iter().map(|&(k, wk)| wk * terms.iter().map(|&(l, wl)| wl * gram[k * 9 + l]).sum::<f32>()).sum();
+        num / sq.max(0.0).sqrt().max(1e-12)
     };
     // Offsets past the map's edge are clamped onto it: the similarity there is the edge's anyway,
     // and an unclamped tie would place a border match outside the image.
@@ -191,6 +215,59 @@ mod tests {
 
     fn net_px(u: f64, v: f64) -> [f64; 2] {
         [(u + 0.5) * CELL as f64, (v + 0.5) * CELL as f64]
+    }
+
+    /// The search as first written: every grid sample blends the 64-D descriptors and takes the
+    /// cosine (the oracle of the Gram-matrix form).
+    fn blended_search(dense: &[f32], cw: usize, ch: usize, cell: usize, point: &[f32], steps: usize) -> (usize, usize) {
+        let (row, col) = ((cell / cw) as f64, (cell % cw) as f64);
+        let n = 2 * steps + 1;
+        let mut best = (f32::MIN, 0, 0);
+        for i in 0..n {
+            for j in 0..n {
+                let u = (col + (j as f64 - steps as f64) / steps as f64).clamp(0.0, (cw - 1) as f64);
+                let v = (row + (i as f64 - steps as f64) / steps as f64).clamp(0.0, (ch - 1) as f64);
+                let (u0, v0) = (u.floor() as usize, v.floor() as usize);
+                let (u1, v1) = ((u0 + 1).min(cw - 1), (v0 + 1).min(ch - 1));
+                let (fu, fv) = ((u - u0 as f64) as f32, (v - v0 as f64) as f32);
+                let mut acc = [0f32; D];
+                for (r, c, w) in [(v0, u0, (1.0 - fu) * (1.0 - fv)), (v0, u1, fu * (1.0 - fv)), (v1, u0, (1.0 - fu) * fv), (v1, u1, fu * fv)] {
+                    acc.iter_mut().zip(&dense[(r * cw + c) * D..(r * cw + c + 1) * D]).for_each(|(a, d)| *a += w * d);
+                }
+                let norm = acc.iter().map(|x| x * x).sum::<f32>().sqrt().max(1e-12);
+                let s = acc.iter().zip(point).map(|(a, p)| a * p).sum::<f32>() / norm;
+                if s > best.0 {
+                    best = (s, i, j);
+                }
+            }
+        }
+        (best.1, best.2)
+    }
+
+    #[test]
+    fn the_gram_form_picks_the_sample_the_blended_descriptors_pick() {
+        // Interior, edge and corner cells; points near the cell, far from it and random. The
+        // refined position must lie within half a grid step of the oracle's best sample.
+        let (cw, ch) = (9, 7);
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(11);
+        for seed in 0..16 {
+            let dense = dense_map(cw, ch, 200 + seed);
+            for cell in [0, cw - 1, (ch - 1) * cw, ch * cw - 1, 3 * cw + 4, 2 * cw, cw + cw - 1] {
+                let (col, row) = ((cell % cw) as f64, (cell / cw) as f64);
+                let near = sample(&dense, cw, (col + rng.random_range(-0.9..0.9)).clamp(0.0, (cw - 1) as f64), (row + rng.random_range(-0.9..0.9)).clamp(0.0, (ch - 1) as f64));
+                let random: Vec<f32> = (0..D).map(|_| rng.random::<f32>() - 0.5).collect();
+                for point in [&near[..], &random[..]] {
+                    let (i, j) = blended_search(&dense, cw, ch, cell, point, STEPS);
+                    let s = STEPS as f64;
+                    let u = (col + (j as f64 - s) / s).clamp(0.0, (cw - 1) as f64);
+                    let v = (row + (i as f64 - s) / s).clamp(0.0, (ch - 1) as f64);
+                    let [x, y] = refine_by_descriptor(&dense, cw, ch, cell, point, STEPS);
+                    let [wx, wy] = net_px(u, v);
+                    let tol = 0.5 * CELL as f64 / s + 1e-9;
+                    assert!((x - wx).abs() <= tol && (y - wy).abs() <= tol, "seed {seed}, cell {cell}: ({x}, {y}) against the oracle's sample ({wx}, {wy})");
+                }
+            }
+        }
     }
 
     #[test]
