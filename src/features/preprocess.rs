@@ -173,7 +173,8 @@ impl NetInput {
         if !(self.scale_x.is_finite() && self.scale_x > 0.0 && self.scale_y.is_finite() && self.scale_y > 0.0) {
             return bad(format!("scale ({}, {}) must be finite and positive", self.scale_x, self.scale_y));
         }
-        if self.chw.iter().any(|v| !v.is_finite()) {
+        // Branch-free within a chunk so that it vectorises (a million values per frame).
+        if self.chw.chunks(4096).any(|c| c.iter().fold(false, |bad, v| bad | !v.is_finite())) {
             return bad("chw contains NaN or infinite values".into());
         }
         Ok(())
@@ -275,6 +276,21 @@ fn resize_rgb8_to_chw(src: &RgbImage, w: usize, h: usize) -> Vec<f32> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_non_finite_value_anywhere_is_refused() {
+        let (w, h) = (64u32, 32u32);
+        let ok = NetInput { width: w, height: h, chw: vec![0.5; 3 * 64 * 32], scale_x: 1.0, scale_y: 1.0, orig_width: w, orig_height: h };
+        assert!(ok.validate().is_ok());
+        for at in [0, 4095, 4096, 3 * 64 * 32 - 1] {
+            for v in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
+                let mut bad = ok.clone();
+                bad.chw[at] = v;
+                let e = bad.validate().expect_err("a non-finite input must be refused").to_string();
+                assert!(e.contains("NaN or infinite"), "{e}");
+            }
+        }
+    }
 
     #[test]
     fn net_sizes_round_to_32() {

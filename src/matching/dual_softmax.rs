@@ -392,15 +392,7 @@ pub fn match_descriptors(query: &[f32], points: &PointDescriptors, params: &Dual
 
 /// C_ij in f32 from the normalised rows (the query rows carry 1/τ).
 fn exact_c(q: &[f32], p: &[f32], i: usize, j: usize) -> f32 {
-    let (a, b) = (&q[i * DESCRIPTOR_DIM..(i + 1) * DESCRIPTOR_DIM], &p[j * DESCRIPTOR_DIM..(j + 1) * DESCRIPTOR_DIM]);
-    // Eight independent partial sums, so that the loop vectorises.
-    let mut acc = [0.0f32; 8];
-    for (x, y) in a.chunks_exact(8).zip(b.chunks_exact(8)) {
-        for l in 0..8 {
-            acc[l] += x[l] * y[l];
-        }
-    }
-    acc.iter().sum()
+    kernels::dot(&q[i * DESCRIPTOR_DIM..(i + 1) * DESCRIPTOR_DIM], &p[j * DESCRIPTOR_DIM..(j + 1) * DESCRIPTOR_DIM])
 }
 
 /// Bytes of one correlation tile at most: the product writes it and the two sweeps read it back,

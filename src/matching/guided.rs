@@ -70,7 +70,7 @@ pub fn search_by_projection(
                 if f.reliability.get(cell).is_some_and(|&rel| rel < min_reliability) {
                     continue;
                 }
-                let cos: f32 = f.descriptors[cell * D..(cell + 1) * D].iter().zip(pd).map(|(a, b)| a * b).sum();
+                let cos = super::kernels::dot(&f.descriptors[cell * D..(cell + 1) * D], pd);
                 if best.is_none_or(|(b, _)| cos > b) {
                     best = Some((cos, cell));
                 }

@@ -20,6 +20,19 @@ pub(crate) fn exp_nonpositive(x: f32) -> f32 {
     f32::from_bits(p.to_bits().wrapping_add(t.to_bits() << 23))
 }
 
+/// <a, b> of two descriptor rows in eight independent partial sums, so that the loop vectorises
+/// (a single running sum is a chain of dependent adds).
+#[inline]
+pub(crate) fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let mut acc = [0.0f32; 8];
+    for (x, y) in a.chunks_exact(8).zip(b.chunks_exact(8)) {
+        for l in 0..8 {
+            acc[l] += x[l] * y[l];
+        }
+    }
+    acc.iter().sum()
+}
+
 /// 1.5·2^23: adding it rounds to an integer n, which then sits in the low mantissa bits, so that
 /// `t.to_bits() << 23` is n·2^23 modulo 2^32 (the constant's own bits shift out).
 const EXP_MAGIC: f32 = 12_582_912.0;

@@ -15,6 +15,7 @@
 //! T = 0.5: 0.29 px). Peaks narrower than ~0.7 px cannot be interpolated by any centroid.
 //! A window without positive values falls back to the cell centre.
 
+use super::kernels;
 use super::MatchError;
 
 /// The network-resolution keypoint heatmap, row-major [cells_h·8 × cells_w·8].
@@ -109,41 +110,21 @@ pub fn refine_by_descriptor(
     // similarities and its Gram matrix, computed once, replace a 64-D blend per sample.
     let (r0, c0) = ((cell / cells_w).saturating_sub(1), (cell % cells_w).saturating_sub(1));
     let (r1, c1) = ((cell / cells_w + 1).min(cells_h - 1), (cell % cells_w + 1).min(cells_w - 1));
-    let local = |r: usize, c: usize| (r - r0) * 3 + (c - c0);
     let desc = |k: usize| {
         let (r, c) = (r0 + k / 3, c0 + k % 3);
         &dense[(r * cells_w + c) * D..(r * cells_w + c + 1) * D]
     };
-    let dot = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| x * y).sum::<f32>();
     let present = |k: usize| r0 + k / 3 <= r1 && c0 + k % 3 <= c1;
     let mut to_point = [0f32; 9];
     let mut gram = [0f32; 81];
     for k in (0..9).filter(|&k| present(k)) {
-        to_point[k] = dot(desc(k), point);
-        for l in (k..9).filter(|&l| present(l)) {
-            let g = dot(desc(k), desc(l));
+        to_point[k] = kernels::dot(desc(k), point);
+        // Only cells of one 2×2 blend meet in a sample: neighbours, diagonals included.
+        for l in (k..9).filter(|&l| present(l) && (l / 3).abs_diff(k / 3) <= 1 && (l % 3).abs_diff(k % 3) <= 1) {
+            let g = kernels::dot(desc(k), desc(l));
             (gram[k * 9 + l], gram[l * 9 + k]) = (g, g);
         }
     }
-    // Similarity at cell coordinates (u, v) = (col, row) + offset; bilinear over cell centres.
-    let sim = |u: f64, v: f64| -> f32 {
-        let u = u.clamp(0.0, (cells_w - 1) as f64);
-        let v = v.clamp(0.0, (cells_h - 1) as f64);
-        let (u0, v0) = (u.floor() as usize, v.floor() as usize);
-        let (fu, fv) = ((u - u0 as f64) as f32, (v - v0 as f64) as f32);
-        let mut terms = [(0usize, 0f32); 4];
-        let mut len = 0;
-        for (dr, dc, w) in [(0, 0, (1.0 - fu) * (1.0 - fv)), (0, 1, fu * (1.0 - fv)), (1, 0, (1.0 - fu) * fv), (1, 1, fu * fv)] {
-            if w != 0.0 {
-                terms[len] = (local(v0 + dr, u0 + dc), w);
-                len += 1;
-            }
-        }
-        let terms = &terms[..len];
-        let num: f32 = terms.iter().map(|&(k, w)| w * to_point[k]).sum();
-        let sq: f32 = terms.iter().map(|&(k, wk)| wk * terms.iter().map(|&(l, wl)| wl * gram[k * 9 + l]).sum::<f32>()).sum();
-        num / sq.max(0.0).sqrt().max(1e-12)
-    };
     // Offsets past the map's edge are clamped onto it: the similarity there is the edge's anyway,
     // and an unclamped tie would place a border match outside the image.
     let at = |i: usize, j: usize| {
@@ -151,13 +132,27 @@ pub fn refine_by_descriptor(
         let v = row + (i as f64 - steps as f64) / steps as f64;
         (u.clamp(0.0, (cells_w - 1) as f64), v.clamp(0.0, (cells_h - 1) as f64))
     };
+    // Per axis and grid step: the block row (column) of the lower cell centre and the fraction
+    // towards the next. A fraction is 0 wherever the next would leave the block or the map.
+    let axis = |x: f64, first: usize| (x.floor() as usize - first, (x - x.floor()) as f32);
+    let rows: Vec<(usize, f32)> = (0..n).map(|i| axis(at(i, 0).1, r0)).collect();
+    let cols: Vec<(usize, f32)> = (0..n).map(|j| axis(at(0, j).0, c0)).collect();
+    // The cosine of the bilinear blend at a grid step: Σ w_k <d_k, p> / √(Σ w_k w_l <d_k, d_l>).
+    let sim = |(a, fv): (usize, f32), (b, fu): (usize, f32)| -> f32 {
+        let (a1, b1) = ((a + 1).min(2), (b + 1).min(2));
+        let k = [a * 3 + b, a * 3 + b1, a1 * 3 + b, a1 * 3 + b1];
+        let w = [(1.0 - fu) * (1.0 - fv), fu * (1.0 - fv), (1.0 - fu) * fv, fu * fv];
+        let num: f32 = (0..4).map(|s| w[s] * to_point[k[s]]).sum();
+        let sq: f32 = (0..4).map(|s| w[s] * (0..4).map(|t| w[t] * gram[k[s] * 9 + k[t]]).sum::<f32>()).sum();
+        num / sq.max(0.0).sqrt().max(1e-12)
+    };
     let mut grid = vec![f32::MIN; n * n];
     let mut best = (0usize, 0usize);
-    for i in 0..n {
-        for j in 0..n {
-            let (u, v) = at(i, j);
-            grid[i * n + j] = sim(u, v);
-            if grid[i * n + j] > grid[best.0 * n + best.1] {
+    for (i, &r) in rows.iter().enumerate() {
+        for (j, &c) in cols.iter().enumerate() {
+            let s = sim(r, c);
+            grid[i * n + j] = s;
+            if s > grid[best.0 * n + best.1] {
                 best = (i, j);
             }
         }
