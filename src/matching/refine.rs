@@ -243,11 +243,12 @@ mod tests {
     fn the_gram_form_picks_the_sample_the_blended_descriptors_pick() {
         // Interior, edge and corner cells; points near the cell, far from it and random. The
         // refined position must lie within half a grid step of the oracle's best sample.
-        let (cw, ch) = (9, 7);
         let mut rng = rand_pcg::Pcg64::seed_from_u64(11);
-        for seed in 0..16 {
+        // Maps one cell wide or high too: the block then has missing rows or columns.
+        for (seed, (cw, ch)) in (0..16).map(|s| (s, (9, 7))).chain([(16, (1, 5)), (17, (5, 1)), (18, (2, 2)), (19, (1, 1))]) {
             let dense = dense_map(cw, ch, 200 + seed);
-            for cell in [0, cw - 1, (ch - 1) * cw, ch * cw - 1, 3 * cw + 4, 2 * cw, cw + cw - 1] {
+            let interior = [3 * cw + 4, 2 * cw, cw + cw - 1].into_iter().filter(|&c| cw >= 5 && ch >= 4 && c < cw * ch);
+            for cell in [0, cw - 1, (ch - 1) * cw, ch * cw - 1].into_iter().chain(interior) {
                 let (col, row) = ((cell % cw) as f64, (cell / cw) as f64);
                 let near = sample(&dense, cw, (col + rng.random_range(-0.9..0.9)).clamp(0.0, (cw - 1) as f64), (row + rng.random_range(-0.9..0.9)).clamp(0.0, (ch - 1) as f64));
                 let random: Vec<f32> = (0..D).map(|_| rng.random::<f32>() - 0.5).collect();
