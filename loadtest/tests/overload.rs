@@ -13,7 +13,8 @@
 //! stays under `PEAK_RSS_BOUND_MIB`; the accepted p99 at 2× capacity is within twice the
 //! at-capacity p99 (+ `ACCEPTED_P99_SLACK_MS`); every 429 says when to retry; after the load
 //! stops, latency is back at its baseline within 5 s; and a bursty closed loop of one client
-//! more than the workers waits in the queue (< 1 % 429s, goodput ≥ 80 % of capacity).
+//! more than the workers waits in the queue (< 1 % 429s, goodput ≥ 80 % of the capacity measured
+//! in rounds interleaved with it).
 
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -41,6 +42,9 @@ const FAST_429_FLOOR: f64 = 0.65;
 const RECOVERY_S: f64 = 5.0;
 /// Length of the at-capacity closed loop whose p99 bounds the accepted p99 at 2× capacity.
 const CAPACITY_S: u64 = 12;
+/// The bursty closed loop and the at-capacity loop beside it alternate this many times.
+const BURSTY_ROUNDS: usize = 3;
+const BURSTY_ROUND_S: u64 = 3;
 /// Scheduling slack on the accepted-p99 rule (a shared 2-core runner stalls now and then).
 const ACCEPTED_P99_SLACK_MS: f64 = 50.0;
 
@@ -153,11 +157,6 @@ async fn twice_capacity_is_shed_with_fast_429s_and_recovers() {
         "accepted p50 {:?} p99 {:?} ms; 429 p50 {:?} p99 {:?} max {:?} ms; at capacity p99 {:?} ms",
         over.latency_ms.p50, over.latency_ms.p99, over.rejected_latency_ms.p50, over.rejected_latency_ms.p99, over.rejected_latency_ms.max, cap.latency_ms.p99
     );
-    // The queue admits only a bounded predicted wait, so accepted requests wait at most about
-    // that long on top of their own service.
-    let (acc_p99, cap_p99) = (over.latency_ms.p99.unwrap(), cap.latency_ms.p99.unwrap());
-    let bound = 2.0 * cap_p99 + ACCEPTED_P99_SLACK_MS;
-    assert!(acc_p99 <= bound, "accepted p99 {acc_p99:.0} ms at 2× capacity > 2 × at-capacity p99 {cap_p99:.0} ms + {ACCEPTED_P99_SLACK_MS} ms");
     assert_eq!(over_rec.counts.rejected_with_retry_after, over_rec.counts.rejected, "every 429 says when to retry");
 
     // Latency back at baseline within 5 s of the load stopping: three answers in a row within
@@ -184,18 +183,36 @@ async fn twice_capacity_is_shed_with_fast_429s_and_recovers() {
     eprintln!("recovered {recovered_at:.2} s after the load stopped (threshold {good:.0} ms)");
 
     // A bursty closed loop, one request more than the workers (an AR client sends its next frame
-    // while the last is in flight): it waits in the queue instead of being refused.
-    let bursty = gen.closed(admitted + 1, Duration::from_secs(8), &opts, &stop).await.unwrap();
-    eprintln!("closed loop of {}: {}", admitted + 1, bursty.summary_line());
-    assert_eq!(failures(&bursty), 0, "bursty closed loop: {:?}", bursty.counts);
-    let share = bursty.counts.rejected as f64 / bursty.counts.total().max(1) as f64;
+    // while the last is in flight): it waits in the queue instead of being refused, and the
+    // workers stay busy. Its goodput is compared with at-capacity runs interleaved with it in
+    // short rounds, because a shared runner's speed changes by 1.5× between spells of a minute
+    // (one CI run measured 20.9 q/s at capacity, then 15.7 q/s for this loop 40 s later with its
+    // service time up by a third).
+    let (mut burst_ok, mut burst_s, mut cap_ok, mut cap_s, mut rejected, mut total) = (0u64, 0.0, 0u64, 0.0, 0u64, 0u64);
+    let mut cap_p99 = cap.latency_ms.p99.unwrap();
+    for round in 0..BURSTY_ROUNDS {
+        let c = gen.closed(admitted, Duration::from_secs(BURSTY_ROUND_S), &opts, &stop).await.unwrap();
+        let b = gen.closed(admitted + 1, Duration::from_secs(BURSTY_ROUND_S), &opts, &stop).await.unwrap();
+        eprintln!("round {round}: {} | {}", c.summary_line(), b.summary_line());
+        assert_eq!(failures(&c), 0, "at-capacity round: {:?}", c.counts);
+        assert_eq!(failures(&b), 0, "bursty closed loop: {:?}", b.counts);
+        (cap_ok, cap_s) = (cap_ok + c.counts.ok, cap_s + c.duration_s);
+        cap_p99 = cap_p99.max(c.latency_ms.p99.unwrap_or(0.0));
+        (burst_ok, burst_s) = (burst_ok + b.counts.ok, burst_s + b.duration_s);
+        (rejected, total) = (rejected + b.counts.rejected, total + b.counts.total());
+    }
+    let share = rejected as f64 / total.max(1) as f64;
     assert!(share < 0.01, "closed loop of {} on {admitted} workers: {:.1} % 429s", admitted + 1, share * 100.0);
-    assert!(
-        bursty.goodput >= 0.8 * capacity,
-        "closed loop of {}: goodput {:.2} q/s < 80 % of the capacity {capacity:.2} q/s",
-        admitted + 1,
-        bursty.goodput
-    );
+    let (bursty, beside) = (burst_ok as f64 / burst_s, cap_ok as f64 / cap_s);
+    eprintln!("closed loop of {}: {bursty:.2} q/s; at capacity in the same rounds {beside:.2} q/s", admitted + 1);
+    assert!(bursty >= 0.8 * beside, "closed loop of {}: goodput {bursty:.2} q/s < 80 % of the capacity {beside:.2} q/s beside it", admitted + 1);
+
+    // The queue admits only a bounded predicted wait, so accepted requests at 2× capacity wait
+    // at most about that long on top of their own service. The at-capacity p99 is the largest of
+    // the runs before and after the overload, so a slow spell during it is not read as queueing.
+    let acc_p99 = over.latency_ms.p99.unwrap();
+    let bound = 2.0 * cap_p99 + ACCEPTED_P99_SLACK_MS;
+    assert!(acc_p99 <= bound, "accepted p99 {acc_p99:.0} ms at 2× capacity > 2 × at-capacity p99 {cap_p99:.0} ms + {ACCEPTED_P99_SLACK_MS} ms");
 
     // A short gRPC phase: the same shedding as RESOURCE_EXHAUSTED.
     let grpc = Target::Grpc { authority: srv.grpc_addr.to_string() };
