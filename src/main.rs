@@ -27,6 +27,7 @@ enum Command {
 }
 
 fn main() -> anyhow::Result<()> {
+    sensloc::cli::retain_freed_memory();
     sensloc::cli::init_tracing();
     // A typo in the SIMD cap must not silently run the native kernels.
     sensloc::matching::simd::cap_from_env().map_err(anyhow::Error::msg)?;

@@ -24,6 +24,28 @@ impl MapQueries {
     }
 }
 
+/// Keeps freed heap memory in the process for the next query. A query allocates tens of MB of
+/// short-lived buffers (decoded image, network input, correlation tiles); glibc by default maps
+/// the large ones afresh and returns the heap's top to the kernel, so every query paid page
+/// faults on zeroed pages again: 4 % of all samples on a 1536×1024 query, and preprocessing ran
+/// 2.6–3.0 ms instead of 5.2–5.8. Both limits are needed (either alone moved nothing). RSS then
+/// stays at its high-water mark, which the admission limit bounds. A `GLIBC_TUNABLES` setting
+/// of the operator's for malloc is left alone.
+pub fn retain_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        if std::env::var("GLIBC_TUNABLES").is_ok_and(|v| v.contains("glibc.malloc.")) {
+            return;
+        }
+        const LIMIT: libc::c_int = 256 << 20;
+        // SAFETY: mallopt only sets allocator parameters; it is called before any thread starts.
+        unsafe {
+            libc::mallopt(libc::M_MMAP_THRESHOLD, LIMIT);
+            libc::mallopt(libc::M_TRIM_THRESHOLD, LIMIT);
+        }
+    }
+}
+
 /// Logs go to stderr so that stdout stays machine-readable; `RUST_LOG` filters them.
 pub fn init_tracing() {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
