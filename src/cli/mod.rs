@@ -38,7 +38,7 @@ pub fn retain_freed_memory() {
             return;
         }
         const LIMIT: libc::c_int = 256 << 20;
-        // SAFETY: mallopt only sets allocator parameters; it is called before any thread starts.
+        // SAFETY: mallopt only sets allocator parameters, under glibc's own lock.
         unsafe {
             libc::mallopt(libc::M_MMAP_THRESHOLD, LIMIT);
             libc::mallopt(libc::M_TRIM_THRESHOLD, LIMIT);
