@@ -111,6 +111,27 @@ fn search_by_projection_polishes_the_pose_and_leaves_the_decision_alone() {
     }
 }
 
+/// A query whose sub-map was packed before (the same references) reuses it and is answered
+/// exactly as a localizer without the cache answers it.
+#[test]
+fn a_cached_sub_map_gives_the_answer_a_fresh_one_gives() {
+    let uncached = Localizer::from_maps_dir(MAP.as_ref(), LocalizerConfig { submap_cache: 0, ..Default::default() }).unwrap();
+    let cached = Localizer::from_maps_dir(MAP.as_ref(), LocalizerConfig::default()).unwrap();
+    let answer = |r: &LocalizeResult| (r.status, r.cam_from_world.clone().map(|p| (p.rotation_wxyz, p.translation)), r.inliers.clone());
+    for i in 0..2 {
+        let (jpeg, meta) = query(i);
+        let fresh = answer(&uncached.localize(&jpeg, &meta).unwrap());
+        let first = answer(&cached.localize(&jpeg, &meta).unwrap());
+        let held = cached.cached_submaps();
+        let hit = answer(&cached.localize(&jpeg, &meta).unwrap());
+        assert_eq!(cached.cached_submaps(), held, "query {i}: the second answer packed a new sub-map");
+        assert_eq!(first, fresh, "query {i}: cached localizer, first answer");
+        assert_eq!(hit, fresh, "query {i}: answer from the cached sub-map");
+    }
+    assert!(cached.cached_submaps() >= 1);
+    assert_eq!(uncached.cached_submaps(), 0);
+}
+
 /// Every LOCALIZED answer meets the decision rule and is within the rule's accuracy limits of
 /// the truth, also when a tighter RANSAC threshold and a stricter matching threshold push the
 /// inliers down to the rule's limits (on the demo queries these settings give, among others,

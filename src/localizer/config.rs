@@ -31,6 +31,9 @@ pub struct LocalizerConfig {
     /// Retrieval: references kept after ranking, and the sub-map's point cap.
     pub top_k: usize,
     pub max_points: usize,
+    /// Sub-maps whose packed descriptors each map keeps for the next queries that retrieve the
+    /// same points (0: pack every query's anew).
+    pub submap_cache: usize,
     /// The sub-map keeps only points that a camera within this many σ of the GPS and compass
     /// (and within the gravity tolerance) could see (0: no pruning).
     pub frustum_sigmas: f64,
@@ -87,6 +90,7 @@ impl Default for LocalizerConfig {
             prior: PriorConfig::default(),
             top_k: 10,
             max_points: 8000,
+            submap_cache: 4,
             frustum_sigmas: 3.0,
             matcher: MatcherConfig::default(),
             default_matcher: Matcher::Auto,

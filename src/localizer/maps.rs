@@ -43,6 +43,8 @@ pub struct LoadedMap {
     pub version: String,
     /// Principal axes of the reference images (the retrieval gate's input).
     pub axes: Vec<Vector3<f64>>,
+    /// The last sub-maps' packed descriptors (a reloaded map starts with an empty one).
+    pub submaps: super::submap_cache::SubmapCache,
 }
 
 impl LoadedMap {
@@ -51,7 +53,7 @@ impl LoadedMap {
         let manifest_sha = crate::map::build::file_sha256(&dir.join("manifest.json"))?;
         let version = manifest_sha[..12.min(manifest_sha.len())].to_string();
         let axes = map.images().iter().map(|i| i.axis).collect();
-        Ok(Self { map, version, axes })
+        Ok(Self { map, version, axes, submaps: Default::default() })
     }
 
     fn summary(&self) -> MapSummary {
@@ -165,6 +167,10 @@ impl MapSet {
                 "one of those map ids",
             )),
         }
+    }
+
+    pub fn cached_submaps(&self) -> usize {
+        self.maps.iter().map(|m| m.submaps.len()).sum()
     }
 
     pub fn by_id(&self, id: &str) -> Option<&LoadedMap> {

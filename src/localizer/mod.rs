@@ -14,6 +14,7 @@ pub mod error;
 pub mod maps;
 pub mod result;
 pub mod sequence;
+pub mod submap_cache;
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -229,6 +230,11 @@ impl Localizer {
 
     pub fn maps(&self) -> Vec<MapSummary> {
         self.maps.summaries()
+    }
+
+    /// Packed sub-maps held for the next queries, over every map.
+    pub fn cached_submaps(&self) -> usize {
+        self.maps.cached_submaps()
     }
 
     /// Ids of the maps whose coverage intersects the circle.
@@ -565,9 +571,8 @@ impl Localizer {
     /// Stage 5: 2D-3D correspondences of the sub-map's points under `matcher` at θ = `theta`.
     pub fn correspond(&self, obs: &Observation, submap: &[u32], matcher: &MatcherConfig, theta: f32) -> Result<Correspondences, LocalizeError> {
         let map = &obs.map.map;
-        let mut desc = Vec::new();
-        map.gather_descriptors(submap, &mut desc);
-        let corr = matching::match_and_refine(&obs.features, &desc, matcher, theta).map_err(internal)?;
+        let packed = obs.map.submaps.get(submap, matcher.dual_softmax.product, self.cfg.submap_cache, |rows| map.gather_descriptors(submap, rows)).map_err(internal)?;
+        let corr = matching::match_and_refine_packed(&obs.features, &packed.rows, &packed.packed, matcher, theta).map_err(internal)?;
         Ok(Correspondences {
             points2d: corr.iter().map(|c| Vector2::new(c.xy[0], c.xy[1])).collect(),
             points3d: corr.iter().map(|c| map.point_position(submap[c.point as usize] as usize)).collect(),

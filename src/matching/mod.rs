@@ -162,17 +162,29 @@ pub fn match_and_refine(
     cfg: &MatcherConfig,
     threshold: f32,
 ) -> Result<Vec<Correspondence>, MatchError> {
-    let f = features;
     let packed = PointDescriptors::for_product(points, cfg.dual_softmax.product)?;
+    match_and_refine_packed(features, points, &packed, cfg, threshold)
+}
+
+/// [`match_and_refine`] with `points` already packed for `cfg`'s product (`packed` must be
+/// `PointDescriptors::for_product(points, ..)`).
+pub fn match_and_refine_packed(
+    features: &crate::features::DenseFeatures,
+    points: &[f32],
+    packed: &PointDescriptors,
+    cfg: &MatcherConfig,
+    threshold: f32,
+) -> Result<Vec<Correspondence>, MatchError> {
+    let f = features;
     // `kept` is increasing, so the matches stay sorted by cell.
     let res = if cfg.min_cell_reliability > 0.0 {
         let kept: Vec<u32> = (0..f.reliability.len() as u32).filter(|&c| f.reliability[c as usize] >= cfg.min_cell_reliability).collect();
         let rows: Vec<f32> = kept.iter().flat_map(|&c| f.descriptors[c as usize * DESCRIPTOR_DIM..(c as usize + 1) * DESCRIPTOR_DIM].iter().copied()).collect();
-        let mut r = match_descriptors(&rows, &packed, &cfg.dual_softmax, threshold)?;
+        let mut r = match_descriptors(&rows, packed, &cfg.dual_softmax, threshold)?;
         r.matches.iter_mut().for_each(|m| m.cell = kept[m.cell as usize]);
         r
     } else {
-        match_descriptors(&f.descriptors, &packed, &cfg.dual_softmax, threshold)?
+        match_descriptors(&f.descriptors, packed, &cfg.dual_softmax, threshold)?
     };
     let heat = KeypointHeatmap::new(&f.heatmap, f.cells_w, f.cells_h)?;
     res.matches
