@@ -117,7 +117,7 @@ fn search_by_projection_polishes_the_pose_and_leaves_the_decision_alone() {
 fn a_cached_sub_map_gives_the_answer_a_fresh_one_gives() {
     let uncached = Localizer::from_maps_dir(MAP.as_ref(), LocalizerConfig { submap_cache: 0, ..Default::default() }).unwrap();
     let cached = Localizer::from_maps_dir(MAP.as_ref(), LocalizerConfig::default()).unwrap();
-    let answer = |r: &LocalizeResult| (r.status, r.cam_from_world.clone().map(|p| (p.rotation_wxyz, p.translation)), r.inliers.clone());
+    let answer = |r: &LocalizeResult| (r.status, r.cam_from_world.map(|p| (p.rotation_wxyz, p.translation)), r.inliers);
     for i in 0..2 {
         let (jpeg, meta) = query(i);
         let fresh = answer(&uncached.localize(&jpeg, &meta).unwrap());
