@@ -8,10 +8,13 @@
 //! - the column argmax over i of (2C_ij - ln r_i) is exact after each row tile (r_i is then
 //!   final) and is tracked during the same pass;
 //! - the row argmax over j of (2C_ij - ln c_j) needs the final c_j. Only rows that are some
-//!   column's best can be mutual. Pass 1 keeps, per row, the columns with C_ij ≥ max_j C_ij - Δ;
-//!   any other column scores < 2(max_j C_ij - Δ) - min_j ln c_j, so when the best kept column
-//!   beats that bound the row argmax is certified exact. Uncertified rows (rare; counted in
-//!   `MatchResult::rows_recomputed`) get C recomputed by a second, small product.
+//!   column's best can be mutual. Pass 1 keeps, per row, the columns with C_ij ≥ max_j C_ij - Δ
+//!   and the largest C_ij among the others, b_i; any other column scores ≤ 2b_i - min_j ln c_j,
+//!   so when the best kept column beats that bound the row argmax is certified exact. Otherwise only the columns whose ln c_j
+//!   is small enough to beat the best kept one can still win: sorted by ln c_j they are a
+//!   prefix, scored on exact dot products when it is short (`MatchResult::rows_rescored`); the
+//!   other rows (rare on real descriptors; `rows_recomputed`) get C recomputed by a second,
+//!   small product.
 //!
 //! With an approximate product (int8, bf16) the sums come from it, but the decisions do not:
 //! pass 1 keeps each column's two best rows, and the kept columns, the top two and the matched
@@ -195,6 +198,9 @@ pub struct MatchResult {
     pub threshold: f32,
     /// Candidate rows whose argmax could not be certified from pass 1 and were recomputed.
     pub rows_recomputed: usize,
+    /// Candidate rows settled by exact scores of the few columns that could beat their best
+    /// kept one.
+    pub rows_rescored: usize,
 }
 
 /// How the product is tiled and threaded.
@@ -246,6 +252,10 @@ impl Default for DualSoftmaxParams {
 /// exact ones (measured on real XFeat descriptors: about 8 columns per row).
 const EXACT_MARGIN: f32 = 0.05;
 
+/// A row whose possible winners outside its kept columns are more than 1/this of the columns is
+/// left to the recompute pass: an exact f32 dot costs several times an int8 product entry.
+const RESCORE_FRACTION: usize = 16;
+
 /// Most kept columns per row; beyond that the row is left to the recompute pass.
 const MAX_KEPT_PER_ROW: usize = 256;
 
@@ -258,6 +268,8 @@ struct Pass1 {
     offsets: Vec<usize>,
     complete: Vec<bool>,
     row_max: Vec<f32>,
+    /// The row's largest C among the columns not kept (below row_max - Δ).
+    below_kept: Vec<f32>,
 }
 
 /// Dual-softmax + MNN + threshold. `query` is [M × 64] (re-normalised here).
@@ -274,7 +286,7 @@ pub fn match_descriptors(query: &[f32], points: &PointDescriptors, params: &Dual
     let m = q.len() / DESCRIPTOR_DIM;
     let p = points.len();
     if m == 0 || p == 0 {
-        return Ok(MatchResult { matches: Vec::new(), num_mutual: 0, threshold, rows_recomputed: 0 });
+        return Ok(MatchResult { matches: Vec::new(), num_mutual: 0, threshold, rows_recomputed: 0, rows_rescored: 0 });
     }
     if m > u32::MAX as usize || p > u32::MAX as usize {
         return Err(MatchError::Shape(format!("{m} cells × {p} points exceeds the u32 index range")));
@@ -321,6 +333,17 @@ pub fn match_descriptors(query: &[f32], points: &PointDescriptors, params: &Dual
     cand.dedup();
     let mut row_best: Vec<(u32, u32, f32)> = Vec::with_capacity(cand.len());
     let mut recompute: Vec<u32> = Vec::new();
+    // (ln c_j, j) ascending, built the first time a row needs it.
+    let by_log_col = std::cell::OnceCell::new();
+    let by_log_col = || {
+        by_log_col.get_or_init(|| {
+            let mut v: Vec<(f32, u32)> = log_col.iter().enumerate().map(|(j, &l)| (l, j as u32)).collect();
+            v.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
+            v
+        })
+    };
+    let max_rescored = p / RESCORE_FRACTION;
+    let mut rows_rescored = 0;
     for &i in &cand {
         let (t, k) = ((i as usize) / rows_per_thread, (i as usize) % rows_per_thread);
         let st = &states[t];
@@ -334,9 +357,30 @@ pub fn match_descriptors(query: &[f32], points: &PointDescriptors, params: &Dual
                     bv = v;
                 }
             }
-            // Every column not kept has C < row_max - Δ, hence a score below this bound.
-            let bound = 2.0 * (st.row_max[k] - margin) - min_log_col;
-            (bv >= bound).then_some((bj, bv))
+            // Every column not kept has C ≤ the row's largest C not kept (< row_max - Δ), hence a
+            // score within this bound.
+            let below = st.below_kept[k];
+            let bound = 2.0 * below - min_log_col;
+            if bv > bound {
+                return Some((bj, bv));
+            }
+            // Column j not kept scores at most 2·below - ln c_j, so only those with ln c_j
+            // under this can beat the best kept one.
+            let t = 2.0 * below - bv;
+            let sorted = by_log_col();
+            let n = sorted.partition_point(|&(l, _)| l <= t);
+            if n > max_rescored {
+                return None;
+            }
+            for &(l, j) in &sorted[..n] {
+                let v = 2.0 * exact(i, j) - l;
+                if v > bv || (v == bv && j < bj) {
+                    bj = j;
+                    bv = v;
+                }
+            }
+            rows_rescored += 1;
+            Some((bj, bv))
         });
         match certified.flatten() {
             Some((j, v)) => row_best.push((i, j, v)),
@@ -387,7 +431,7 @@ pub fn match_descriptors(query: &[f32], points: &PointDescriptors, params: &Dual
             matches.push(Match { cell: i, point: j, confidence });
         }
     }
-    Ok(MatchResult { matches, num_mutual, threshold, rows_recomputed })
+    Ok(MatchResult { matches, num_mutual, threshold, rows_recomputed, rows_rescored })
 }
 
 /// C_ij in f32 from the normalised rows (the query rows carry 1/τ).
@@ -500,6 +544,7 @@ fn pass1(q: &[f32], corr: &Correlator, exact_points: Option<&[f32]>, p: usize, r
         offsets: Vec::with_capacity(n + 1),
         complete: Vec::with_capacity(n),
         row_max: Vec::with_capacity(n),
+        below_kept: Vec::with_capacity(n),
     };
     st.offsets.push(0);
     let (mut tile, mut scratch, stride) = (corr.tile(block, p), Scratch::default(), corr.stride(p));
@@ -512,7 +557,7 @@ fn pass1(q: &[f32], corr: &Correlator, exact_points: Option<&[f32]>, p: usize, r
             let (mut r, max) = kernels::exp_row_col_sums(c, shift, &mut st.sum);
             let i = r0 + k;
             let before = st.kept.len();
-            let complete = kernels::col_argmax_collect(c, r.max(f32::MIN_POSITIVE).ln(), i as u32, &mut st.top, max - margin, MAX_KEPT_PER_ROW, &mut st.kept);
+            let (complete, below) = kernels::col_argmax_collect(c, r.max(f32::MIN_POSITIVE).ln(), i as u32, &mut st.top, max - margin, MAX_KEPT_PER_ROW, &mut st.kept);
             if !complete {
                 st.kept.truncate(before);
             } else if let Some(pts) = exact_points {
@@ -531,6 +576,7 @@ fn pass1(q: &[f32], corr: &Correlator, exact_points: Option<&[f32]>, p: usize, r
             *lr = r.max(f32::MIN_POSITIVE).ln();
             st.complete.push(complete);
             st.row_max.push(max);
+            st.below_kept.push(below);
             st.offsets.push(st.kept.len());
         }
     }

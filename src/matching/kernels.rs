@@ -99,16 +99,19 @@ impl ColumnTop2 {
 /// One sweep over the row: the column-wise running top-2 of 2·c_j - lr (ties keep the earlier
 /// row), and the kept columns (j, c_j) with c_j ≥ thr; false (and stops keeping) beyond `cap`.
 /// Chunks are screened with a vectorised hit count so the scalar push runs only on hits.
+/// Also returns the largest c_j under `thr` (−∞ if none): the bound on every column not kept.
 #[inline(always)]
-fn col_argmax_collect_body(c: &[f32], lr: f32, row: u32, top: &mut ColumnTop2, thr: f32, cap: usize, out: &mut Vec<(u32, f32)>) -> bool {
+fn col_argmax_collect_body(c: &[f32], lr: f32, row: u32, top: &mut ColumnTop2, thr: f32, cap: usize, out: &mut Vec<(u32, f32)>) -> (bool, f32) {
     let n = c.len();
     let (b1, a1, b2, a2) = (&mut top.best[..n], &mut top.arg[..n], &mut top.second[..n], &mut top.arg2[..n]);
     let start = out.len();
     let mut complete = true;
+    let mut below = f32::NEG_INFINITY;
     for k in (0..n).step_by(LANES) {
         let e = (k + LANES).min(n);
         let mut hits = 0u32;
         for l in k..e {
+            below = if c[l] < thr && c[l] > below { c[l] } else { below };
             let v = 2.0 * c[l] - lr;
             let (m1, m2) = (v > b1[l], v > b2[l]);
             let nb2 = if m1 { b1[l] } else if m2 { v } else { b2[l] };
@@ -128,7 +131,7 @@ fn col_argmax_collect_body(c: &[f32], lr: f32, row: u32, top: &mut ColumnTop2, t
             complete = out.len() - start <= cap;
         }
     }
-    complete
+    (complete, below)
 }
 
 /// argmax_j of 2·c_j - lc_j (first index on ties) and its value.
@@ -307,10 +310,10 @@ fn exp_row_col_sums_avx2(c: &[f32], shift: f32, col_sum: &mut [f32]) -> (f32, f3
     (total, max)
 }
 
-/// Column top-2 update plus the kept columns (c_j ≥ thr); false when more than `cap`.
-/// LLVM does not vectorise the portable body (mixed-type selects plus the rare push), so the
-/// AVX-512 and AVX2 paths use explicit compares and blends.
-pub(crate) fn col_argmax_collect(c: &[f32], lr: f32, row: u32, top: &mut ColumnTop2, thr: f32, cap: usize, out: &mut Vec<(u32, f32)>) -> bool {
+/// Column top-2 update plus the kept columns (c_j ≥ thr); false when more than `cap`; and the
+/// largest c_j under `thr`. LLVM does not vectorise the portable body (mixed-type selects plus
+/// the rare push), so the AVX-512 and AVX2 paths use explicit compares and blends.
+pub(crate) fn col_argmax_collect(c: &[f32], lr: f32, row: u32, top: &mut ColumnTop2, thr: f32, cap: usize, out: &mut Vec<(u32, f32)>) -> (bool, f32) {
     assert!(top.best.len() >= c.len() && top.arg.len() >= c.len() && top.second.len() >= c.len() && top.arg2.len() >= c.len());
     #[cfg(target_arch = "x86_64")]
     {
@@ -340,9 +343,12 @@ fn push_hits(c: &[f32], j: usize, mut hits: u32, out: &mut Vec<(u32, f32)>) {
 /// The scalar tail of the SIMD sweeps (the body on the last partial chunk).
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn collect_tail(c: &[f32], j0: usize, lr: f32, row: u32, top: &mut ColumnTop2, thr: f32, cap: usize, start: usize, complete: bool, out: &mut Vec<(u32, f32)>) -> bool {
-    let mut complete = complete;
+fn collect_tail(c: &[f32], j0: usize, lr: f32, row: u32, top: &mut ColumnTop2, thr: f32, cap: usize, start: usize, complete: bool, below: f32, out: &mut Vec<(u32, f32)>) -> (bool, f32) {
+    let (mut complete, mut below) = (complete, below);
     for j in j0..c.len() {
+        if c[j] < thr && c[j] > below {
+            below = c[j];
+        }
         let v = 2.0 * c[j] - lr;
         if v > top.best[j] {
             (top.second[j], top.arg2[j]) = (top.best[j], top.arg[j]);
@@ -355,17 +361,18 @@ fn collect_tail(c: &[f32], j0: usize, lr: f32, row: u32, top: &mut ColumnTop2, t
             complete = out.len() - start <= cap;
         }
     }
-    complete
+    (complete, below)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-unsafe fn col_argmax_collect_avx512(c: &[f32], lr: f32, row: u32, top: &mut ColumnTop2, thr: f32, cap: usize, out: &mut Vec<(u32, f32)>) -> bool {
+unsafe fn col_argmax_collect_avx512(c: &[f32], lr: f32, row: u32, top: &mut ColumnTop2, thr: f32, cap: usize, out: &mut Vec<(u32, f32)>) -> (bool, f32) {
     use std::arch::x86_64::*;
     let n = c.len();
     let start = out.len();
     let mut complete = true;
     let (lrv, rowv, thrv) = (_mm512_set1_ps(lr), _mm512_set1_epi32(row as i32), _mm512_set1_ps(thr));
+    let mut below = _mm512_set1_ps(f32::NEG_INFINITY);
     let (cp, b1p, a1p) = (c.as_ptr(), top.best.as_mut_ptr(), top.arg.as_mut_ptr() as *mut i32);
     let (b2p, a2p) = (top.second.as_mut_ptr(), top.arg2.as_mut_ptr() as *mut i32);
     let mut j = 0;
@@ -377,6 +384,7 @@ unsafe fn col_argmax_collect_avx512(c: &[f32], lr: f32, row: u32, top: &mut Colu
             let b2 = _mm512_loadu_ps(b2p.add(j));
             let m2 = _mm512_cmp_ps_mask::<_CMP_GT_OQ>(v, b2);
             let hits = _mm512_cmp_ps_mask::<_CMP_GE_OQ>(cv, thrv);
+            below = _mm512_mask_max_ps(below, _mm512_cmp_ps_mask::<_CMP_LT_OQ>(cv, thrv), below, cv);
             // After the first rows most chunks beat no column's second best: nothing to store.
             if m2 | hits == 0 {
                 j += LANES;
@@ -396,18 +404,21 @@ unsafe fn col_argmax_collect_avx512(c: &[f32], lr: f32, row: u32, top: &mut Colu
         }
         j += LANES;
     }
-    collect_tail(c, j, lr, row, top, thr, cap, start, complete, out)
+    let below = _mm512_reduce_max_ps(below);
+    collect_tail(c, j, lr, row, top, thr, cap, start, complete, below, out)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn col_argmax_collect_avx2(c: &[f32], lr: f32, row: u32, top: &mut ColumnTop2, thr: f32, cap: usize, out: &mut Vec<(u32, f32)>) -> bool {
+unsafe fn col_argmax_collect_avx2(c: &[f32], lr: f32, row: u32, top: &mut ColumnTop2, thr: f32, cap: usize, out: &mut Vec<(u32, f32)>) -> (bool, f32) {
     use std::arch::x86_64::*;
     const W: usize = 8;
     let n = c.len();
     let start = out.len();
     let mut complete = true;
     let (lrv, rowv, thrv) = (_mm256_set1_ps(lr), _mm256_castsi256_ps(_mm256_set1_epi32(row as i32)), _mm256_set1_ps(thr));
+    let neg_inf = _mm256_set1_ps(f32::NEG_INFINITY);
+    let mut below = neg_inf;
     let (cp, b1p, a1p) = (c.as_ptr(), top.best.as_mut_ptr(), top.arg.as_mut_ptr() as *mut f32);
     let (b2p, a2p) = (top.second.as_mut_ptr(), top.arg2.as_mut_ptr() as *mut f32);
     let mut j = 0;
@@ -420,6 +431,7 @@ unsafe fn col_argmax_collect_avx2(c: &[f32], lr: f32, row: u32, top: &mut Column
             let b2 = _mm256_loadu_ps(b2p.add(j));
             let m2 = _mm256_cmp_ps::<_CMP_GT_OQ>(v, b2);
             let hit_mask = _mm256_cmp_ps::<_CMP_GE_OQ>(cv, thrv);
+            below = _mm256_max_ps(below, _mm256_blendv_ps(cv, neg_inf, hit_mask));
             // After the first rows most chunks beat no column's second best: nothing to store.
             if _mm256_movemask_ps(_mm256_or_ps(m2, hit_mask)) == 0 {
                 j += W;
@@ -440,7 +452,10 @@ unsafe fn col_argmax_collect_avx2(c: &[f32], lr: f32, row: u32, top: &mut Column
         }
         j += W;
     }
-    collect_tail(c, j, lr, row, top, thr, cap, start, complete, out)
+    let mut b8 = [0.0f32; W];
+    // SAFETY: a W-float array.
+    unsafe { _mm256_storeu_ps(b8.as_mut_ptr(), below) };
+    collect_tail(c, j, lr, row, top, thr, cap, start, complete, b8.iter().copied().fold(f32::NEG_INFINITY, f32::max), out)
 }
 
 dispatch!(
@@ -468,7 +483,7 @@ mod tests {
 
     /// Every explicit version this CPU can run, with the portable body as the reference.
     type ExpFn = fn(&[f32], f32, &mut [f32]) -> (f32, f32);
-    type CollectFn = fn(&[f32], f32, u32, &mut ColumnTop2, f32, usize, &mut Vec<(u32, f32)>) -> bool;
+    type CollectFn = fn(&[f32], f32, u32, &mut ColumnTop2, f32, usize, &mut Vec<(u32, f32)>) -> (bool, f32);
     fn variants() -> Vec<(&'static str, ExpFn, CollectFn)> {
         let mut v: Vec<(&'static str, ExpFn, CollectFn)> = vec![("portable", exp_row_col_sums_body, col_argmax_collect_body)];
         #[cfg(target_arch = "x86_64")]
@@ -499,8 +514,9 @@ mod tests {
                 top.best.iter_mut().for_each(|b| *b = 1.0);
                 let mut out = Vec::new();
                 let c1: Vec<f32> = c.iter().map(|v| v * 0.9 + 0.3).collect();
-                let complete = collect(&c, 1.5, 4, &mut top, 8.0, 1000, &mut out) && collect(&c1, 1.0, 5, &mut top, 8.0, 1000, &mut out);
-                (complete, top.best, top.arg, top.second, top.arg2, out)
+                let (complete0, below0) = collect(&c, 1.5, 4, &mut top, 8.0, 1000, &mut out);
+                let (complete1, below1) = collect(&c1, 1.0, 5, &mut top, 8.0, 1000, &mut out);
+                (complete0 && complete1, below0, below1, top.best, top.arg, top.second, top.arg2, out)
             };
             let reference = sweep(col_argmax_collect_body);
             for (name, exp, collect) in variants() {
@@ -512,7 +528,7 @@ mod tests {
                     assert!((x - y).abs() <= 1e-6 * y.max(1e-30), "{name}: {x} vs {y}");
                 }
                 assert_eq!(sweep(collect), reference, "{name} n={n}");
-                assert!(!collect(&c, 1.5, 4, &mut ColumnTop2::new(n), -100.0, 5, &mut Vec::new()), "{name}: cap");
+                assert!(!collect(&c, 1.5, 4, &mut ColumnTop2::new(n), -100.0, 5, &mut Vec::new()).0, "{name}: cap");
             }
         }
     }
@@ -530,7 +546,9 @@ mod tests {
         let mut top = ColumnTop2::new(37);
         (top.best.fill(0.5), top.arg.fill(7), top.second.fill(0.2), top.arg2.fill(6));
         let mut out = Vec::new();
-        assert!(col_argmax_collect(&c, 1.0, 3, &mut top, 4.0, 100, &mut out));
+        let (complete, below) = col_argmax_collect(&c, 1.0, 3, &mut top, 4.0, 100, &mut out);
+        assert!(complete);
+        assert_eq!(below, c.iter().copied().filter(|&v| v < 4.0).fold(f32::NEG_INFINITY, f32::max), "largest value not kept");
         for j in 0..37 {
             let v = 2.0 * c[j] - 1.0;
             let want = if v > 0.5 { (v, 3, 0.5, 7) } else if v > 0.2 { (0.5, 7, v, 3) } else { (0.5, 7, 0.2, 6) };
@@ -538,7 +556,7 @@ mod tests {
         }
         assert_eq!(out, c.iter().enumerate().filter(|(_, &v)| v >= 4.0).map(|(j, &v)| (j as u32, v)).collect::<Vec<_>>());
         assert!(!out.is_empty());
-        assert!(!col_argmax_collect(&c, 1.0, 3, &mut ColumnTop2::new(37), -100.0, 5, &mut Vec::new()));
+        assert!(!col_argmax_collect(&c, 1.0, 3, &mut ColumnTop2::new(37), -100.0, 5, &mut Vec::new()).0);
         // Merging keeps the earlier rows on ties.
         let mut early = ColumnTop2 { best: vec![3.0, 1.0], arg: vec![0, 1], second: vec![2.0, 0.5], arg2: vec![2, 3] };
         let later = ColumnTop2 { best: vec![3.0, 4.0], arg: vec![10, 11], second: vec![2.5, 0.7], arg2: vec![12, 13] };

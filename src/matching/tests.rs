@@ -132,6 +132,7 @@ fn random_problem_planted(seed: u64, m: usize, n: usize, distinct: bool) -> (Vec
 
 #[test]
 fn tiled_threaded_matches_dense_reference() {
+    let (mut recomputed, mut rescored) = (0, 0);
     for &(seed, m, n, threads, block) in &[(1, 37, 53, 1, 8), (2, 37, 53, 2, 5), (3, 64, 17, 2, 32), (4, 1, 9, 2, 4), (5, 9, 1, 3, 2), (6, 100, 250, 2, 7)] {
         let (q, p) = random_problem(seed, m, n);
         let want = reference(&q, &p, 0.1);
@@ -141,13 +142,14 @@ fn tiled_threaded_matches_dense_reference() {
         for (g, w) in got.matches.iter().zip(&want) {
             assert!((g.confidence as f64 - w.2).abs() <= 1e-4 * w.2.max(1e-3), "seed {seed}: {} vs {}", g.confidence, w.2);
         }
-        // Exact for any margin: Δ = 0 forces the recompute pass for most rows, Δ = 2 keeps all.
+        // Exact for any margin: Δ = 0 leaves most rows uncertified, Δ = 2 keeps all.
         for margin in [0.0, 2.0] {
             let p2 = DualSoftmaxParams { candidate_margin: margin, ..params(threads, block) };
             let alt = match_descriptors(&q, &pts, &p2, 0.0).unwrap();
             assert_eq!(pairs(&alt), pairs(&got), "seed {seed} margin {margin}");
             if margin == 0.0 && m > 8 && n > 8 {
-                assert!(alt.rows_recomputed > 0, "seed {seed}: {} recomputed of {} mutual", alt.rows_recomputed, alt.num_mutual);
+                assert!(alt.rows_recomputed + alt.rows_rescored > 0, "seed {seed}: none recomputed or rescored of {} mutual", alt.num_mutual);
+                (recomputed, rescored) = (recomputed + alt.rows_recomputed, rescored + alt.rows_rescored);
             }
         }
         // The threshold only removes pairs.
@@ -155,6 +157,34 @@ fn tiled_threaded_matches_dense_reference() {
         assert_eq!(th.num_mutual, got.num_mutual);
         assert_eq!(th.matches.len(), want.iter().filter(|w| w.2 >= 0.05).count(), "seed {seed}");
     }
+    // Both ways of settling an uncertified row ran (and were exact above).
+    assert!(recomputed > 0 && rescored > 0, "recomputed {recomputed}, rescored {rescored}");
+}
+
+/// A row whose winner is a column it does not keep: row 0 equals A, but four more rows lean
+/// to A and away from B (cos 0.95 with A, 0.80 with B), so A's column sum is three times B's
+/// and B (cos 0.95 with row 0, outside Δ = 0) wins row 0's dual-softmax. Thirty-two filler
+/// columns, each the double of three rows, keep the columns that could beat A few, so the row is
+/// settled by rescoring them, not by the second product.
+#[test]
+fn a_winner_outside_the_kept_columns_is_found_by_rescoring() {
+    let (c, s) = (0.95f32, (1.0f32 - 0.95 * 0.95).sqrt());
+    let mut q = vec![rows(&[&[1.0]])];
+    q.extend((0..4).map(|_| rows(&[&[c, -s]])));
+    let mut p = vec![rows(&[&[1.0]]), rows(&[&[c, s]])];
+    for k in 0..32 {
+        let mut e = vec![0.0f32; D];
+        e[2 + k] = 1.0;
+        p.push(e.clone());
+        q.extend((0..3).map(|_| e.clone()));
+    }
+    let (q, p) = (q.concat(), p.concat());
+    let want = reference(&q, &p, 0.1);
+    assert!(want.iter().any(|w| (w.0, w.1) == (0, 1)), "the problem lost its point: {want:?}");
+    let params = DualSoftmaxParams { candidate_margin: 0.0, ..params(1, 8) };
+    let got = match_descriptors(&q, &f32_points(&p), &params, 0.0).unwrap();
+    assert_eq!(pairs(&got), want.iter().map(|w| (w.0, w.1)).collect::<Vec<_>>());
+    assert!(got.rows_rescored > 0 && got.rows_recomputed == 0, "rescored {}, recomputed {}", got.rows_rescored, got.rows_recomputed);
 }
 
 #[test]

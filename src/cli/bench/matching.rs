@@ -189,7 +189,7 @@ pub fn run(a: MatchingBenchArgs) -> anyhow::Result<()> {
     let r = last.unwrap_or_default();
     let conf: Vec<f32> = r.matches.iter().map(|m| m.confidence).collect();
     let kept = conf.iter().filter(|&&c| c >= a.threshold).count();
-    println!("  mutual nearest neighbours: {}; with confidence >= {}: {kept}; rows recomputed in pass 2: {}", r.num_mutual, a.threshold, r.rows_recomputed);
+    println!("  mutual nearest neighbours: {}; with confidence >= {}: {kept}; rows rescored on their possible winners: {}; recomputed in pass 2: {}", r.num_mutual, a.threshold, r.rows_rescored, r.rows_recomputed);
     println!("  {}", ConfidenceStats::from_confidences(&conf, &THRESHOLD_GRID).to_string().replace('\n', "\n  "));
     if points.product() != Product::F32 {
         // Agreement with the f32 product on the same inputs.
