@@ -1,6 +1,6 @@
 //! The last few sub-maps' point descriptors, gathered and packed for the product: queries from
 //! one place (an AR client's frames, a crowd at one square) retrieve the same references, and
-//! gathering plus packing 8000 points costs 1.5–2 ms of every query. Keyed by the exact point
+//! packing 8000 points alone costs 1.6–2.0 ms of every query. Keyed by the exact point
 //! list and the product, so a hit is the same input the matcher would have built.
 
 use std::collections::VecDeque;
@@ -21,6 +21,12 @@ struct Entry {
     submap: Arc<PackedSubmap>,
 }
 
+impl Entry {
+    fn is(&self, points: &[u32], product: Product) -> bool {
+        self.product == product && self.points == points
+    }
+}
+
 /// Most recently used first; at most `capacity` entries.
 #[derive(Default)]
 pub struct SubmapCache {
@@ -33,7 +39,7 @@ impl SubmapCache {
     pub fn get(&self, points: &[u32], product: Product, capacity: usize, gather: impl FnOnce(&mut Vec<f32>)) -> Result<Arc<PackedSubmap>, MatchError> {
         if capacity > 0 {
             let mut e = self.entries.lock().unwrap_or_else(|p| p.into_inner());
-            if let Some(i) = e.iter().position(|x| x.product == product && x.points == points) {
+            if let Some(i) = e.iter().position(|x| x.is(points, product)) {
                 let hit = e.remove(i).expect("found above");
                 let submap = hit.submap.clone();
                 e.push_front(hit);
@@ -46,7 +52,7 @@ impl SubmapCache {
         let submap = Arc::new(PackedSubmap { rows, packed });
         if capacity > 0 {
             let mut e = self.entries.lock().unwrap_or_else(|p| p.into_inner());
-            if !e.iter().any(|x| x.product == product && x.points == points) {
+            if !e.iter().any(|x| x.is(points, product)) {
                 e.push_front(Entry { points: points.to_vec(), product, submap: submap.clone() });
                 e.truncate(capacity);
             }

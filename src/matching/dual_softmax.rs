@@ -10,11 +10,11 @@
 //! - the row argmax over j of (2C_ij - ln c_j) needs the final c_j. Only rows that are some
 //!   column's best can be mutual. Pass 1 keeps, per row, the columns with C_ij ≥ max_j C_ij - Δ
 //!   and the largest C_ij among the others, b_i; any other column scores ≤ 2b_i - min_j ln c_j,
-//!   so when the best kept column beats that bound the row argmax is certified exact. Otherwise only the columns whose ln c_j
-//!   is small enough to beat the best kept one can still win: sorted by ln c_j they are a
-//!   prefix, scored on exact dot products when it is short (`MatchResult::rows_rescored`); the
-//!   other rows (rare on real descriptors; `rows_recomputed`) get C recomputed by a second,
-//!   small product.
+//!   so when the best kept column beats that bound the row argmax is certified exact.
+//!   Otherwise only the columns whose ln c_j is small enough to beat the best kept one can still
+//!   win: sorted by ln c_j they are a prefix, scored on exact dot products when it is short
+//!   (`MatchResult::rows_rescored`); the other rows (rare on real descriptors;
+//!   `rows_recomputed`) get C recomputed by a second, small product.
 //!
 //! With an approximate product (int8, bf16) the sums come from it, but the decisions do not:
 //! pass 1 keeps each column's two best rows, and the kept columns, the top two and the matched
@@ -267,8 +267,7 @@ struct Pass1 {
     kept: Vec<(u32, f32)>,
     offsets: Vec<usize>,
     complete: Vec<bool>,
-    row_max: Vec<f32>,
-    /// The row's largest C among the columns not kept (below row_max - Δ).
+    /// The row's largest C among the columns not kept (below its maximum - Δ).
     below_kept: Vec<f32>,
 }
 
@@ -357,7 +356,7 @@ pub fn match_descriptors(query: &[f32], points: &PointDescriptors, params: &Dual
                     bv = v;
                 }
             }
-            // Every column not kept has C ≤ the row's largest C not kept (< row_max - Δ), hence a
+            // Every column not kept has C ≤ the row's largest C not kept (< row max - Δ), hence a
             // score within this bound.
             let below = st.below_kept[k];
             let bound = 2.0 * below - min_log_col;
@@ -543,7 +542,6 @@ fn pass1(q: &[f32], corr: &Correlator, exact_points: Option<&[f32]>, p: usize, r
         kept: Vec::with_capacity(n * 16),
         offsets: Vec::with_capacity(n + 1),
         complete: Vec::with_capacity(n),
-        row_max: Vec::with_capacity(n),
         below_kept: Vec::with_capacity(n),
     };
     st.offsets.push(0);
@@ -575,7 +573,6 @@ fn pass1(q: &[f32], corr: &Correlator, exact_points: Option<&[f32]>, p: usize, r
             }
             *lr = r.max(f32::MIN_POSITIVE).ln();
             st.complete.push(complete);
-            st.row_max.push(max);
             st.below_kept.push(below);
             st.offsets.push(st.kept.len());
         }
