@@ -7,6 +7,8 @@
 #                                  #   (schemathesis, openapi-spec-validator, grpcio-tools)
 #   bash scripts/setup.sh --mapping  # + COLMAP 3.8 (Debian's `colmap` package, CPU) for
 #                                  #   `sensloc map build --triangulate xfeat` and its tests
+#   bash scripts/setup.sh --aarch64  # + the aarch64 Rust target, Debian's cross linker and
+#                                  #   qemu-user, for scripts/test_aarch64.sh (the NEON kernels)
 #   bash scripts/setup.sh --browser  # + Debian's chromium and the pinned Playwright package for
 #                                  #   scripts/browser_test.sh (no browser is downloaded)
 #   bash scripts/setup.sh --gpu    # + onnxruntime-gpu (CUDA 12 / cuDNN 9) in .venv-gpu, its libraries
@@ -40,6 +42,17 @@ if [ "${1:-}" = "--mapping" ]; then
     DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq --no-install-recommends colmap >/dev/null
   fi
   colmap help | head -n 1
+fi
+if [ "${1:-}" = "--aarch64" ]; then
+  # The matcher's aarch64 kernels are tested by running the unit tests under qemu-user, as an
+  # ARM server would run them (no ARM machine is needed).
+  rustup target add aarch64-unknown-linux-gnu
+  if ! command -v qemu-aarch64 >/dev/null 2>&1 || ! command -v aarch64-linux-gnu-gcc >/dev/null 2>&1; then
+    sudo=""; [ "$(id -u)" -ne 0 ] && sudo="sudo"
+    $sudo apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq --no-install-recommends qemu-user gcc-aarch64-linux-gnu libc6-dev-arm64-cross >/dev/null
+  fi
+  qemu-aarch64 --version | head -n 1
 fi
 if [ "${1:-}" = "--browser" ]; then
   # The browser tests use the system's Chromium; a failed install is reported here and makes

@@ -1,12 +1,14 @@
 //! int8 correlation kernels. Each descriptor is quantised with its own scale (max |component| ↦
-//! the top level), so a unit 64-D cosine moves by ~1e-3, i.e. C by ~0.02 at τ = 0.05. The query
-//! side is offset to u8 (u8·i8 is what the instructions multiply); the offset is removed with a
-//! per-point correction offset·Σb. Three kernels, the best the CPU allows ([`super::simd`]):
+//! the top level), so a unit 64-D cosine moves by ~1e-3, i.e. C by ~0.02 at τ = 0.05. On x86 the
+//! query side is offset to u8 (u8·i8 is what the instructions multiply); the offset is removed
+//! with a per-point correction offset·Σb. Four kernels, the best the CPU allows ([`super::simd`]):
 //! - AVX-512 VNNI `vpdpbusd` zmm: four u8·i8 products per i32 lane, 64 per instruction;
 //! - AVX-VNNI `vpdpbusd` ymm: the same on 256 bits;
 //! - AVX2 `vpmaddubsw` + `vpmaddwd`: pairs of u8·i8 summed to i16 (saturating), then to i32.
 //!   The query keeps 7 bits (levels ±63, offset 64) so that a pair never exceeds
-//!   2·127·127 = 32 258 < 32 767.
+//!   2·127·127 = 32 258 < 32 767;
+//! - aarch64 `sdot` (FEAT_DotProd: Neoverse N1 and later, Graviton 2+, Ampere Altra, Apple M1+):
+//!   four i8·i8 products per i32 lane, 16 per instruction, the query signed (no offset).
 
 use super::simd::Isa;
 
@@ -22,17 +24,19 @@ pub(crate) enum Kernel {
     Avx512Vnni,
     AvxVnni,
     Avx2,
+    NeonDot,
 }
 
 impl Kernel {
-    /// Fastest first.
-    pub(crate) const ALL: [Kernel; 3] = [Kernel::Avx512Vnni, Kernel::AvxVnni, Kernel::Avx2];
+    /// Fastest first (the x86 ones and the aarch64 one never meet on one CPU).
+    pub(crate) const ALL: [Kernel; 4] = [Kernel::Avx512Vnni, Kernel::AvxVnni, Kernel::Avx2, Kernel::NeonDot];
 
     pub(crate) fn supported(self, isa: &Isa) -> bool {
         match self {
             Kernel::Avx512Vnni => isa.avx512_vnni,
             Kernel::AvxVnni => isa.avx_vnni,
             Kernel::Avx2 => isa.avx2_fma,
+            Kernel::NeonDot => isa.neon_dotprod,
         }
     }
 
@@ -45,13 +49,15 @@ impl Kernel {
             Kernel::Avx512Vnni => "int8 (AVX512_VNNI)",
             Kernel::AvxVnni => "int8 (AVX-VNNI)",
             Kernel::Avx2 => "int8 (AVX2 maddubs)",
+            Kernel::NeonDot => "int8 (NEON sdot)",
         }
     }
 
-    /// Largest query level and the u8 offset that makes it unsigned.
+    /// Largest query level and the offset that makes it unsigned (0: the kernel multiplies i8·i8).
     fn query_levels(self) -> (f32, i32) {
         match self {
             Kernel::Avx2 => (63.0, 64),
+            Kernel::NeonDot => (127.0, 0),
             _ => (127.0, 128),
         }
     }
@@ -98,7 +104,8 @@ pub(crate) fn pack_points(rows: &[f32]) -> PackedPoints {
     out
 }
 
-/// The packed query rows of one kernel: u8 quads [rows_pad][16], scales, and the u8 offset.
+/// The packed query rows of one kernel: quads [rows_pad][16] (u8 when `offset` > 0, else i8),
+/// scales, and the offset.
 #[derive(Debug, Default)]
 pub(crate) struct PackedQuery {
     pub quads: Vec<u32>,
@@ -107,7 +114,7 @@ pub(crate) struct PackedQuery {
     pub n_pad: usize,
 }
 
-/// Query rows as u8 quads (level + offset); rows padded to 4 with level 0, scale 0 (C = 0).
+/// Query rows as quads of level + offset; rows padded to 4 with level 0, scale 0 (C = 0).
 pub(crate) fn pack_query(kernel: Kernel, rows: &[f32], out: &mut PackedQuery) {
     let d = super::DESCRIPTOR_DIM;
     let (top, offset) = kernel.query_levels();
@@ -123,7 +130,8 @@ pub(crate) fn pack_query(kernel: Kernel, rows: &[f32], out: &mut PackedQuery) {
         let (s, q) = quantise(r, top);
         out.scales[i] = s;
         for kq in 0..KQUADS {
-            let a = |k: usize| (q[4 * kq + k] + offset) as u32;
+            // Masked: a negative level (offset 0) is its two's-complement byte.
+            let a = |k: usize| ((q[4 * kq + k] + offset) as u32) & 0xFF;
             out.quads[i * KQUADS + kq] = a(0) | (a(1) << 8) | (a(2) << 16) | (a(3) << 24);
         }
     }
@@ -144,7 +152,13 @@ pub(crate) fn correlate(kernel: Kernel, q: &PackedQuery, pts: &PackedPoints, til
             Kernel::Avx512Vnni => correlate_avx512(q, pts, tile),
             Kernel::AvxVnni => correlate_avxvnni(q, pts, tile),
             Kernel::Avx2 => correlate_avx2(q, pts, tile),
+            Kernel::NeonDot => unreachable!("asserted supported"),
         }
+    }
+    #[cfg(target_arch = "aarch64")]
+    // SAFETY: as above; `NeonDot` is the only kernel an aarch64 CPU supports.
+    unsafe {
+        correlate_neon_dot(q, pts, tile)
     }
 }
 
@@ -157,7 +171,8 @@ pub(crate) fn correlate_reference(q: &PackedQuery, pts: &PackedPoints, tile: &mu
             for kq in 0..KQUADS {
                 let (a, b) = (q.quads[r * KQUADS + kq], pts.quads[kq * pts.p_pad + j]);
                 for k in 0..4 {
-                    acc += ((a >> (8 * k)) & 0xFF) as i32 * ((b >> (8 * k)) & 0xFF) as u8 as i8 as i32;
+                    let (ak, bk) = (((a >> (8 * k)) & 0xFF) as u8, ((b >> (8 * k)) & 0xFF) as u8 as i8 as i32);
+                    acc += if q.offset > 0.0 { ak as i32 } else { ak as i8 as i32 } * bk;
                 }
             }
             tile[r * pts.p_pad + j] = (acc as f32 - q.offset * pts.sum[j]) * pts.scale[j] * q.scales[r];
@@ -263,6 +278,65 @@ unsafe fn correlate_ymm<const VNNI: bool>(q: &PackedQuery, pts: &PackedPoints, t
     }
 }
 
+/// `acc += Σ_k a[4·LANE + k]·b[4·l + k]` per i32 lane l (`sdot` by element); the intrinsic is
+/// not stable yet, the instruction is.
+#[cfg(target_arch = "aarch64")]
+#[inline(always)]
+unsafe fn sdot_lane<const LANE: i32>(acc: &mut std::arch::aarch64::int32x4_t, b: std::arch::aarch64::int8x16_t, a: std::arch::aarch64::int8x16_t) {
+    // SAFETY: register-only; the caller's target feature provides `sdot`.
+    unsafe {
+        std::arch::asm!("sdot {acc:v}.4s, {b:v}.16b, {a:v}.4b[{lane}]", acc = inout(vreg) *acc, b = in(vreg) b, a = in(vreg) a, lane = const LANE, options(pure, nomem, nostack, preserves_flags));
+    }
+}
+
+/// aarch64 kernel: 4 query rows × 16 points (4 vectors of 4 lanes) per micro-tile: 16
+/// accumulators, 4 point vectors and 4 query vectors (each row's four k-quads, picked by lane)
+/// within NEON's 32 registers.
+#[cfg(target_arch = "aarch64")]
+#[target_feature(enable = "neon,dotprod")]
+unsafe fn correlate_neon_dot(q: &PackedQuery, pts: &PackedPoints, tile: &mut [f32]) {
+    use std::arch::aarch64::*;
+    const W: usize = 16;
+    let (p_pad, n_pad) = (pts.p_pad, q.n_pad);
+    let (bp, qp, tp) = (pts.quads.as_ptr(), q.quads.as_ptr(), tile.as_mut_ptr());
+    let off = vdupq_n_f32(q.offset);
+    for j in (0..p_pad).step_by(W) {
+        // SAFETY (this block): every offset is inside the slices by `correlate`'s shape checks.
+        unsafe {
+            let t: [float32x4_t; 4] = std::array::from_fn(|v| vld1q_f32(pts.scale.as_ptr().add(j + 4 * v)));
+            let corr: [float32x4_t; 4] = std::array::from_fn(|v| vmulq_f32(off, vld1q_f32(pts.sum.as_ptr().add(j + 4 * v))));
+            for r in (0..n_pad).step_by(QUAD) {
+                let mut acc = [[vdupq_n_s32(0); 4]; QUAD];
+                for kq0 in (0..KQUADS).step_by(4) {
+                    let a: [int8x16_t; QUAD] = std::array::from_fn(|qq| vld1q_s8(qp.add((r + qq) * KQUADS + kq0) as *const i8));
+                    let b = |kq: usize| -> [int8x16_t; 4] { std::array::from_fn(|v| vld1q_s8(bp.add(kq * p_pad + j + 4 * v) as *const i8)) };
+                    macro_rules! step {
+                        ($lane:literal) => {{
+                            let b = b(kq0 + $lane);
+                            for (qq, accq) in acc.iter_mut().enumerate() {
+                                for v in 0..4 {
+                                    sdot_lane::<$lane>(&mut accq[v], b[v], a[qq]);
+                                }
+                            }
+                        }};
+                    }
+                    step!(0);
+                    step!(1);
+                    step!(2);
+                    step!(3);
+                }
+                for (qq, accq) in acc.iter().enumerate() {
+                    let s = vdupq_n_f32(*q.scales.as_ptr().add(r + qq));
+                    for v in 0..4 {
+                        let x = vsubq_f32(vcvtq_f32_s32(accq[v]), corr[v]);
+                        vst1q_f32(tp.add((r + qq) * p_pad + j + 4 * v), vmulq_f32(vmulq_f32(x, t[v]), s));
+                    }
+                }
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -316,22 +390,24 @@ mod tests {
         eprintln!("int8 kernels checked on this CPU: {ran}");
     }
 
-    /// The AVX2 kernel's 7-bit query never saturates `vpmaddubsw`: the worst case (every level at
-    /// the top, same signs) still gives the exact sum.
+    /// Extreme levels are exact on every kernel: the AVX2 kernel's 7-bit query never saturates
+    /// `vpmaddubsw` (every level at the top, same signs), and a signed query's negative levels
+    /// survive packing (all at the bottom).
     #[test]
-    fn avx2_worst_case_does_not_saturate() {
-        if !Kernel::Avx2.supported(&crate::matching::simd::detected_isa()) {
-            eprintln!("no AVX2 on this CPU: skipped");
-            return;
-        }
-        let q = vec![1.0f32; DESCRIPTOR_DIM];
+    fn extreme_levels_are_exact() {
+        let isa = crate::matching::simd::detected_isa();
         let p = vec![1.0f32; DESCRIPTOR_DIM];
         let pts = pack_points(&p);
-        let mut pq = PackedQuery::default();
-        pack_query(Kernel::Avx2, &q, &mut pq);
-        let (mut got, mut want) = (vec![0.0; pq.n_pad * pts.p_pad], vec![0.0; pq.n_pad * pts.p_pad]);
-        correlate(Kernel::Avx2, &pq, &pts, &mut got);
-        correlate_reference(&pq, &pts, &mut want);
-        assert!((got[0] - 64.0).abs() < 1e-3 && (got[0] - want[0]).abs() < 1e-4, "{} vs {}", got[0], want[0]);
+        for k in Kernel::ALL.into_iter().filter(|k| k.supported(&isa)) {
+            for sign in [1.0f32, -1.0] {
+                let q = vec![sign; DESCRIPTOR_DIM];
+                let mut pq = PackedQuery::default();
+                pack_query(k, &q, &mut pq);
+                let (mut got, mut want) = (vec![0.0; pq.n_pad * pts.p_pad], vec![0.0; pq.n_pad * pts.p_pad]);
+                correlate(k, &pq, &pts, &mut got);
+                correlate_reference(&pq, &pts, &mut want);
+                assert!((got[0] - 64.0 * sign).abs() < 1e-3 && (got[0] - want[0]).abs() < 1e-4, "{}: {} vs {}", k.name(), got[0], want[0]);
+            }
+        }
     }
 }

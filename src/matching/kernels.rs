@@ -331,6 +331,7 @@ pub(crate) fn col_argmax_collect(c: &[f32], lr: f32, row: u32, top: &mut ColumnT
 }
 
 /// Pushes the kept columns of one chunk (bit l of `hits` set: column j + l).
+#[cfg(target_arch = "x86_64")]
 #[inline(always)]
 fn push_hits(c: &[f32], j: usize, mut hits: u32, out: &mut Vec<(u32, f32)>) {
     while hits != 0 {
@@ -341,6 +342,7 @@ fn push_hits(c: &[f32], j: usize, mut hits: u32, out: &mut Vec<(u32, f32)>) {
 }
 
 /// The scalar tail of the SIMD sweeps (the body on the last partial chunk).
+#[cfg(target_arch = "x86_64")]
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
 fn collect_tail(c: &[f32], j0: usize, lr: f32, row: u32, top: &mut ColumnTop2, thr: f32, cap: usize, start: usize, complete: bool, below: f32, out: &mut Vec<(u32, f32)>) -> (bool, f32) {
@@ -485,6 +487,7 @@ mod tests {
     type ExpFn = fn(&[f32], f32, &mut [f32]) -> (f32, f32);
     type CollectFn = fn(&[f32], f32, u32, &mut ColumnTop2, f32, usize, &mut Vec<(u32, f32)>) -> (bool, f32);
     fn variants() -> Vec<(&'static str, ExpFn, CollectFn)> {
+        #[cfg_attr(not(target_arch = "x86_64"), allow(unused_mut))]
         let mut v: Vec<(&'static str, ExpFn, CollectFn)> = vec![("portable", exp_row_col_sums_body, col_argmax_collect_body)];
         #[cfg(target_arch = "x86_64")]
         {

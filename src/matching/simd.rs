@@ -3,7 +3,8 @@
 //! that has more (`avx2` on an AVX-512 machine behaves like an AMD Zen 2/3).
 //!
 //! The cap covers this crate's kernels only: ONNX Runtime and faer pick their own instructions
-//! (faer is built for AVX2+FMA at most).
+//! (faer is built for AVX2+FMA at most). The caps are named for x86; on aarch64 every cap above
+//! `baseline` allows the NEON dot product (`sdot`), and `baseline` leaves the portable bodies.
 
 use std::sync::atomic::{AtomicU8, Ordering};
 use std::sync::OnceLock;
@@ -59,6 +60,8 @@ pub struct Isa {
     pub avx512_bf16: bool,
     /// aarch64 Advanced SIMD (always there on aarch64; the portable bodies use it).
     pub neon: bool,
+    /// aarch64 FEAT_DotProd (`sdot`): the int8 product.
+    pub neon_dotprod: bool,
 }
 
 impl Isa {
@@ -82,7 +85,7 @@ impl Isa {
             v.push("AVX-VNNI".to_string());
         }
         if self.neon {
-            v.push("NEON".to_string());
+            v.push(if self.neon_dotprod { "NEON+dotprod" } else { "NEON" }.to_string());
         }
         if v.is_empty() {
             v.push(format!("baseline {}", std::env::consts::ARCH));
@@ -101,6 +104,7 @@ impl Isa {
         if cap < Cap::Avx2 {
             o.avx2_fma = false;
             o.avx_vnni = false;
+            o.neon_dotprod = false;
         }
         o
     }
@@ -120,12 +124,16 @@ fn detected() -> Isa {
                 avx512f,
                 avx512_vnni: avx512f && has!("avx512vnni"),
                 avx512_bf16: avx512f && has!("avx512bf16"),
-                neon: false,
+                ..Isa::default()
             }
         }
-        #[cfg(not(target_arch = "x86_64"))]
+        #[cfg(target_arch = "aarch64")]
         {
-            Isa { neon: cfg!(target_arch = "aarch64"), ..Isa::default() }
+            Isa { neon: true, neon_dotprod: std::arch::is_aarch64_feature_detected!("dotprod"), ..Isa::default() }
+        }
+        #[cfg(not(any(target_arch = "x86_64", target_arch = "aarch64")))]
+        {
+            Isa::default()
         }
     })
 }
@@ -175,7 +183,7 @@ mod tests {
 
     #[test]
     fn caps_only_remove() {
-        let all = Isa { avx2_fma: true, avx_vnni: true, avx512f: true, avx512_vnni: true, avx512_bf16: true, neon: false };
+        let all = Isa { avx2_fma: true, avx_vnni: true, avx512f: true, avx512_vnni: true, avx512_bf16: true, ..Isa::default() };
         assert_eq!(all.capped(Cap::Native), all);
         let v = all.capped(Cap::Avx2Vnni);
         assert!(v.avx2_fma && v.avx_vnni && !v.avx512f && !v.avx512_vnni && !v.avx512_bf16);
@@ -185,6 +193,10 @@ mod tests {
         assert_eq!(Isa::default().capped(Cap::Native), Isa::default());
         assert_eq!(a.describe(), "AVX2+FMA");
         assert_eq!(all.describe(), "AVX-512F+VNNI+BF16, AVX2+FMA, AVX-VNNI");
+        let arm = Isa { neon: true, neon_dotprod: true, ..Isa::default() };
+        assert_eq!(arm.capped(Cap::Avx2), arm);
+        assert_eq!(arm.capped(Cap::Baseline), Isa { neon: true, ..Isa::default() });
+        assert_eq!(arm.describe(), "NEON+dotprod");
     }
 
     #[test]

@@ -37,7 +37,7 @@ pub struct MatchingBenchArgs {
     #[arg(long, default_value_t = 128)]
     pub row_block: usize,
     /// Correlation product: f32 (faer), bf16 (AVX512_BF16) or int8 (the best int8 kernel the
-    /// SIMD cap allows: AVX512_VNNI, AVX-VNNI or AVX2).
+    /// SIMD cap allows: AVX512_VNNI, AVX-VNNI or AVX2; NEON sdot on aarch64).
     #[arg(long, default_value = "int8", value_parser = ["f32", "bf16", "int8"])]
     pub product: String,
     /// Δ: columns kept per row in pass 1 (cosine units).
