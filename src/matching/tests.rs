@@ -356,3 +356,26 @@ fn unreliable_cells_are_left_out_and_indices_map_back() {
     assert_eq!(kept[0].xy, [4.0, 4.0]);
     assert_eq!(MatcherConfig::default().min_cell_reliability, CALIBRATED_MIN_CELL_RELIABILITY);
 }
+
+/// On real XFeat descriptors (the demo map's points, 600 against the other 1,049), the default
+/// product of this CPU keeps ≥ 98 % of the f32 product's mutual nearest neighbours and every
+/// confident one (one near-tie is 0.4 % here; 4800 × 8000 real cells give 99.2–99.5 %, bench
+/// matching). The random problems above have no XFeat's bunched-up cosines.
+#[test]
+fn the_default_product_agrees_with_f32_on_real_descriptors() {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("maps/lund");
+    let map = crate::map::bundle::Map::load(&dir, &crate::map::bundle::LoadOptions { verify_checksums: false }).unwrap();
+    let all: Vec<f32> = map.point_descriptors().iter().map(|h| h.to_f32()).collect();
+    let (q, p) = all.split_at(600 * D);
+    let params = DualSoftmaxParams { row_block: 64, threads: 2, ..Default::default() };
+    let exact = match_descriptors(q, &f32_points(p), &params, 0.0).unwrap();
+    let pts = PointDescriptors::for_product(p, Product::default()).unwrap();
+    let fast = match_descriptors(q, &pts, &params, 0.0).unwrap();
+    let (want, got) = (pairs(&exact), pairs(&fast));
+    let kept = want.iter().filter(|w| got.contains(w)).count();
+    eprintln!("{}: {kept}/{} of f32's mutual nearest neighbours, {} in all", dual_softmax::kernel_name(Product::default()), want.len(), got.len());
+    assert!(want.len() > 100 && kept * 100 >= want.len() * 98, "{}: {kept}/{}", dual_softmax::kernel_name(Product::default()), want.len());
+    for e in exact.matches.iter().filter(|e| e.confidence >= 0.05) {
+        assert!(fast.matches.iter().any(|f| (f.cell, f.point) == (e.cell, e.point)), "lost {e:?}");
+    }
+}
