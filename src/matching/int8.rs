@@ -299,12 +299,12 @@ unsafe fn correlate_neon_dot(q: &PackedQuery, pts: &PackedPoints, tile: &mut [f3
     const W: usize = 16;
     let (p_pad, n_pad) = (pts.p_pad, q.n_pad);
     let (bp, qp, tp) = (pts.quads.as_ptr(), q.quads.as_ptr(), tile.as_mut_ptr());
-    let off = vdupq_n_f32(q.offset);
+    // A signed query has no offset, so no per-point correction.
+    debug_assert_eq!(q.offset, 0.0);
     for j in (0..p_pad).step_by(W) {
         // SAFETY (this block): every offset is inside the slices by `correlate`'s shape checks.
         unsafe {
             let t: [float32x4_t; 4] = std::array::from_fn(|v| vld1q_f32(pts.scale.as_ptr().add(j + 4 * v)));
-            let corr: [float32x4_t; 4] = std::array::from_fn(|v| vmulq_f32(off, vld1q_f32(pts.sum.as_ptr().add(j + 4 * v))));
             for r in (0..n_pad).step_by(QUAD) {
                 let mut acc = [[vdupq_n_s32(0); 4]; QUAD];
                 for kq0 in (0..KQUADS).step_by(4) {
@@ -328,7 +328,7 @@ unsafe fn correlate_neon_dot(q: &PackedQuery, pts: &PackedPoints, tile: &mut [f3
                 for (qq, accq) in acc.iter().enumerate() {
                     let s = vdupq_n_f32(*q.scales.as_ptr().add(r + qq));
                     for v in 0..4 {
-                        let x = vsubq_f32(vcvtq_f32_s32(accq[v]), corr[v]);
+                        let x = vcvtq_f32_s32(accq[v]);
                         vst1q_f32(tp.add((r + qq) * p_pad + j + 4 * v), vmulq_f32(vmulq_f32(x, t[v]), s));
                     }
                 }
