@@ -546,38 +546,84 @@ fn pass1(q: &[f32], corr: &Correlator, exact_points: Option<&[f32]>, p: usize, r
     };
     st.offsets.push(0);
     let (mut tile, mut scratch, stride) = (corr.tile(block, p), Scratch::default(), corr.stride(p));
-    for (b, lr_block) in log_row.chunks_mut(block).enumerate() {
-        let r0 = row0 + b * block;
-        let rows = lr_block.len();
+    // A row's exact rescoring reads point rows scattered over the sub-map (out of cache at 8000
+    // points), so it is done one row later, after their loads were issued and the next row's
+    // sweeps ran. Its collect sweep used the approximate sum, so nothing waits for it.
+    let mut pending: Option<Rescore> = None;
+    for b in 0..n.div_ceil(block) {
+        let (r0, rows) = (row0 + b * block, block.min(n - b * block));
         corr.run(&q[r0 * DESCRIPTOR_DIM..(r0 + rows) * DESCRIPTOR_DIM], p, &mut tile, &mut scratch);
-        for (k, lr) in lr_block.iter_mut().enumerate() {
+        for k in 0..rows {
             let c = &tile[k * stride..k * stride + p];
-            let (mut r, max) = kernels::exp_row_col_sums(c, shift, &mut st.sum);
+            let (r, max) = kernels::exp_row_col_sums(c, shift, &mut st.sum);
             let i = r0 + k;
             let before = st.kept.len();
             let (complete, below) = kernels::col_argmax_collect(c, r.max(f32::MIN_POSITIVE).ln(), i as u32, &mut st.top, max - margin, MAX_KEPT_PER_ROW, &mut st.kept);
             if !complete {
                 st.kept.truncate(before);
-            } else if let Some(pts) = exact_points {
-                // The row's largest terms (within EXACT_MARGIN of its maximum) get exact values,
-                // in the row's and their columns' sums and for the argmax: these are the terms a
-                // near-tie and most of a sum's mass come from.
-                let top = max - EXACT_MARGIN * shift;
-                for kc in st.kept[before..].iter_mut().filter(|kc| kc.1 >= top) {
-                    let ce = exact_c(q, pts, i, kc.0 as usize);
-                    let d = kernels::exp_nonpositive(ce - shift) - kernels::exp_nonpositive(kc.1 - shift);
-                    r += d;
-                    st.sum[kc.0 as usize] += d;
-                    kc.1 = ce;
-                }
             }
-            *lr = r.max(f32::MIN_POSITIVE).ln();
             st.complete.push(complete);
             st.below_kept.push(below);
             st.offsets.push(st.kept.len());
+            if let Some(done) = pending.take() {
+                let at = done.i - row0;
+                log_row[at] = done.apply(&mut st, q, exact_points, shift);
+            }
+            let this = Rescore { i, r, top: max - EXACT_MARGIN * shift, kept: before..st.kept.len() };
+            match exact_points {
+                Some(pts) if complete => {
+                    this.prefetch(&st.kept, pts);
+                    pending = Some(this);
+                }
+                _ => log_row[i - row0] = this.apply(&mut st, q, None, shift),
+            }
         }
     }
+    if let Some(done) = pending {
+        let at = done.i - row0;
+        log_row[at] = done.apply(&mut st, q, exact_points, shift);
+    }
     st
+}
+
+/// Row i's exact rescoring: its kept columns within EXACT_MARGIN of its maximum (`top`) get
+/// exact values, in the row's and their columns' sums and for the argmax. These are the terms a
+/// near-tie and most of a sum's mass come from.
+struct Rescore {
+    i: usize,
+    r: f32,
+    top: f32,
+    kept: std::ops::Range<usize>,
+}
+
+impl Rescore {
+    fn prefetch(&self, kept: &[(u32, f32)], pts: &[f32]) {
+        #[cfg(target_arch = "x86_64")]
+        for &(j, _) in kept[self.kept.clone()].iter().filter(|kc| kc.1 >= self.top) {
+            let row = pts[j as usize * DESCRIPTOR_DIM..][..DESCRIPTOR_DIM].as_ptr();
+            for line in 0..DESCRIPTOR_DIM / 16 {
+                // SAFETY: a prefetch has no effect on memory; the address lies in `pts`.
+                unsafe { std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(row.add(line * 16) as *const i8) };
+            }
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        let _ = (kept, pts);
+    }
+
+    /// ln r_i after the rescoring (`exact_points` None: nothing to rescore).
+    fn apply(self, st: &mut Pass1, q: &[f32], exact_points: Option<&[f32]>, shift: f32) -> f32 {
+        let mut r = self.r;
+        if let Some(pts) = exact_points {
+            for kc in st.kept[self.kept].iter_mut().filter(|kc| kc.1 >= self.top) {
+                let ce = exact_c(q, pts, self.i, kc.0 as usize);
+                let d = kernels::exp_nonpositive(ce - shift) - kernels::exp_nonpositive(kc.1 - shift);
+                r += d;
+                st.sum[kc.0 as usize] += d;
+                kc.1 = ce;
+            }
+        }
+        r.max(f32::MIN_POSITIVE).ln()
+    }
 }
 
 fn pass2(q: &[f32], corr: &Correlator, p: usize, rows: &[u32], log_col: &[f32], block: usize) -> Vec<(u32, u32, f32)> {
