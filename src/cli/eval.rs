@@ -29,7 +29,8 @@ pub struct EvalArgs {
     /// Run the standard ablation grid and print one combined table.
     #[arg(long)]
     pub ablate: bool,
-    /// Query degradations, each a run of its own: none, dark, night (e.g. `none,dark,night`).
+    /// Query degradations, each a run of its own: none, dark, night, night-exposed (e.g.
+    /// `none,dark,night`).
     #[arg(long, value_delimiter = ',')]
     pub degrade: Vec<Degradation>,
     /// Seed of the degradation noise.

@@ -10,7 +10,8 @@
 //! The result is re-encoded as PNG (lossless, no EXIF: the request must carry the camera).
 //!
 //! `--degrade night` is the much harder model of [`super::night`] (light pools, lit windows,
-//! 6.5 stops under-exposure, motion blur, strong noise, JPEG 70).
+//! 6.5 stops under-exposure, motion blur, strong noise, JPEG 70); `night-exposed` is that
+//! night brightened back by the phone's gain.
 
 use image::{ImageEncoder, RgbImage};
 use rand::{Rng, SeedableRng};
@@ -24,6 +25,8 @@ pub enum Degradation {
     Dark,
     #[serde(rename = "night")]
     Night,
+    #[serde(rename = "night-exposed")]
+    NightExposed,
 }
 
 impl Degradation {
@@ -32,6 +35,15 @@ impl Degradation {
             Degradation::None => "none",
             Degradation::Dark => "dark",
             Degradation::Night => "night",
+            Degradation::NightExposed => "night-exposed",
+        }
+    }
+
+    /// File extension of the encoded degraded image (the night models end as JPEG).
+    pub fn extension(self) -> &'static str {
+        match self {
+            Degradation::Night | Degradation::NightExposed => "jpg",
+            Degradation::None | Degradation::Dark => "png",
         }
     }
 
@@ -39,7 +51,7 @@ impl Degradation {
     pub fn label(self, condition: &str) -> String {
         match self {
             Degradation::None => condition.to_string(),
-            Degradation::Dark | Degradation::Night => format!("{condition}-{}", self.name()),
+            Degradation::Dark | Degradation::Night | Degradation::NightExposed => format!("{condition}-{}", self.name()),
         }
     }
 }
@@ -51,7 +63,8 @@ impl std::str::FromStr for Degradation {
             "none" => Ok(Self::None),
             "dark" => Ok(Self::Dark),
             "night" => Ok(Self::Night),
-            other => Err(format!("unknown degradation '{other}'; allowed: none, dark, night")),
+            "night-exposed" => Ok(Self::NightExposed),
+            other => Err(format!("unknown degradation '{other}'; allowed: none, dark, night, night-exposed")),
         }
     }
 }
@@ -121,8 +134,10 @@ pub fn degrade_bytes(bytes: &[u8], how: Degradation, seed: u64, id: &str) -> Res
         return Ok(bytes.to_vec());
     }
     let img = image::load_from_memory(bytes).map_err(|e| format!("cannot decode the image to degrade it: {e}"))?.to_rgb8();
-    if how == Degradation::Night {
-        return super::night::encode_jpeg(&super::night::night(&img, seed, id));
+    match how {
+        Degradation::Night => return super::night::encode_jpeg(&super::night::night(&img, seed, id)),
+        Degradation::NightExposed => return super::night::encode_jpeg(&super::night::night_exposed(&img, seed, id)),
+        Degradation::None | Degradation::Dark => {}
     }
     let out = darken(&img, seed, id);
     let mut png = Vec::new();
@@ -141,7 +156,7 @@ pub fn export(queries: &[super::Query], how: Degradation, seed: u64, dir: &std::
     for (i, q) in queries.iter().enumerate() {
         let raw = std::fs::read(&q.image_path).map_err(|e| anyhow::anyhow!("line {}: reading {}: {e}", q.line, q.image_path.display()))?;
         let png = degrade_bytes(&raw, how, seed, &q.record.id).map_err(|e| anyhow::anyhow!("line {}: {e}", q.line))?;
-        let name = format!("{:04}.{}", i + 1, if how == Degradation::Night { "jpg" } else { "png" });
+        let name = format!("{:04}.{}", i + 1, how.extension());
         std::fs::write(dir.join(&name), png).map_err(|e| anyhow::anyhow!("writing {}: {e}", dir.join(&name).display()))?;
         let mut rec = q.record.clone();
         rec.image = name;

@@ -83,6 +83,18 @@ fn draw_scene(rng: &mut impl Rng, w: u32, h: u32, is_sky: impl Fn(u32, u32) -> b
 
 /// Applies the night model; deterministic for (`seed`, `id`).
 pub fn night(img: &RgbImage, seed: u64, id: &str) -> RgbImage {
+    relit(img, seed, id, GAIN_STOPS)
+}
+
+/// `--degrade night-exposed`: the same night (the same light pools, windows, blur and noise
+/// for a seed) with the gain raised by all the stops the scene lost, as a phone's
+/// auto-exposure does: the frame is about as bright as by day, with every electron's noise
+/// amplified 2^6.5 times and the pools clipped.
+pub fn night_exposed(img: &RgbImage, seed: u64, id: &str) -> RgbImage {
+    relit(img, seed, id, EXPOSURE_STOPS)
+}
+
+fn relit(img: &RgbImage, seed: u64, id: &str, gain_stops: f32) -> RgbImage {
     let (w, h) = img.dimensions();
     let mut rng = rand_pcg::Pcg64::seed_from_u64(seed ^ super::degrade::fnv1a(id) ^ 0x6e69_6768_74);
     let is_sky = |x: u32, y: u32| {
@@ -122,7 +134,7 @@ pub fn night(img: &RgbImage, seed: u64, id: &str) -> RgbImage {
     }
     let buf = motion_blur(&buf, w as usize, h as usize, scene.blur_len, scene.blur_angle);
     // 4–5: electrons, shot + read noise, gain, sRGB.
-    let gain = GAIN_STOPS.exp2();
+    let gain = gain_stops.exp2();
     let mut out = RgbImage::new(w, h);
     for (k, px) in out.pixels_mut().enumerate() {
         let mut v = [0u8; 3];
@@ -199,5 +211,16 @@ mod tests {
         let mean = |im: &RgbImage| im.pixels().map(|p| p.0.iter().map(|&v| v as f64).sum::<f64>() / 3.0).sum::<f64>() / (im.width() * im.height()) as f64;
         assert!(mean(&n) < 0.5 * mean(&img), "night mean {} vs day {}", mean(&n), mean(&img));
         assert!(n.pixels().any(|p| p[0] == 255), "a lit window clips");
+    }
+
+    #[test]
+    fn the_exposed_night_is_the_same_night_brighter() {
+        let img = RgbImage::from_pixel(200, 150, Rgb([128, 128, 128]));
+        let mean = |im: &RgbImage| im.pixels().map(|p| p.0.iter().map(|&v| v as f64).sum::<f64>() / 3.0).sum::<f64>() / (im.width() * im.height()) as f64;
+        let (n, e) = (night(&img, 3, "q"), night_exposed(&img, 3, "q"));
+        assert_eq!(e, night_exposed(&img, 3, "q"), "deterministic for a seed");
+        // 2.5 stops more gain: brighter everywhere the night image did not clip.
+        assert!(mean(&e) > 1.5 * mean(&n), "exposed {} vs night {}", mean(&e), mean(&n));
+        assert!(n.pixels().zip(e.pixels()).all(|(a, b)| b.0.iter().zip(&a.0).all(|(y, x)| y >= x)), "never darker, pixel by pixel");
     }
 }
