@@ -109,7 +109,8 @@ pub struct BuildArgs {
     #[arg(long)]
     pub no_progress: bool,
     /// Where the 3D points come from: `xfeat` re-triangulates XFeat keypoints with COLMAP from
-    /// the model's poses (needs `bash scripts/setup.sh --mapping`); `colmap` keeps the model's points.
+    /// the model's poses (needs `bash scripts/setup.sh --mapping`); `colmap` keeps the model's
+    /// points; `both` keeps them beside the XFeat-triangulated ones.
     #[arg(long, value_enum, default_value_t = TriangulateArg::Colmap)]
     pub triangulate: TriangulateArg,
     /// XFeat keypoints per reference, highest score first (`--triangulate xfeat`).
@@ -147,6 +148,7 @@ pub enum PairMatcherArg {
 pub enum TriangulateArg {
     Colmap,
     Xfeat,
+    Both,
 }
 
 #[derive(clap::Args)]
@@ -278,6 +280,7 @@ fn run_build(a: BuildArgs) -> anyhow::Result<()> {
     cfg.triangulate = match a.triangulate {
         TriangulateArg::Colmap => Triangulate::Colmap,
         TriangulateArg::Xfeat => Triangulate::Xfeat,
+        TriangulateArg::Both => Triangulate::Both,
     };
     cfg.keypoints.max_keypoints = a.max_keypoints;
     cfg.keypoint_long_side = a.keypoint_long_side;

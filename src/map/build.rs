@@ -48,6 +48,8 @@ pub enum Triangulate {
     /// XFeat keypoints matched across covisible references and triangulated by COLMAP from the
     /// input model's poses; its points are dropped.
     Xfeat,
+    /// Both point sets: the XFeat-triangulated points and the input model's.
+    Both,
 }
 
 impl Triangulate {
@@ -55,6 +57,7 @@ impl Triangulate {
         match self {
             Triangulate::Colmap => "colmap",
             Triangulate::Xfeat => "xfeat",
+            Triangulate::Both => "both",
         }
     }
 }
@@ -326,7 +329,7 @@ pub fn build_map(cfg: &BuildConfig) -> Result<BuildSummary, BuildError> {
             return Err(BuildError::MissingImage { path: p, dir: cfg.images_dir.clone() });
         }
     }
-    if cfg.triangulate == Triangulate::Xfeat {
+    if cfg.triangulate != Triangulate::Colmap {
         // Fail before the feature pass when the engine is not there.
         triangulate::engine::Colmap::find()?;
     }
@@ -363,7 +366,7 @@ pub fn build_map(cfg: &BuildConfig) -> Result<BuildSummary, BuildError> {
         let q = nalgebra::Quaternion::new(img.qvec[0], img.qvec[1], img.qvec[2], img.qvec[3]);
         images.push(MapImage::new(img.id, img.name.clone(), cam_index[&img.camera_id], UnitQuaternion::new_normalize(q), Vector3::from(img.tvec)));
         let mut o: Vec<Obs> = match cfg.triangulate {
-            Triangulate::Colmap => img.points2d.iter().filter_map(|p| p.point3d_id.map(|id| Obs { point: point_index[&id], xy: p.xy })).collect(),
+            Triangulate::Colmap | Triangulate::Both => img.points2d.iter().filter_map(|p| p.point3d_id.map(|id| Obs { point: point_index[&id], xy: p.xy })).collect(),
             Triangulate::Xfeat => Vec::new(),
         };
         o.sort_by_key(|o| o.point);
@@ -468,11 +471,11 @@ pub fn build_map(cfg: &BuildConfig) -> Result<BuildSummary, BuildError> {
             let kp_point: Vec<Vec<u32>> = obs.iter().map(|o| o.iter().map(|o| o.point).collect()).collect();
             ((pts, kp_point), None)
         }
-        Triangulate::Xfeat => {
+        Triangulate::Xfeat | Triangulate::Both => {
             let refs: Vec<triangulate::Reference> = imgs
                 .iter()
                 .enumerate()
-                .map(|(i, img)| triangulate::Reference { image: &images[i], camera: &cameras[images[i].camera], camera_id: img.camera_id, keypoints: &keypoints[i], match_descriptors: &match_descriptors[i], global: &global[i] })
+                .map(|(i, img)| triangulate::Reference { image: &images[i], camera: &cameras[images[i].camera], camera_id: img.camera_id, keypoints: &keypoints[i][..match_descriptors[i].len()], match_descriptors: &match_descriptors[i], global: &global[i] })
                 .collect();
             let tcfg = triangulate::TriangulationConfig {
                 pairs: cfg.pairs,
@@ -493,7 +496,18 @@ pub fn build_map(cfg: &BuildConfig) -> Result<BuildSummary, BuildError> {
                 }
             }
             warnings.extend(stats.warnings.iter().cloned());
-            ((tri.into_iter().map(|p| Track { xyz: p.xyz, rgb: p.rgb }).collect(), kp_point), Some(stats))
+            let base = tri.len() as u32;
+            let mut tracks: Vec<Track> = tri.into_iter().map(|p| Track { xyz: p.xyz, rgb: p.rgb }).collect();
+            if cfg.triangulate == Triangulate::Both {
+                tracks.extend(rec.points.values().map(|p| Track { xyz: p.xyz, rgb: p.rgb }));
+                for (i, o) in obs.iter().enumerate() {
+                    let m = match_descriptors[i].len();
+                    for (k, o) in o.iter().enumerate() {
+                        kp_point[i][m + k] = base + o.point;
+                    }
+                }
+            }
+            ((tracks, kp_point), Some(stats))
         }
     };
     let (tracks, kp_point) = points;
@@ -660,7 +674,7 @@ fn extract_one(cfg: &BuildConfig, queue: &FeatureQueue, index: usize, name: &str
     let f = &ex.features;
     let mut inference_ms = ex.inference_ms;
     let (keypoints, match_descriptors) = match cfg.triangulate {
-        Triangulate::Xfeat => {
+        Triangulate::Xfeat | Triangulate::Both => {
             let side = cfg.detection_long_side(img.width, img.height);
             let mut kps = if side == cfg.long_side {
                 features::keypoints::detect(f, &cfg.keypoints)
@@ -675,6 +689,9 @@ fn extract_one(cfg: &BuildConfig, queue: &FeatureQueue, index: usize, name: &str
                 for k in &mut kps {
                     k.descriptor = f.sample_descriptor(k.xy);
                 }
+            }
+            if cfg.triangulate == Triangulate::Both {
+                kps.extend(obs.iter().map(|o| Keypoint { xy: o.xy, score: features::keypoints::heat_at(f, o.xy) * f.sample_reliability(o.xy), descriptor: f.sample_descriptor(o.xy) }));
             }
             (kps, matching)
         }
@@ -805,6 +822,34 @@ mod tests {
 
     /// A black reference yields no keypoints: a warning in the summary, not a failure; its
     /// pairs have no overlap, also reported.
+    /// `both` keeps every point of the input model, with its observations, beside the
+    /// XFeat-triangulated ones: the same two builds' points and observations, added.
+    #[test]
+    fn both_keeps_the_model_points_beside_the_xfeat_ones() {
+        let keep = ["05.jpg", "06.jpg", "07.jpg", "08.jpg", "10.jpg", "11.jpg"];
+        let build = |how| {
+            let out = tempfile::tempdir().unwrap();
+            let mut cfg = xfeat_cfg(out.path());
+            cfg.triangulate = how;
+            keep_only(&mut cfg, &keep);
+            cfg.vlad_k = 8;
+            let s = build_map(&cfg).unwrap();
+            let map = Map::load(out.path(), &LoadOptions::default()).unwrap();
+            assert_eq!(map.manifest().build["triangulate"], how.name());
+            (s.num_points, s.num_observations, map)
+        };
+        let (colmap, xfeat, (np, no, both)) = (build(Triangulate::Colmap), build(Triangulate::Xfeat), build(Triangulate::Both));
+        assert!(colmap.0 >= 100 && xfeat.0 >= 100, "{} and {} points", colmap.0, xfeat.0);
+        assert_eq!((np, no), (colmap.0 + xfeat.0, colmap.1 + xfeat.1));
+        // Each reference's keypoints: its XFeat ones, then the model's observations, which see
+        // the model's points (numbered after the XFeat ones).
+        for i in 0..both.num_images() {
+            let k = both.image_keypoints(i).unwrap();
+            let model = k.points.iter().filter(|&&p| p != crate::map::bundle::NO_POINT && p as usize >= xfeat.0).count();
+            assert_eq!(model, colmap.2.image_points(i).len(), "reference {i}");
+        }
+    }
+
     #[test]
     fn black_reference_is_a_warning() {
         let imgs = tempfile::tempdir().unwrap();
