@@ -305,6 +305,13 @@ fn dark_degradation_is_dark_tinted_and_seeded() {
     assert!(mean(&grey, 0) > mean(&grey, 1) + 2.0 && mean(&grey, 1) > mean(&grey, 2) + 2.0, "sodium cast: red > green > blue");
     assert_eq!(Degradation::Dark.label("day"), "day-dark");
     assert!("dusk".parse::<Degradation>().is_err());
+    for d in [Degradation::None, Degradation::Dark, Degradation::Night, Degradation::NightExposed] {
+        assert_eq!(d.name().parse::<Degradation>(), Ok(d), "{} round-trips", d.name());
+    }
+    assert_eq!(Degradation::NightExposed.label("day"), "day-night-exposed");
+    // The night models encode JPEG, and the export names them so.
+    let jpeg = sensloc::eval::degrade::degrade_bytes(&std::fs::read("data/lund/images/01.jpg").unwrap(), Degradation::NightExposed, 7, "q").unwrap();
+    assert_eq!((&jpeg[..2], Degradation::NightExposed.extension()), (&[0xFF, 0xD8][..], "jpg"));
 }
 
 #[test]
