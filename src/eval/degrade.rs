@@ -128,26 +128,25 @@ pub(super) fn gaussian(rng: &mut impl Rng) -> f32 {
     (-2.0 * u1.ln()).sqrt() * (std::f32::consts::TAU * u2).cos()
 }
 
-/// Decodes an encoded image, degrades it, and re-encodes it (PNG; JPEG 70 for night).
+/// Decodes an encoded image, degrades it, and re-encodes it (PNG; JPEG 70 for the nights).
 pub fn degrade_bytes(bytes: &[u8], how: Degradation, seed: u64, id: &str) -> Result<Vec<u8>, String> {
-    if how == Degradation::None {
-        return Ok(bytes.to_vec());
-    }
-    let img = image::load_from_memory(bytes).map_err(|e| format!("cannot decode the image to degrade it: {e}"))?.to_rgb8();
+    let decode = || image::load_from_memory(bytes).map(|i| i.to_rgb8()).map_err(|e| format!("cannot decode the image to degrade it: {e}"));
     match how {
-        Degradation::Night => return super::night::encode_jpeg(&super::night::night(&img, seed, id)),
-        Degradation::NightExposed => return super::night::encode_jpeg(&super::night::night_exposed(&img, seed, id)),
-        Degradation::None | Degradation::Dark => {}
+        Degradation::None => Ok(bytes.to_vec()),
+        Degradation::Night => super::night::encode_jpeg(&super::night::night(&decode()?, seed, id)),
+        Degradation::NightExposed => super::night::encode_jpeg(&super::night::night_exposed(&decode()?, seed, id)),
+        Degradation::Dark => {
+            let out = darken(&decode()?, seed, id);
+            let mut png = Vec::new();
+            image::codecs::png::PngEncoder::new_with_quality(&mut png, image::codecs::png::CompressionType::Fast, Default::default())
+                .write_image(out.as_raw(), out.width(), out.height(), image::ExtendedColorType::Rgb8)
+                .map_err(|e| format!("encoding the degraded image: {e}"))?;
+            Ok(png)
+        }
     }
-    let out = darken(&img, seed, id);
-    let mut png = Vec::new();
-    image::codecs::png::PngEncoder::new_with_quality(&mut png, image::codecs::png::CompressionType::Fast, Default::default())
-        .write_image(out.as_raw(), out.width(), out.height(), image::ExtendedColorType::Rgb8)
-        .map_err(|e| format!("encoding the degraded image: {e}"))?;
-    Ok(png)
 }
 
-/// Writes degraded copies of every query as `DIR/<n>.png` with a `DIR/queries.jsonl` that
+/// Writes degraded copies of every query as `DIR/<n>.png` (`.jpg` for the nights) with a `DIR/queries.jsonl` that
 /// points at them (condition relabelled, request and gt unchanged), so that other tools (e.g.
 /// `bench/colmap_baseline.py`) see exactly the same images. Returns the number written.
 pub fn export(queries: &[super::Query], how: Degradation, seed: u64, dir: &std::path::Path) -> anyhow::Result<usize> {
@@ -155,9 +154,9 @@ pub fn export(queries: &[super::Query], how: Degradation, seed: u64, dir: &std::
     let mut lines = String::new();
     for (i, q) in queries.iter().enumerate() {
         let raw = std::fs::read(&q.image_path).map_err(|e| anyhow::anyhow!("line {}: reading {}: {e}", q.line, q.image_path.display()))?;
-        let png = degrade_bytes(&raw, how, seed, &q.record.id).map_err(|e| anyhow::anyhow!("line {}: {e}", q.line))?;
+        let encoded = degrade_bytes(&raw, how, seed, &q.record.id).map_err(|e| anyhow::anyhow!("line {}: {e}", q.line))?;
         let name = format!("{:04}.{}", i + 1, how.extension());
-        std::fs::write(dir.join(&name), png).map_err(|e| anyhow::anyhow!("writing {}: {e}", dir.join(&name).display()))?;
+        std::fs::write(dir.join(&name), encoded).map_err(|e| anyhow::anyhow!("writing {}: {e}", dir.join(&name).display()))?;
         let mut rec = q.record.clone();
         rec.image = name;
         rec.condition = how.label(&q.record.condition);

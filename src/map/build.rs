@@ -673,6 +673,8 @@ fn extract_one(cfg: &BuildConfig, queue: &FeatureQueue, index: usize, name: &str
     let ex = queue.extract(input)?;
     let f = &ex.features;
     let mut inference_ms = ex.inference_ms;
+    // The input model's observations as keypoints, described by the dense map.
+    let at_observations = || obs.iter().map(|o| Keypoint { xy: o.xy, score: features::keypoints::heat_at(f, o.xy) * f.sample_reliability(o.xy), descriptor: f.sample_descriptor(o.xy) });
     let (keypoints, match_descriptors) = match cfg.triangulate {
         Triangulate::Xfeat | Triangulate::Both => {
             let side = cfg.detection_long_side(img.width, img.height);
@@ -691,13 +693,12 @@ fn extract_one(cfg: &BuildConfig, queue: &FeatureQueue, index: usize, name: &str
                 }
             }
             if cfg.triangulate == Triangulate::Both {
-                kps.extend(obs.iter().map(|o| Keypoint { xy: o.xy, score: features::keypoints::heat_at(f, o.xy) * f.sample_reliability(o.xy), descriptor: f.sample_descriptor(o.xy) }));
+                kps.extend(at_observations());
             }
             (kps, matching)
         }
         Triangulate::Colmap => {
-            let kps = obs.iter().map(|o| Keypoint { xy: o.xy, score: features::keypoints::heat_at(f, o.xy) * f.sample_reliability(o.xy), descriptor: f.sample_descriptor(o.xy) }).collect();
-            (kps, Vec::new())
+            (at_observations().collect(), Vec::new())
         }
     };
     Ok(Extracted { index, keypoints, match_descriptors, dense: ex.features, inference_ms })
@@ -820,8 +821,6 @@ mod tests {
         assert_eq!(m.manifest().build["triangulation"]["matching"]["method"], "lighterglue");
     }
 
-    /// A black reference yields no keypoints: a warning in the summary, not a failure; its
-    /// pairs have no overlap, also reported.
     /// `both` keeps every point of the input model, with its observations, beside the
     /// XFeat-triangulated ones: the same two builds' points and observations, added.
     #[test]
@@ -850,6 +849,8 @@ mod tests {
         }
     }
 
+    /// A black reference yields no keypoints: a warning in the summary, not a failure; its
+    /// pairs have no overlap, also reported.
     #[test]
     fn black_reference_is_a_warning() {
         let imgs = tempfile::tempdir().unwrap();

@@ -565,9 +565,8 @@ fn pass1(q: &[f32], corr: &Correlator, exact_points: Option<&[f32]>, p: usize, r
             st.complete.push(complete);
             st.below_kept.push(below);
             st.offsets.push(st.kept.len());
-            if let Some(done) = pending.take() {
-                let at = done.i - row0;
-                log_row[at] = done.apply(&mut st, q, exact_points, shift);
+            if let (Some(done), Some(pts)) = (pending.take(), exact_points) {
+                done.apply(&mut st, q, pts, shift, log_row, row0);
             }
             let this = Rescore { i, r, top: max - EXACT_MARGIN * shift, kept: before..st.kept.len() };
             match exact_points {
@@ -575,13 +574,12 @@ fn pass1(q: &[f32], corr: &Correlator, exact_points: Option<&[f32]>, p: usize, r
                     this.prefetch(&st.kept, pts);
                     pending = Some(this);
                 }
-                _ => log_row[i - row0] = this.apply(&mut st, q, None, shift),
+                _ => log_row[i - row0] = r.max(f32::MIN_POSITIVE).ln(),
             }
         }
     }
-    if let Some(done) = pending {
-        let at = done.i - row0;
-        log_row[at] = done.apply(&mut st, q, exact_points, shift);
+    if let (Some(done), Some(pts)) = (pending, exact_points) {
+        done.apply(&mut st, q, pts, shift, log_row, row0);
     }
     st
 }
@@ -610,19 +608,17 @@ impl Rescore {
         let _ = (kept, pts);
     }
 
-    /// ln r_i after the rescoring (`exact_points` None: nothing to rescore).
-    fn apply(self, st: &mut Pass1, q: &[f32], exact_points: Option<&[f32]>, shift: f32) -> f32 {
+    /// Rescores row i and writes its ln r_i into `log_row` (whose first row is `row0`).
+    fn apply(self, st: &mut Pass1, q: &[f32], pts: &[f32], shift: f32, log_row: &mut [f32], row0: usize) {
         let mut r = self.r;
-        if let Some(pts) = exact_points {
-            for kc in st.kept[self.kept].iter_mut().filter(|kc| kc.1 >= self.top) {
-                let ce = exact_c(q, pts, self.i, kc.0 as usize);
-                let d = kernels::exp_nonpositive(ce - shift) - kernels::exp_nonpositive(kc.1 - shift);
-                r += d;
-                st.sum[kc.0 as usize] += d;
-                kc.1 = ce;
-            }
+        for kc in st.kept[self.kept].iter_mut().filter(|kc| kc.1 >= self.top) {
+            let ce = exact_c(q, pts, self.i, kc.0 as usize);
+            let d = kernels::exp_nonpositive(ce - shift) - kernels::exp_nonpositive(kc.1 - shift);
+            r += d;
+            st.sum[kc.0 as usize] += d;
+            kc.1 = ce;
         }
-        r.max(f32::MIN_POSITIVE).ln()
+        log_row[self.i - row0] = r.max(f32::MIN_POSITIVE).ln();
     }
 }
 
